@@ -1,0 +1,1 @@
+"""Hand-written kernels, each beside the pure-JAX function it must equal."""

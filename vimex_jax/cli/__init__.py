@@ -1,0 +1,81 @@
+"""The ``vimex`` command: one entry point, one module per subcommand.
+
+Each module in this package defines ``register(subparsers)``, which adds its parser and sets
+``func`` to a function of the parsed arguments returning an exit code. Modules import JAX and
+the heavy parts inside ``func`` so ``vimex --help`` answers at once.
+
+User mistakes raise :class:`vimex_jax.errors.VimexError`; they end with one line on stderr and
+exit code 2, never a traceback. ``VIMEX_DEBUG=1`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import os
+import sys
+
+# Order of appearance in ``vimex --help``.
+SUBCOMMANDS = (
+    "demo",
+    "infer",
+    "featurize",
+    "describe",
+    "annotate",
+    "negatives",
+    "weights",
+    "eval",
+    "bench",
+)
+
+DESCRIPTION = """\
+Describe a vision task to a robot with a few photos and scribbles, then turn RGB-D scenes into
+recognised objects, 3D part fields and 6-DoF grasps.
+
+Start with `vimex demo` (no weights, no downloads). Every subcommand has its own --help.
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vimex",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in SUBCOMMANDS:
+        modname = f"{__name__}.{name}_cmd"
+        if importlib.util.find_spec(modname) is None:
+            continue
+        importlib.import_module(modname).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from vimex_jax.errors import VimexError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 0 if args.command is None else 2
+    try:
+        return int(args.func(args) or 0)
+    except VimexError as err:
+        if os.environ.get("VIMEX_DEBUG"):
+            raise
+        print(f"vimex {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as err:
+        if os.environ.get("VIMEX_DEBUG"):
+            raise
+        print(f"vimex {args.command}: error: {err.strerror}: {err.filename}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"vimex {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
