@@ -2,15 +2,29 @@
 
 :class:`ObjectField` is what the grasp routines read; the functions that build it from an RGB-D
 scene follow below.
+
+Scene descriptors off the patch grid. A voxel on the surface takes the descriptor at its
+pixel: the bilinear sample ``f(x)`` of the crop's patch grid (``camera.sample_grid``) at the
+pixel's grid coordinate. Bilinear sampling is linear, so every inner product ``a · f(x)`` is the
+bilinear sample of the inner products ``a · z`` at the patches. The fields therefore score the
+h·w patches once (one matmul) and interpolate scores, never materialising (X·Y·Z, D) arrays.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+import functools
+from typing import Callable, NamedTuple
 
+import jax
+import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int8
 
+from vimex_jax.errors import InputError
+from vimex_jax.features import preprocess
+from vimex_jax.geometry import camera, voxels
 from vimex_jax.geometry.voxels import VoxelGrid
+from vimex_jax.memory import Memory
 
 
 class ObjectField(NamedTuple):
@@ -35,3 +49,218 @@ class ObjectField(NamedTuple):
     part_sat: Float[Array, "N X1 Y1 Z1"]
     metadata: Float[Array, "X Y Z R"]
     valid: Bool[Array, ""]
+
+
+class PartSet(NamedTuple):
+    """N annotated parts (section 4), padded.
+
+    means: (N, D) mean annotation descriptor ``mean(A_n)`` (not renormalised).
+    c_A:   (N,) ``c_A,n`` from the negative-set statistics.
+    valid: (N,) False for padding; padded parts get probability 0 and no share of the softmax.
+    """
+
+    means: Float[Array, "N D"]
+    c_A: Float[Array, "N"]
+    valid: Bool[Array, "N"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FieldConfig:
+    """Static settings of :func:`object_field`.
+
+    voxels:       grid shape, depth tolerance and box margins.
+    patch_size, stride: the featurizer's patch geometry (crop pixel → patch grid).
+    memory_chunk: records per step of the streamed metadata softmax.
+    surface_block: surface voxels scored together; the metadata softmax runs only over surface
+                  voxels, ``surface_block`` at a time, so memory use is (surface_block,
+                  memory_chunk) floats whatever the grid and memory sizes, and the work scales
+                  with the number of surface voxels (a few percent of the grid), not X·Y·Z.
+    """
+
+    voxels: voxels.VoxelConfig = voxels.VoxelConfig()
+    patch_size: int = 14
+    stride: int = 14
+    memory_chunk: int = 1024
+    surface_block: int = 1024
+
+    def __post_init__(self):
+        sizes = (self.patch_size, self.stride, self.memory_chunk, self.surface_block)
+        if min(sizes) < 1:
+            raise InputError(
+                f"FieldConfig patch_size, stride, memory_chunk and surface_block must be positive, got {sizes}"
+            )
+
+
+def part_softmax(
+    scores: Float[Array, "... N"], parts: PartSet, c_mean: Float[Array, ""]
+) -> Float[Array, "... N"]:
+    """``p_n = exp(c_n) / (exp(c_mean) + Σ_k exp(c_k))`` over the valid parts (section 5.2),
+    in log space; padded parts get 0."""
+    lo = jnp.finfo(scores.dtype).min
+    c = jnp.where(parts.valid, scores, lo)
+    log_z = jnp.logaddexp(c_mean, jax.nn.logsumexp(c, axis=-1, keepdims=True))
+    return jnp.where(parts.valid, jnp.exp(c - log_z), 0.0)
+
+
+def _check_parts(parts: PartSet, dim: int) -> None:
+    n = parts.means.shape[0]
+    if parts.means.ndim != 2 or parts.means.shape[1] != dim:
+        raise InputError(f"parts.means must have shape (N, {dim}) to match the descriptors, got {parts.means.shape}")
+    if parts.c_A.shape != (n,) or parts.valid.shape != (n,):
+        raise InputError(f"parts.c_A and parts.valid must have shape ({n},), got {parts.c_A.shape}, {parts.valid.shape}")
+
+
+@jax.jit
+def part_probability_2d(
+    spatial: Float[Array, "h w D"], parts: PartSet, c_mean: Float[Array, ""]
+) -> Float[Array, "N h w"]:
+    """Part probabilities of every patch of one image, every patch treated as surface: heatmaps
+    and the 2-D (PartImageNet) protocol. Raises ``InputError`` on mismatched sizes."""
+    if spatial.ndim != 3:
+        raise InputError(f"spatial must have shape (h, w, D), got {spatial.shape}")
+    _check_parts(parts, spatial.shape[-1])
+    return jnp.moveaxis(part_softmax(spatial @ parts.means.T, parts, c_mean), -1, 0)
+
+
+def _streamed_expectation(
+    logits_fn: Callable[[Array], Array], memory: Memory, chunk: int, n_queries: int
+) -> Float[Array, "Q R"]:
+    """``Σ_i softmax_i(logits) R_i`` over valid records, streamed over fixed-size record chunks
+    with a running max, normaliser and weighted sum (online softmax). ``logits_fn`` maps a
+    (C, D) chunk of descriptors to (Q, C) logits. Queries with no valid record get 0."""
+    m_rec, d = memory.descriptors.shape
+    r = memory.metadata.shape[1]
+    if m_rec == 0:
+        return jnp.zeros((n_queries, r), jnp.float32)
+    chunk = min(chunk, m_rec)
+    pad = -m_rec % chunk
+    desc = jnp.pad(memory.descriptors, ((0, pad), (0, 0))).reshape(-1, chunk, d)
+    meta = jnp.pad(memory.metadata, ((0, pad), (0, 0))).reshape(-1, chunk, r)
+    valid = jnp.pad(memory.valid, (0, pad)).reshape(-1, chunk)
+    lo = jnp.finfo(jnp.float32).min
+
+    def step(carry, xs):
+        run_max, run_sum, run_wsum = carry
+        z, rr, ok = xs
+        s = logits_fn(z)
+        new_max = jnp.maximum(run_max, jnp.max(jnp.where(ok, s, lo), axis=-1))
+        e = jnp.where(ok, jnp.exp(s - new_max[:, None]), 0.0)
+        decay = jnp.exp(run_max - new_max)
+        return (new_max, run_sum * decay + e.sum(-1), run_wsum * decay[:, None] + e @ rr), None
+
+    init = (
+        jnp.full((n_queries,), lo, jnp.float32),
+        jnp.zeros((n_queries,), jnp.float32),
+        jnp.zeros((n_queries, r), jnp.float32),
+    )
+    (_, total, wsum), _ = jax.lax.scan(step, init, (desc, meta, valid))
+    return jnp.where(total[:, None] > 0, wsum / jnp.maximum(total, 1e-30)[:, None], 0.0)
+
+
+def _surface_metadata(
+    spatial: Float[Array, "h w D"],
+    grid_xy: Float[Array, "V 2"],
+    surface: Bool[Array, "V"],
+    memory: Memory,
+    config: FieldConfig,
+) -> Float[Array, "V R"]:
+    """Expected metadata at the surface voxels (0 elsewhere), ``config.surface_block`` voxels
+    at a time. A while loop visits only as many blocks as there are surface voxels; under vmap
+    it runs the batch's largest count, masked."""
+    n_vox = grid_xy.shape[0]
+    r = memory.metadata.shape[1]
+    block = min(config.surface_block, n_vox)
+    n_blocks = -(-n_vox // block)
+    order = jnp.argsort(~surface, stable=True)  # surface voxels first
+    order = jnp.pad(order, (0, n_blocks * block - n_vox))
+    count = jnp.sum(surface)
+
+    def body(carry):
+        b, out = carry
+        ids = jax.lax.dynamic_slice(order, (b * block,), (block,))
+        xy = grid_xy[ids]
+        meta = _streamed_expectation(
+            lambda z: camera.sample_grid(spatial @ z.T, xy), memory, config.memory_chunk, block
+        )
+        slot_ok = b * block + jnp.arange(block) < count
+        # Each surface voxel sits in exactly one valid slot; the other slots add 0.
+        return b + 1, out.at[ids].add(jnp.where(slot_ok[:, None], meta, 0.0))
+
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((n_vox, r), jnp.float32))
+    _, out = jax.lax.while_loop(lambda c: c[0] * block < count, body, init)
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def expected_metadata(
+    queries: Float[Array, "Q D"], memory: Memory, chunk: int = 1024
+) -> Float[Array, "Q R"]:
+    """Expected metadata under ``p[R = R_i] = softmax_i(z_i · q)`` for each query descriptor
+    (section 5.3), streamed over ``chunk`` records at a time. Raises ``InputError`` when the
+    descriptor sizes differ."""
+    if queries.ndim != 2 or queries.shape[1] != memory.descriptors.shape[1]:
+        raise InputError(
+            f"queries must have shape (Q, {memory.descriptors.shape[1]}) to match the memory, got {queries.shape}"
+        )
+    return _streamed_expectation(lambda z: queries @ z.T, memory, chunk, queries.shape[0])
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def object_field(
+    depth: Float[Array, "H W"],
+    mask: Bool[Array, "H W"],
+    intr: camera.CameraIntrinsics,
+    spatial: Float[Array, "h w D"],
+    crop_transform: preprocess.CropTransform,
+    parts: PartSet,
+    memory: Memory,
+    c_mean: Float[Array, ""],
+    config: FieldConfig = FieldConfig(),
+) -> ObjectField:
+    """The whole :class:`ObjectField` of one object (sections 5.2, 5.3).
+
+    depth: (H, W) metres, 0 or NaN missing; mask: (H, W) the object's mask; intr: the scene
+    camera; spatial: (h, w, D) descriptors of the object's crop and ``crop_transform`` the
+    transform that made it (from ``Featurizer.describe``); parts, memory, c_mean from the task.
+    The box is the masked points' box plus ``config.voxels`` margins; voxels are classified by
+    depth; part probabilities follow section 5.2 (occluded voxels use ``c_A``, null ones are 0);
+    the metadata is the expectation of ``memory.metadata`` on surface voxels. ``valid`` is False
+    when the mask holds no valid depth (then every voxel is null). Fixed shapes; vmap over
+    objects with ``in_axes=(None, 0, None, 0, 0, None, None, None)``.
+    Raises ``InputError`` at trace time for mismatched sizes.
+    """
+    camera.check_image_size(intr, depth, "depth")
+    camera.check_image_size(intr, mask, "mask")
+    if spatial.ndim != 3:
+        raise InputError(f"spatial must have shape (h, w, D), got {spatial.shape}")
+    dim = spatial.shape[-1]
+    _check_parts(parts, dim)
+    if memory.descriptors.shape[1] != dim:
+        raise InputError(f"memory descriptors have size {memory.descriptors.shape[1]}, the scene's {dim}")
+    vc = config.voxels
+    shape = vc.shape
+    depth = depth.astype(jnp.float32)
+    points = camera.backproject(depth, intr, mask)
+    box = camera.object_box(points, vc.depth_margin, vc.margin)
+    grid = voxels.make_grid(box.lo, box.hi, shape)
+    valid = box.nonempty & crop_transform.valid
+
+    view = voxels.view_voxels(grid, shape, depth, mask, intr)
+    state = jnp.where(valid, voxels.voxel_states(view, vc.tolerance(grid)), voxels.NULL).astype(jnp.int8)
+    surface = state == voxels.SURFACE
+
+    img_normals, normal_ok = camera.depth_normals(points)
+    normals = jnp.where(
+        (surface & normal_ok[view.row, view.col])[..., None], img_normals[view.row, view.col], 0.0
+    )
+
+    gxy = camera.pixel_to_grid(crop_transform, view.uv, config.patch_size, config.stride)
+    scores = camera.sample_grid(spatial @ parts.means.T, gxy)
+    c = jnp.where(surface[..., None], scores, parts.c_A)
+    prob = jnp.where((state != voxels.NULL)[..., None], part_softmax(c, parts, c_mean), 0.0)
+    part_prob = jnp.moveaxis(prob, -1, 0)
+    part_sat = jax.vmap(voxels.summed_area_table)(part_prob * jnp.prod(grid.voxel_size))
+
+    meta = _surface_metadata(spatial, gxy.reshape(-1, 2), surface.reshape(-1), memory, config)
+    metadata = meta.reshape(*shape, -1)
+    return ObjectField(grid, state, normals, part_prob, part_sat, metadata, valid)

@@ -1,0 +1,187 @@
+"""Memory records: antipodal distances on meshes with known answers, vertex descriptors, pooling."""
+
+import jax.numpy as jnp
+import numpy as np
+import open3d as o3d
+import pytest
+
+from vimex_jax import memory
+from vimex_jax.errors import InputError, MismatchError
+from vimex_jax.features import preprocess
+from vimex_jax.geometry import camera, se3
+from vimex_jax.memory import Memory, PosedView
+
+
+def _normals(mesh):
+    mesh = o3d.geometry.TriangleMesh(mesh)
+    mesh.compute_vertex_normals()
+    return np.asarray(mesh.vertex_normals), np.asarray(mesh.vertices)
+
+
+# -- antipodal distances ------------------------------------------------------------------------
+
+
+def test_sphere_distance_is_the_diameter():
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=0.05, resolution=20)
+    dist, escaped = memory.antipodal_distances(mesh)
+    assert not escaped.any()
+    # Facets sit slightly inside the sphere, so the chord is a hair under the diameter.
+    np.testing.assert_allclose(dist, 0.1, rtol=3e-3)
+
+
+def test_box_distances_are_the_side_lengths():
+    sides = np.array([0.1, 0.2, 0.3])
+    mesh = o3d.geometry.TriangleMesh.create_box(*sides).subdivide_midpoint(2)
+    dist, escaped = memory.antipodal_distances(mesh)
+    assert not escaped.any()
+    n, _ = _normals(mesh)
+    for axis in range(3):
+        face = np.abs(n[:, axis]) > 0.999  # vertices inside a face, not on an edge
+        assert face.sum() >= 6
+        np.testing.assert_allclose(dist[face], sides[axis], rtol=1e-5)
+
+
+def test_cylinder_side_and_caps():
+    r, height, res = 0.04, 0.12, 15
+    mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=r, height=height, resolution=res, split=4)
+    dist, escaped = memory.antipodal_distances(mesh)
+    assert not escaped.any()
+    n, v = _normals(mesh)
+    side = np.abs(n[:, 2]) < 1e-6
+    caps = (np.abs(n[:, 2]) > 0.999) & (np.linalg.norm(v[:, :2], axis=1) < 1e-9)
+    assert side.sum() > 10 and caps.sum() == 2
+    # A side vertex sees the facet opposite it (odd resolution): r (1 + cos(π / res)) ≈ diameter.
+    np.testing.assert_allclose(dist[side], r * (1 + np.cos(np.pi / res)), rtol=1e-5)
+    np.testing.assert_allclose(dist[caps], height, rtol=1e-5)
+
+
+def test_arrays_input_and_escaping_rays():
+    mesh = o3d.geometry.TriangleMesh.create_box(0.1, 0.1, 0.1).subdivide_midpoint(1)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    np.testing.assert_allclose(memory.antipodal_distances((v, f))[0], memory.antipodal_distances(mesh)[0], rtol=1e-6)
+    # Drop the z = 0.1 face: rays from the z = 0 face now leave the mesh.
+    keep = ~np.all(v[f][:, :, 2] > 0.1 - 1e-9, axis=1)
+    dist, escaped = memory.antipodal_distances((v, f[keep]))
+    n, _ = _normals(o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f[keep])))
+    bottom = (n[:, 2] < -0.999) & (v[:, 2] < 1e-9)
+    assert bottom.sum() > 0 and escaped[bottom].all()
+    np.testing.assert_array_equal(dist[escaped], 0.0)
+    x_face = (np.abs(n[:, 0]) > 0.999) & (v[:, 2] < 0.1 - 1e-9)  # not on the open rim
+    assert not escaped[x_face].any()
+
+
+@pytest.mark.parametrize(
+    "mesh, match",
+    [
+        ((np.zeros((3, 2)), np.array([[0, 1, 2]])), "vertices"),
+        ((np.zeros((3, 3)), np.array([[0, 1, 3]])), "index vertices"),
+        ((np.zeros((3, 3)), np.array([[0.0, 1.0, 2.0]])), "faces"),
+        ("mesh.ply", "open3d TriangleMesh"),
+    ],
+)
+def test_bad_meshes(mesh, match):
+    with pytest.raises(InputError, match=match):
+        memory.antipodal_distances(mesh)
+
+
+# -- vertex descriptors -------------------------------------------------------------------------
+
+W, H, F = 40, 30, 40.0
+INTR = camera.intrinsics_from(fx=F, fy=F, cx=19.5, cy=14.5, width=W, height=H)
+SPATIAL = np.stack([*np.meshgrid(np.arange(4.0), np.arange(3.0), indexing="xy"), np.ones((3, 4))], -1)  # (c, r, 1)
+
+
+def _view(cam_z, crop_offset, scale, depth):
+    t = preprocess.CropTransform(jnp.asarray(crop_offset, jnp.float32), jnp.asarray(scale, jnp.float32), jnp.array(True))
+    w2c = se3.pose(jnp.eye(3), jnp.array([0.0, 0.0, -cam_z]))
+    return PosedView(jnp.asarray(SPATIAL, jnp.float32), t, INTR, w2c, jnp.asarray(depth, jnp.float32))
+
+
+def _grid_xy(p_world, cam_z, crop_offset, scale):
+    z = p_world[:, 2] - cam_z
+    u = F * p_world[:, 0] / z + 19.5
+    v = F * p_world[:, 1] / z + 14.5
+    crop = (np.stack([u, v], 1) + 0.5 - np.asarray(crop_offset)) * scale
+    return (crop - 7.0) / 14.0
+
+
+def test_vertex_descriptors_sample_where_they_project_from_the_nearest_seeing_view():
+    rng = np.random.default_rng(0)
+    verts = np.concatenate([
+        np.stack([rng.uniform(-0.3, 0.3, 60), rng.uniform(-0.2, 0.2, 60), np.zeros(60)], 1),
+        [[0.0, 0.0, -3.0]],  # behind both cameras
+    ]).astype(np.float32)
+    # View 0: camera at z = -1, the plane z = 0 at depth 1, but an occluder at depth 0.5 over
+    # image columns < 12. View 1: farther (z = -2), sees the whole plane, another crop.
+    d0 = np.ones((H, W), np.float32)
+    d0[:, :12] = 0.5
+    d1 = np.full((H, W), 2.0, np.float32)
+    views = [_view(-1.0, (-2.0, -5.0), 1.4, d0), _view(-2.0, (1.0, 0.0), 1.2, d1)]
+    out = memory.vertex_descriptors(verts, views, patch_size=14, stride=14)
+    vis, view = np.asarray(out.visible), np.asarray(out.view)
+
+    g0 = _grid_xy(verts, -1.0, (-2.0, -5.0), 1.4)
+    g1 = _grid_xy(verts, -2.0, (1.0, 0.0), 1.2)
+    col0 = np.round(F * verts[:, 0] / (verts[:, 2] + 1.0) + 19.5)
+    in_crop = lambda g: (g[:, 0] >= -0.5) & (g[:, 0] <= 3.5) & (g[:, 1] >= -0.5) & (g[:, 1] <= 2.5)
+    sees0 = (col0 >= 12) & in_crop(g0)
+    sees1 = in_crop(g1)
+    sees0[-1] = sees1[-1] = False
+    assert sees0.sum() > 5 and (sees1 & ~sees0).sum() > 5
+    np.testing.assert_array_equal(vis, sees0 | sees1)
+    np.testing.assert_array_equal(view[sees0], 0)
+    np.testing.assert_array_equal(view[~sees0 & sees1], 1)
+    np.testing.assert_array_equal(view[~vis], -1)
+    expect = np.where(sees0[:, None], g0, g1)
+    expect = np.stack([np.clip(expect[:, 0], 0, 3), np.clip(expect[:, 1], 0, 2), np.ones(len(verts))], 1)
+    desc = np.asarray(out.descriptors)
+    np.testing.assert_allclose(desc[vis], expect[vis], atol=1e-4)
+    np.testing.assert_array_equal(desc[~vis], 0.0)
+
+
+def test_vertex_descriptor_errors():
+    view = _view(-1.0, (0.0, 0.0), 1.0, np.ones((H, W)))
+    with pytest.raises(InputError, match="at least one"):
+        memory.vertex_descriptors(np.zeros((3, 3)), [])
+    with pytest.raises(InputError, match="depth of view 0"):
+        memory.vertex_descriptors(np.zeros((3, 3)), [view._replace(depth=jnp.ones((H + 1, W)))])
+    with pytest.raises(InputError, match=r"\(V, 3\)"):
+        memory.vertex_descriptors(np.zeros((3, 2)), [view])
+
+
+def test_memory_from_mesh_keeps_the_visible_front_of_a_sphere():
+    r = 0.05
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=12)
+    # Camera at z = -0.5 looking +z; depth of the sphere by ray-sphere intersection.
+    v, u = np.mgrid[0:H, 0:W]
+    d = np.stack([(u - 19.5) / F, (v - 14.5) / F, np.ones_like(u, float)], -1)
+    b = d @ np.array([0, 0, 0.5])
+    a = (d * d).sum(-1)
+    disc = b * b - a * (0.25 - r * r)
+    depth = np.where(disc > 0, (b - np.sqrt(np.maximum(disc, 0))) / a, np.nan).astype(np.float32)
+    view = _view(-0.5, (12.0, 2.0), 2.0, depth)
+    mem = memory.memory_from_mesh(mesh, [view], depth_tolerance=0.003)
+    valid = np.asarray(mem.valid)
+    z = np.asarray(mesh.vertices)[:, 2]
+    assert valid.sum() > 10
+    assert np.all(z[valid] < 0.0)  # only the half facing the camera is seen
+    assert not np.any(valid[z > 0.01])
+    np.testing.assert_allclose(np.asarray(mem.metadata)[valid, 0], 2 * r, rtol=0.02)
+
+
+# -- pooling ------------------------------------------------------------------------------------
+
+
+def test_pool_memories():
+    a = Memory(jnp.arange(8.0).reshape(4, 2), jnp.arange(4.0)[:, None], jnp.array([True, False, True, True]))
+    b = Memory(jnp.full((2, 2), 9.0), jnp.full((2, 1), 5.0), jnp.array([False, True]))
+    pooled = memory.pool_memories([a, b], capacity=6)
+    np.testing.assert_array_equal(pooled.valid, [True, True, True, True, False, False])
+    np.testing.assert_array_equal(pooled.descriptors[:4], [[0, 1], [4, 5], [6, 7], [9, 9]])
+    np.testing.assert_array_equal(pooled.metadata[:4, 0], [0, 2, 3, 5])
+    np.testing.assert_array_equal(pooled.descriptors[4:], 0)
+    assert memory.pool_memories([a, b]).descriptors.shape == (4, 2)
+    with pytest.raises(InputError, match="capacity 3"):
+        memory.pool_memories([a, b], capacity=3)
+    with pytest.raises(MismatchError, match="descriptor size"):
+        memory.pool_memories([a, Memory(jnp.zeros((1, 3)), jnp.zeros((1, 1)), jnp.ones(1, bool))])

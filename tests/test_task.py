@@ -1,0 +1,268 @@
+"""TaskDescription: editing, the engine's padded arrays, atomic saving, refusal of mismatches."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vimex_jax import task as task_mod
+from vimex_jax.errors import FileFormatError, InputError, MismatchError
+from vimex_jax.memory import Memory
+from vimex_jax.scribbles import Part
+from vimex_jax.task import NegativeRef, TaskCapacity, TaskDescription
+
+IDENT = {"name": "fake-v1", "dim": 8, "patch_size": 14, "stride": 14, "image_size": 28, "grid": [2, 2]}
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def descs(rng, n, d=8, p=4):
+    return rng.normal(size=(n, d)).astype(np.float32), rng.normal(size=(n, p, d)).astype(np.float32)
+
+
+def build(seed=0):
+    rng = np.random.default_rng(seed)
+    t = TaskDescription(IDENT, c_mean=0.123456789)
+    t.add_object("cup", NegativeRef("/stores/neg", dict(IDENT), 1000), k=3)
+    g, s = descs(rng, 3)
+    t.add_positive("cup", g, s, ["a.png", "b.png", "c.png"])
+    g1, s1 = descs(rng, 1)
+    t.add_positive("cup", g1[0], s1[0].reshape(2, 2, 8), "d.png")  # one exemplar, (h, w, D) grid
+    t.set_k("cup", 4, [(1, 0.5), (4, 0.9)])
+    t.set_decision("cup", 17, "keep")
+    t.set_decision("cup", 42, "remove")
+    gn, sn = descs(rng, 2)
+    t.add_negative("cup", gn, sn, ["other_cup1.png", "other_cup2.png"])
+    t.add_part("cup", Part("handle", rng.normal(size=(5, 8)).astype(np.float32), rng.normal(size=8).astype(np.float32), 0.25))
+    t.add_part("cup", Part("rim", rng.normal(size=(2, 8)).astype(np.float32), rng.normal(size=8).astype(np.float32), -0.125))
+    t.set_memory("cup", Memory(rng.normal(size=(6, 8)).astype(np.float32), rng.uniform(size=(6, 1)).astype(np.float32),
+                               np.array([1, 1, 1, 0, 1, 1], bool)))
+    t.add_object("pan")  # no store, no parts, no memory: empty arrays must survive a save
+    t.add_positive("pan", *descs(rng, 1), ["p.png"])
+    return t
+
+
+def assert_same(a: TaskDescription, b: TaskDescription):
+    assert a.featurizer == b.featurizer and a.c_mean == b.c_mean and a.format_version == b.format_version
+    assert list(a.objects) == list(b.objects)
+    for oa, ob in zip(a.objects.values(), b.objects.values()):
+        assert oa.image_names == ob.image_names and oa.k == ob.k and oa.k_curve == ob.k_curve
+        assert oa.decisions == ob.decisions and oa.negatives == ob.negatives
+        assert oa.negative_names == ob.negative_names
+        for f in ("glb", "spatial", "neg_glb", "neg_spatial"):
+            np.testing.assert_array_equal(getattr(oa, f), getattr(ob, f))
+        assert list(oa.parts) == list(ob.parts)
+        for pa, pb in zip(oa.parts.values(), ob.parts.values()):
+            assert pa.name == pb.name and pa.c_A == pb.c_A
+            np.testing.assert_array_equal(pa.descriptors, pb.descriptors)
+            np.testing.assert_array_equal(pa.mean, pb.mean)
+        assert (oa.memory is None) == (ob.memory is None)
+        if oa.memory is not None:
+            for x, y in zip(oa.memory, ob.memory):
+                np.testing.assert_array_equal(x, y)
+    chex.assert_trees_all_equal(a.arrays(), b.arrays())
+
+
+def test_arrays_are_the_padded_state():
+    t = build()
+    cup = t.objects["cup"]
+    arr = t.arrays()
+    assert arr.object_valid.tolist() == [True, True]
+    assert arr.k.tolist() == [4, 5]
+    np.testing.assert_array_equal(arr.pos_glb[0], cup.glb)
+    np.testing.assert_array_equal(arr.pos_valid, [[True] * 4, [True, False, False, False]])
+    np.testing.assert_array_equal(arr.pos_glb[1, 1:], 0.0)
+    np.testing.assert_array_equal(arr.pos_spatial[0, 3], cup.spatial[3])
+    np.testing.assert_array_equal(arr.excluded[0, :1], [42])
+    np.testing.assert_array_equal(arr.excluded_valid, [[True], [False]])
+    np.testing.assert_array_equal(arr.neg_valid, [[True, True], [False, False]])
+    np.testing.assert_array_equal(arr.parts.means[0], np.stack([p.mean for p in cup.parts.values()]))
+    np.testing.assert_array_equal(arr.parts.c_A[0], [0.25, -0.125])
+    np.testing.assert_array_equal(arr.parts.valid, [[True, True], [False, False]])
+    np.testing.assert_array_equal(arr.memory.valid[0], cup.memory.valid)
+    np.testing.assert_array_equal(arr.memory.valid[1], False)
+    assert arr.c_mean == np.float32(0.123456789)
+
+
+def test_decisions_take_effect_at_once():
+    t = build()
+    rng = np.random.default_rng(5)
+    g, s = descs(rng, 1)
+    t.set_decision("cup", 7, "positive", glb=g, spatial=s)
+    arr = t.arrays()
+    assert arr.pos_valid[0].sum() == 5
+    np.testing.assert_array_equal(arr.pos_glb[0, 4], g[0])
+    assert t.objects["cup"].image_names[-1] == "store:7"
+    assert sorted(arr.excluded[0][arr.excluded_valid[0]].tolist()) == [7, 42]
+    t.set_decision("cup", 7, "keep")  # changed their mind: back among the negatives
+    arr = t.arrays()
+    assert arr.pos_valid[0].sum() == 4 and "store:7" not in t.objects["cup"].image_names
+    assert arr.excluded[0][arr.excluded_valid[0]].tolist() == [42]
+    with pytest.raises(InputError, match="needs its descriptors"):
+        t.set_decision("cup", 8, "positive")
+    with pytest.raises(InputError, match="one of keep, positive, remove"):
+        t.set_decision("cup", 8, "maybe")
+    with pytest.raises(InputError, match="outside the store"):
+        t.set_decision("cup", 1000, "remove")
+
+
+def test_part_edits_keep_order():
+    t = build()
+    t.rename_part("cup", "handle", "grip")
+    assert list(t.objects["cup"].parts) == ["grip", "rim"]
+    assert t.objects["cup"].parts["grip"].name == "grip"
+    with pytest.raises(InputError, match="already has a part 'rim'"):
+        t.rename_part("cup", "grip", "rim")
+    t.remove_part("cup", "rim")
+    np.testing.assert_array_equal(t.arrays().parts.c_A[0], [0.25])
+    with pytest.raises(InputError, match="no part 'rim'"):
+        t.remove_part("cup", "rim")
+
+
+def test_input_checks_name_the_object():
+    t = build()
+    with pytest.raises(InputError, match="'cup'.*descriptor size 5"):
+        t.add_positive("cup", np.zeros((1, 5)), np.zeros((1, 4, 5)), ["x.png"])
+    with pytest.raises(InputError, match="'cup'.*3 spatial descriptors per image.*4"):
+        t.add_positive("cup", np.zeros((1, 8)), np.zeros((1, 3, 8)), ["x.png"])
+    with pytest.raises(InputError, match="no object 'mug'"):
+        t.add_part("mug", Part("x", np.zeros((1, 8)), np.zeros(8), 0.0))
+    with pytest.raises(MismatchError, match="negative store /s.*stride: 7 vs 14"):
+        t.add_object("bowl", NegativeRef("/s", {**IDENT, "stride": 7}, 5))
+
+
+def test_capacity_fixes_shapes_and_the_engine_does_not_retrace():
+    cap = TaskCapacity(objects=3, positives=8, negatives=4, excluded=4, parts=4, memory=8, metadata_dim=1)
+    a, b = build(0).arrays(cap), build(1).arrays(cap)
+    assert a.pos_spatial.shape == (3, 8, 4, 8) and a.memory.metadata.shape == (3, 8, 1)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def mean_positive(arr):
+        w = arr.pos_valid[..., None]
+        return jnp.sum(arr.pos_glb * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1)
+
+    for arr, t in ((a, build(0)), (b, build(1))):
+        got = mean_positive(arr)
+        np.testing.assert_allclose(got[0], t.objects["cup"].glb.mean(0), rtol=1e-5, atol=1e-6)
+    with pytest.raises(InputError, match="needs 4 positives but the capacity is 2"):
+        build().arrays(TaskCapacity(positives=2))
+
+
+def test_save_load_round_trip_and_replace(tmp_path):
+    t = build()
+    out = tmp_path / "cup.task"
+    t.save(out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["format_version"] == task_mod.FORMAT_VERSION and manifest["featurizer"] == IDENT
+    assert manifest["arrays"]["objects.0.spatial"]["shape"] == [4, 4, 8]
+    assert manifest["files"] and all(len(h) == 64 for h in manifest["files"].values())
+    assert_same(t, TaskDescription.load(out, expect_featurizer=IDENT))
+    t.remove_part("cup", "rim")
+    t.save(out)
+    assert_same(t, TaskDescription.load(out))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cup.task"]  # no temp or aside left
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"dim": 16}, r"descriptor size 8 .* gives 16"),
+    ({"stride": 7}, r"stride: 14 vs 7"),
+    ({"name": "dinov2_vits14"}, r"name: 'fake-v1' vs 'dinov2_vits14'"),
+])
+def test_load_refuses_another_featurizer(tmp_path, change, message):
+    build().save(tmp_path / "t")
+    with pytest.raises(MismatchError, match=message):
+        TaskDescription.load(tmp_path / "t", expect_featurizer={**IDENT, **change})
+
+
+def test_load_refuses_another_format_version(tmp_path):
+    build().save(tmp_path / "t")
+    m = tmp_path / "t" / "manifest.json"
+    doc = json.loads(m.read_text())
+    doc["format_version"] = 99
+    m.write_text(json.dumps(doc))
+    with pytest.raises(MismatchError, match="format version 99"):
+        TaskDescription.load(tmp_path / "t")
+
+
+def test_corrupt_or_truncated_files_are_named(tmp_path):
+    build().save(tmp_path / "t")
+    files = json.loads((tmp_path / "t" / "manifest.json").read_text())["files"]
+    victim = max(files, key=lambda f: (tmp_path / "t" / f).stat().st_size)
+    p = tmp_path / "t" / victim
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    with pytest.raises(FileFormatError, match=str(p)):
+        TaskDescription.load(tmp_path / "t")
+    (tmp_path / "t" / "manifest.json").write_text('{"format": "vimex-task", "format_')
+    with pytest.raises(FileFormatError, match="manifest.json"):
+        TaskDescription.load(tmp_path / "t")
+    with pytest.raises(FileFormatError, match="no such task"):
+        TaskDescription.load(tmp_path / "missing")
+    (tmp_path / "junk").mkdir()
+    with pytest.raises(InputError, match="not a task description; refusing"):
+        build().save(tmp_path / "junk")
+
+
+CRASH_SCRIPT = """
+import sys
+from vimex_jax import task
+t = task.TaskDescription.load(sys.argv[1])
+t.remove_part("cup", "rim")
+t.set_k("cup", 9)
+task._CRASH_AT = sys.argv[2]
+t.save(sys.argv[1])
+print("save finished", flush=True)
+"""
+
+
+@pytest.mark.parametrize("stage", ["arrays", "manifest", "aside"])
+def test_crash_mid_save_leaves_the_previous_version(tmp_path, stage):
+    v1 = build()
+    out = tmp_path / "cup.task"
+    v1.save(out)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", CRASH_SCRIPT, str(out), stage], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 86, proc.stderr
+    assert "save finished" not in proc.stdout
+    assert_same(v1, TaskDescription.load(out))
+    # The next save cleans up what the crash left behind.
+    v1.save(out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cup.task"]
+
+
+@pytest.mark.slow
+def test_sigkill_at_random_moments_never_loses_the_task(tmp_path):
+    v1 = build()
+    out = tmp_path / "cup.task"
+    v1.save(out)
+    script = textwrap.dedent("""
+        import sys
+        from vimex_jax import task
+        t = task.TaskDescription.load(sys.argv[1])
+        print("ready", flush=True)
+        while True:
+            t.set_k("cup", 9 if t.objects["cup"].k != 9 else 4)
+            t.save(sys.argv[1])
+    """)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        proc = subprocess.Popen([sys.executable, "-c", script, str(out)], env=env, stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "ready"
+        try:
+            proc.wait(timeout=float(rng.uniform(0.2, 1.5)))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        got = TaskDescription.load(out)
+        assert got.objects["cup"].k in (4, 9)
+        v1.set_k("cup", got.objects["cup"].k, v1.objects["cup"].k_curve if got.objects["cup"].k_curve else None)
+        assert_same(v1, got)

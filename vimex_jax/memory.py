@@ -1,0 +1,231 @@
+"""Memory records ``(z_i, R_i)`` from scanned objects (paper sections 4 and A.3.1).
+
+For grasping, every vertex of an object's mesh becomes a record: its spatial descriptor (sampled
+in the nearest posed photo that sees it) and its antipodal distance (follow the inward normal to
+the far side of the mesh). Records of several objects are pooled into one fixed-size
+:class:`Memory` that the metadata field (``fields.py``, section 5.3) reads.
+
+Open3D is needed only for :func:`antipodal_distances` and is imported there.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from vimex_jax.errors import InputError, MismatchError
+from vimex_jax.features import preprocess
+from vimex_jax.geometry import camera, se3
+
+
+class Memory(NamedTuple):
+    """A padded set of records.
+
+    descriptors: (M, D) spatial descriptors z_i.
+    metadata:    (M, R) metadata R_i (for grasping R = 1: the antipodal distance, metres).
+    valid:       (M,) False for padding; padded rows are ignored by every consumer.
+    """
+
+    descriptors: Float[Array, "M D"]
+    metadata: Float[Array, "M R"]
+    valid: Bool[Array, "M"]
+
+
+# -- antipodal distances ------------------------------------------------------------------------
+
+
+def _legacy_mesh(mesh: Any):
+    import open3d as o3d
+
+    if isinstance(mesh, o3d.geometry.TriangleMesh):
+        out = o3d.geometry.TriangleMesh(mesh)
+    elif isinstance(mesh, o3d.t.geometry.TriangleMesh):
+        out = mesh.to_legacy()
+    elif isinstance(mesh, (tuple, list)) and len(mesh) == 2:
+        v = np.asarray(mesh[0], dtype=np.float64)
+        f = np.asarray(mesh[1])
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+            raise InputError(f"mesh vertices must have shape (V, 3) with V > 0, got {v.shape}")
+        if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or not np.issubdtype(f.dtype, np.integer):
+            raise InputError(f"mesh faces must be integer indices of shape (F, 3), got {f.shape} {f.dtype}")
+        if f.min() < 0 or f.max() >= len(v):
+            raise InputError(f"mesh faces index vertices 0..{len(v) - 1} but hold {f.min()}..{f.max()}")
+        out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32)))
+    else:
+        raise InputError(
+            f"mesh must be an open3d TriangleMesh or a (vertices (V,3), faces (F,3)) pair, got {type(mesh).__name__}"
+        )
+    if len(out.vertices) == 0 or len(out.triangles) == 0:
+        raise InputError("mesh has no vertices or no triangles")
+    return out
+
+
+def antipodal_distances(mesh: Any, nudge: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Antipodal distance of every vertex (section A.3.1), and which rays escaped.
+
+    mesh: an ``open3d.geometry.TriangleMesh`` (legacy or tensor) or ``(vertices (V,3), faces
+    (F,3))``; vertex normals are computed from the triangles when missing, so faces must be
+    wound consistently with outward normals (counter-clockwise seen from outside).
+    A ray starts ``nudge`` metres inside along ``-n`` (default 1e-5 x the bounding-box diagonal,
+    so it does not hit the vertex's own triangles) and the first hit is the far side.
+    Returns ``distances (V,)`` float32 metres (0 where escaped) and ``escaped (V,)`` bool — the
+    ray left the mesh (open mesh, inward normals, or a vertex on a sharp edge).
+    """
+    import open3d as o3d
+
+    legacy = _legacy_mesh(mesh)
+    if not legacy.has_vertex_normals():
+        legacy.compute_vertex_normals()
+    v = np.asarray(legacy.vertices, dtype=np.float64)
+    n = np.asarray(legacy.vertex_normals, dtype=np.float64)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    if nudge is None:
+        nudge = 1e-5 * float(np.linalg.norm(v.max(0) - v.min(0)))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(legacy))
+    rays = np.concatenate([v - nudge * n, -n], axis=1).astype(np.float32)
+    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    escaped = ~np.isfinite(t_hit)
+    dist = np.where(escaped, 0.0, t_hit + nudge).astype(np.float32)
+    return dist, escaped
+
+
+# -- descriptors from posed views ---------------------------------------------------------------
+
+
+class PosedView(NamedTuple):
+    """One photo of the scanned object with its descriptors.
+
+    spatial:         (h, w, D) spatial descriptors of the object's crop.
+    crop_transform:  the crop transform the featurizer used (image pixel → crop pixel).
+    intrinsics:      ``camera.CameraIntrinsics`` of the photo.
+    world_to_camera: (4, 4) pose mapping mesh (world) points into this camera's OpenCV frame.
+    depth:           (H, W) metres (0/NaN missing), for the visibility test.
+    """
+
+    spatial: Float[Array, "h w D"]
+    crop_transform: preprocess.CropTransform
+    intrinsics: camera.CameraIntrinsics
+    world_to_camera: Float[Array, "4 4"]
+    depth: Float[Array, "H W"]
+
+
+class VertexDescriptors(NamedTuple):
+    """descriptors (V, D), zero where not visible; visible (V,); view (V,) index of the view
+    sampled, -1 where none."""
+
+    descriptors: Float[Array, "V D"]
+    visible: Bool[Array, "V"]
+    view: Int[Array, "V"]
+
+
+def _view_sample(vertices, view: PosedView, patch_size: int, stride: int, tol):
+    pts = se3.transform_points(view.world_to_camera, vertices)
+    uv, z = camera.project(view.intrinsics, pts)
+    row, col, inside = camera.pixel_index(view.intrinsics, uv)
+    d = view.depth[row, col]
+    h, w = view.spatial.shape[:2]
+    gxy = camera.pixel_to_grid(view.crop_transform, uv, patch_size, stride)
+    in_crop = (gxy[:, 0] >= -0.5) & (gxy[:, 0] <= w - 0.5) & (gxy[:, 1] >= -0.5) & (gxy[:, 1] <= h - 0.5)
+    seen = inside & (z > 0) & camera.depth_valid(d) & (jnp.abs(z - jnp.where(camera.depth_valid(d), d, 0.0)) <= tol)
+    seen = seen & in_crop & view.crop_transform.valid
+    dist = jnp.linalg.norm(vertices - se3.camera_center(view.world_to_camera), axis=-1)
+    return camera.sample_grid(view.spatial, gxy), seen, dist
+
+
+_view_sample_jit = jax.jit(_view_sample, static_argnames=("patch_size", "stride"))
+
+
+def vertex_descriptors(
+    vertices: Float[Array, "V 3"],
+    views: Sequence[PosedView],
+    patch_size: int = 14,
+    stride: int = 14,
+    depth_tolerance: float = 0.01,
+) -> VertexDescriptors:
+    """Each vertex's descriptor from the nearest camera (by centre) whose photo sees it (A.3.1).
+
+    A vertex is seen by a view when it projects inside the image and the crop, in front of the
+    camera, onto valid depth within ``depth_tolerance`` metres of its own depth (so vertices
+    hidden behind other surfaces are skipped). The descriptor is the bilinear sample of the
+    view's spatial grid at the projection (``camera.sample_grid``, the same sampler the fields
+    use). ``views`` holds :class:`PosedView` or plain 5-tuples in its field order.
+    Raises ``InputError`` for no views, a bad vertex array, a depth image whose size does
+    not match its intrinsics, or views of different descriptor sizes.
+    """
+    vertices = jnp.asarray(vertices, jnp.float32)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise InputError(f"vertices must have shape (V, 3), got {tuple(vertices.shape)}")
+    if len(views) == 0:
+        raise InputError("vertex_descriptors needs at least one posed view")
+    dims = {int(np.shape(v.spatial)[-1]) for v in views}
+    if len(dims) != 1:
+        raise InputError(f"all views must have the same descriptor size, got {sorted(dims)}")
+    samples, seen, dist = [], [], []
+    for i, view in enumerate(views):
+        view = PosedView(*view)
+        camera.check_image_size(view.intrinsics, view.depth, name=f"depth of view {i}")
+        if np.shape(view.world_to_camera) != (4, 4):
+            raise InputError(f"world_to_camera of view {i} must be 4x4, got {np.shape(view.world_to_camera)}")
+        view = view._replace(
+            spatial=jnp.asarray(view.spatial, jnp.float32),
+            depth=jnp.asarray(view.depth, jnp.float32),
+            world_to_camera=jnp.asarray(view.world_to_camera, jnp.float32),
+        )
+        s, ok, d = _view_sample_jit(vertices, view, patch_size, stride, depth_tolerance)
+        samples.append(s)
+        seen.append(ok)
+        dist.append(d)
+    seen_all = jnp.stack(seen)
+    best = jnp.argmin(jnp.where(seen_all, jnp.stack(dist), jnp.inf), axis=0)
+    visible = jnp.any(seen_all, axis=0)
+    desc = jnp.take_along_axis(jnp.stack(samples), best[None, :, None], axis=0)[0]
+    return VertexDescriptors(
+        jnp.where(visible[:, None], desc, 0.0), visible, jnp.where(visible, best, -1).astype(jnp.int32)
+    )
+
+
+def memory_from_mesh(
+    mesh: Any,
+    views: Sequence[PosedView],
+    patch_size: int = 14,
+    stride: int = 14,
+    depth_tolerance: float = 0.01,
+) -> Memory:
+    """Records of one scanned object: one per vertex that some view sees and whose antipodal ray
+    hit the far side; metadata R = 1 (antipodal distance, metres). Others are marked invalid."""
+    legacy = _legacy_mesh(mesh)
+    dist, escaped = antipodal_distances(legacy)
+    vd = vertex_descriptors(np.asarray(legacy.vertices), views, patch_size, stride, depth_tolerance)
+    return Memory(vd.descriptors, jnp.asarray(dist)[:, None], vd.visible & ~jnp.asarray(escaped))
+
+
+def pool_memories(memories: Sequence[Memory], capacity: int | None = None) -> Memory:
+    """Pool several objects' records into one Memory (A.3.1): valid records first, in order,
+    padded with invalid zero rows to ``capacity`` (default: the number of valid records).
+
+    Raises ``MismatchError`` when descriptor or metadata sizes differ and ``InputError`` when the
+    valid records do not fit in ``capacity``.
+    """
+    if len(memories) == 0:
+        raise InputError("pool_memories needs at least one Memory")
+    dims = {(int(np.shape(m.descriptors)[1]), int(np.shape(m.metadata)[1])) for m in memories}
+    if len(dims) != 1:
+        raise MismatchError(f"memories disagree on (descriptor size, metadata size): {sorted(dims)}")
+    (d, r), = dims
+    desc = np.concatenate([np.asarray(m.descriptors)[np.asarray(m.valid, bool)] for m in memories])
+    meta = np.concatenate([np.asarray(m.metadata)[np.asarray(m.valid, bool)] for m in memories])
+    count = len(desc)
+    capacity = count if capacity is None else int(capacity)
+    if count > capacity:
+        raise InputError(f"{count} valid records do not fit in a memory of capacity {capacity}")
+    pad = capacity - count
+    return Memory(
+        jnp.asarray(np.concatenate([desc, np.zeros((pad, d), desc.dtype)]), jnp.float32),
+        jnp.asarray(np.concatenate([meta, np.zeros((pad, r), meta.dtype)]), jnp.float32),
+        jnp.asarray(np.arange(capacity) < count),
+    )
