@@ -94,15 +94,18 @@ class Featurizer(abc.ABC):
             raise InputError(f"crops must have shape (B, {s}, {s}, 3), got {tuple(crops.shape)}")
         return self._jit_apply(self.params, crops.astype(jnp.float32))
 
+    def describe_apply(
+        self, params: Any, images: Array, masks: Bool[Array, "B H W"]
+    ) -> tuple[Descriptors, preprocess.CropTransform]:
+        """Pure :meth:`describe` on device arrays (no checks, no host copies): crop, then apply."""
+        crops, transforms = jax.vmap(
+            lambda im, m: preprocess.crop_square(im, m, self.image_size)
+        )(images, masks)
+        return self.apply(params, crops), transforms
+
     @functools.cached_property
     def _jit_describe(self):
-        def describe(params, images, masks):
-            crops, transforms = jax.vmap(
-                lambda im, m: preprocess.crop_square(im, m, self.image_size)
-            )(images, masks)
-            return self.apply(params, crops), transforms
-
-        return jax.jit(describe)
+        return jax.jit(self.describe_apply)
 
     def describe(
         self,

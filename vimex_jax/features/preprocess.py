@@ -19,6 +19,9 @@ from vimex_jax.errors import InputError
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
+# Black border (pixels) around an image before cropping; exact for downscales up to 1/_PAD.
+_PAD = 16
+
 
 class CropTransform(NamedTuple):
     """Maps continuous image pixel coordinates (x, y) to crop pixel coordinates.
@@ -79,7 +82,9 @@ def crop_square(
     img = image.astype(jnp.float32)
     if image.dtype == jnp.uint8:
         img = img / 255.0
-    img = img * mask[..., None]
+    # A black border, so a crop reaching past the image edge samples black there instead of
+    # scale_and_translate renormalising its kernel over the in-image taps.
+    img = jnp.pad(img * mask[..., None], ((_PAD, _PAD), (_PAD, _PAD), (0, 0)))
     x0, y0, side, nonempty = mask_box(mask)
     scale = size / jnp.maximum(side, 1.0)
     crop = jax.image.scale_and_translate(
@@ -87,7 +92,7 @@ def crop_square(
         (size, size, 3),
         spatial_dims=(0, 1),
         scale=jnp.stack([scale, scale]),
-        translation=jnp.stack([-y0 * scale, -x0 * scale]),
+        translation=jnp.stack([-(y0 + _PAD) * scale, -(x0 + _PAD) * scale]),
         method="linear",
         antialias=True,
     )
