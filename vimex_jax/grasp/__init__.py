@@ -1,1 +1,108 @@
+"""6-DoF grasps as particle filters over part and metadata fields (paper section 6).
 
+Two routines propose and weigh grasps on an :class:`~vimex_jax.fields.ObjectField`:
+``visible`` (one contact on the seen surface, closing along its normal, fingertip centre half
+an antipodal distance inside) and ``occluded`` (top-down: fingers straddle the unseen body).
+:func:`infer_grasps` runs both, mixes them and returns :class:`GraspParticles`. Both routines
+are :class:`~vimex_jax.grasp.affordance.Affordance` instances, the generic interface a new task
+is written in.
+"""
+
+from __future__ import annotations
+
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from vimex_jax.errors import InputError
+from vimex_jax.fields import ObjectField
+from vimex_jax.grasp.affordance import Affordance, ParticleSet, check_field, draw, run_affordance, weigh
+from vimex_jax.grasp.gripper import GripperConfig, gripper_mesh, gripper_points
+from vimex_jax.grasp.occluded import OCCLUDED_GRASP
+from vimex_jax.grasp.particles import (
+    OCCLUDED,
+    VISIBLE,
+    GraspConfig,
+    GraspContext,
+    GraspParticles,
+    GraspSample,
+    SceneCollision,
+    mix,
+)
+from vimex_jax.grasp.visible import VISIBLE_GRASP
+
+__all__ = [
+    "Affordance",
+    "GraspConfig",
+    "GraspContext",
+    "GraspParticles",
+    "GraspSample",
+    "GripperConfig",
+    "OCCLUDED",
+    "OCCLUDED_GRASP",
+    "ParticleSet",
+    "SceneCollision",
+    "VISIBLE",
+    "VISIBLE_GRASP",
+    "gripper_mesh",
+    "gripper_points",
+    "infer_grasps",
+    "run_affordance",
+]
+
+
+def infer_grasps(
+    field: ObjectField,
+    scene_points: Float[Array, "S 3"],
+    scene_valid: Bool[Array, "S"],
+    part: Int[Array, ""] | int,
+    key: PRNGKeyArray,
+    config: GraspConfig = GraspConfig(),
+) -> GraspParticles:
+    """Visible and occluded grasp particles on ``part`` of one object, mixed and normalised.
+
+    field:        the object's part and metadata fields; ``metadata[..., 0]`` is the expected
+                  antipodal distance in metres.
+    scene_points: (S, 3) camera-frame points outside the object to avoid (e.g. the table);
+                  ``scene_valid`` (S,) marks real rows of the padding.
+    part:         index into ``field.part_prob`` (a Python int is range-checked; a traced
+                  index is not, and JAX clamps it).
+    key:          a ``jax.random`` key; the same key gives the same particles.
+
+    Returns ``config.num_visible`` visible then ``config.num_occluded`` occluded particles. A
+    field with no surface voxels, ``valid=False`` or no admissible grasp gives all ``-inf``
+    log-weights (never NaN). Compiled once per config and array shapes. Raises InputError for
+    inconsistent shapes, a part index out of range or metadata without the antipodal channel.
+    """
+    check_field(field)
+    n_parts = field.part_prob.shape[0]
+    if field.metadata.shape[-1] < 1:
+        raise InputError("field.metadata has no channel; the visible grasp needs the antipodal distance in channel 0")
+    if isinstance(part, (int, np.integer)) and not 0 <= int(part) < n_parts:
+        raise InputError(f"part must index one of the field's {n_parts} parts, got {part}")
+    points = jnp.asarray(scene_points, jnp.float32)
+    valid = jnp.asarray(scene_valid)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"scene_points must be (S, 3) metres, got shape {points.shape}")
+    if valid.shape != points.shape[:1] or valid.dtype != jnp.bool_:
+        raise InputError(f"scene_valid must be a bool array of shape ({points.shape[0]},), got {valid.dtype}{valid.shape}")
+    if not isinstance(config, GraspConfig):
+        raise InputError(f"config must be a GraspConfig, got {type(config).__name__}")
+    return _infer_grasps(field, SceneCollision(points, valid), jnp.asarray(part, jnp.int32), key, config)
+
+
+@jax.jit
+def _infer_grasps(field, scene, part, key, config):
+    context = GraspContext(scene, part, config)
+    k_vis, k_occ = jax.random.split(key)
+    sets = {}
+    for routine, aff, k, n in (
+        (VISIBLE, VISIBLE_GRASP, k_vis, config.num_visible),
+        (OCCLUDED, OCCLUDED_GRASP, k_occ, config.num_occluded),
+    ):
+        if n:
+            samples = draw(aff, field, context, k, n)
+            sets[routine] = (samples, weigh(aff, field, context, samples))
+    return mix(sets, part, config.top_k)

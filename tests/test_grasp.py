@@ -1,0 +1,343 @@
+"""Visible and occluded grasp particle filters on a hand-built box-on-a-table field."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import vimex_jax.grasp as grasp
+from vimex_jax.errors import InputError
+from vimex_jax.fields import ObjectField
+from vimex_jax.geometry import voxels
+from vimex_jax.grasp import GraspConfig, GraspContext, GraspSample, GripperConfig, SceneCollision, infer_grasps
+from vimex_jax.grasp.affordance import draw, normalize_log_weights, weigh
+from vimex_jax.grasp.gripper import gripper_points
+from vimex_jax.grasp.occluded import OCCLUDED_GRASP, distance_at, occluded_distance, weigh_occluded
+from vimex_jax.grasp.visible import VISIBLE_GRASP, frame_pose, weigh_visible
+
+VOXEL = 0.004
+ORIGIN = np.array([-0.064, -0.064, 0.46], np.float32)
+DEPTH = 0.032  # the box's extent along z: its antipodal distance through the front face
+FRONT_Z = 0.502  # centre of the front (surface) voxel layer
+TABLE_Y = 0.0285
+
+
+def make_field(state, normals, part_prob, metadata, origin=ORIGIN, voxel=VOXEL, valid=True):
+    """An ObjectField from numpy arrays; the summed-area tables integrate p over m³."""
+    voxel = np.broadcast_to(np.asarray(voxel, np.float32), (3,))
+    pp = jnp.asarray(part_prob, jnp.float32)
+    sat = jnp.stack([voxels.summed_area_table(p * float(np.prod(voxel))) for p in pp])
+    return ObjectField(
+        voxels.VoxelGrid(jnp.asarray(origin, jnp.float32), jnp.asarray(voxel)),
+        jnp.asarray(state, jnp.int8),
+        jnp.asarray(normals, jnp.float32),
+        pp,
+        sat,
+        jnp.asarray(metadata, jnp.float32),
+        jnp.asarray(valid),
+    )
+
+
+def box_field(n=32):
+    """A 4 x 5.6 x 3.2 cm box seen from the front (camera at the origin looking +z).
+
+    Front face: surface voxels at z in [0.500, 0.504] with normals (0, 0, -1); behind it,
+    occluded to the back face at z = 0.532. Part 0, the "handle", is the strip x < -5 mm:
+    p = 0.95 on its surface, 0.05 on the rest of the face, 0.3 on occluded voxels. The
+    antipodal metadata is the box depth, 3.2 cm. The table is the plane y = 2.85 cm below it.
+    """
+    idx = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1)
+    c = ORIGIN + (idx + 0.5) * VOXEL
+    x, y, z = c[..., 0], c[..., 1], c[..., 2]
+    foot = (np.abs(x) < 0.02) & (np.abs(y) < 0.028)
+    front = foot & (z > 0.500) & (z < 0.504)
+    behind = foot & (z > 0.504) & (z < 0.532)
+    state = np.where(front, voxels.SURFACE, np.where(behind, voxels.OCCLUDED, voxels.NULL))
+    normals = np.zeros((n, n, n, 3), np.float32)
+    normals[front] = (0.0, 0.0, -1.0)
+    p = np.where(front, np.where(x < -0.005, 0.95, 0.05), np.where(behind, 0.3, 0.0))
+    meta = np.zeros((n, n, n, 1), np.float32)
+    meta[front, 0] = DEPTH
+    return make_field(state, normals, p[None], meta)
+
+
+def table_points(size=1024):
+    """The visible table (1 cm lattice on y = TABLE_Y, none under the box), padded to ``size``
+    rows; padding rows sit inside the object and must be ignored."""
+    gx, gz = np.meshgrid(np.linspace(-0.15, 0.15, 31), np.linspace(0.40, 0.70, 31), indexing="ij")
+    pts = np.stack([gx.ravel(), np.full(gx.size, TABLE_Y), gz.ravel()], 1)
+    pts = pts[~((np.abs(pts[:, 0]) < 0.02) & (pts[:, 2] > 0.50) & (pts[:, 2] < 0.532))]
+    out = np.tile(np.array([[0.0, 0.0, 0.51]]), (size, 1))
+    out[: len(pts)] = pts
+    valid = np.arange(size) < len(pts)
+    return jnp.asarray(out, jnp.float32), jnp.asarray(valid)
+
+
+# One compiled config per size keeps the suite fast: a 2048-particle run for the "best grasp"
+# checks (1024 per routine) and a 64-particle one for the rest.
+CFG_BIG = GraspConfig(num_particles=2048, visible_fraction=0.5, top_k=16)
+CFG_SMALL = GraspConfig(num_particles=64, top_k=4)
+_draw = jax.jit(draw, static_argnums=(0, 4))
+_weigh = jax.jit(weigh, static_argnums=0)
+_ONE_VIS = jax.jit(weigh_visible)
+
+
+@pytest.fixture(scope="module")
+def field():
+    return box_field()
+
+
+@pytest.fixture(scope="module")
+def table():
+    return table_points()
+
+
+@pytest.fixture(scope="module")
+def big_run(field, table):
+    return infer_grasps(field, *table, 0, jax.random.key(0), CFG_BIG)
+
+
+def _best_of(out, routine, k):
+    lw = np.where(np.asarray(out.routine) == routine, np.asarray(out.log_weight), -np.inf)
+    return np.argsort(-lw, kind="stable")[:k]
+
+
+def _context(table, config=GraspConfig()):
+    return GraspContext(SceneCollision(*table), jnp.int32(0), config)
+
+
+def _camera_points(pose, width, config=GraspConfig()):
+    pose = np.asarray(pose, np.float64)
+    return np.asarray(gripper_points(config.gripper, width)) @ pose[:3, :3].T + pose[:3, 3]
+
+
+def _states(field, pts):
+    """Voxel states at camera-frame points, in NumPy (NULL outside the grid)."""
+    state = np.asarray(field.state)
+    idx = np.floor((pts - np.asarray(field.grid.origin)) / np.asarray(field.grid.voxel_size)).astype(int)
+    inside = np.all((idx >= 0) & (idx < state.shape), axis=1)
+    idx = np.clip(idx, 0, np.array(state.shape) - 1)
+    return np.where(inside, state[idx[:, 0], idx[:, 1], idx[:, 2]], voxels.NULL)
+
+
+def _hand_grasp(contact, closing, approach, offset):
+    closing, approach = jnp.asarray(closing, jnp.float32), jnp.asarray(approach, jnp.float32)
+    x_mid = jnp.asarray(contact, jnp.float32) + jnp.asarray(offset, jnp.float32)
+    return GraspSample(frame_pose(closing, approach, x_mid), jnp.float32(DEPTH + 0.01), jnp.asarray(contact, jnp.float32))
+
+
+def test_best_visible_grasp_is_antipodal_on_the_handle(field, big_run):
+    out, cfg = big_run, CFG_BIG
+    lw = np.asarray(out.log_weight)
+    vis = np.asarray(out.routine) == grasp.VISIBLE
+    assert vis.sum() == 1024 and np.isfinite(lw[vis]).sum() > 50 and not np.isnan(lw).any()
+    assert np.isclose(jax.nn.logsumexp(out.log_weight), 0.0, atol=1e-5)
+    top = np.asarray(out.best)
+    assert np.all(np.diff(lw[top]) <= 0) and lw[top[0]] == lw.max()
+    for i in _best_of(out, grasp.VISIBLE, 4):
+        pose, contact = np.asarray(out.pose[i]), np.asarray(out.contact[i])
+        assert contact[0] < -0.004  # on the handle strip, whose voxels end at x = -4 mm
+        assert abs(contact[2] - FRONT_Z) <= 0.5 * VOXEL  # in the front surface layer
+        assert abs(pose[:3, 0] @ np.array([0.0, 0.0, -1.0])) > 0.99  # closing along the normal
+        # The fingertip centre is half the antipodal distance behind the contact.
+        np.testing.assert_allclose(pose[:3, 3], contact + [0.0, 0.0, DEPTH / 2], atol=0.008)
+        assert np.isclose(out.width[i], DEPTH + cfg.clearance)
+        assert out.part[i] == 0
+        assert not np.any(_states(field, _camera_points(pose, float(out.width[i]))) == voxels.SURFACE)
+
+
+def test_surface_penetration_and_table_collision_are_neg_inf(field, table):
+    ctx = _context(table)
+    contact = [-0.012, 0.0, FRONT_Z]
+    inside = [0.0, 0.0, DEPTH / 2]
+    # Closing along the normal, approaching from the left (+x): fingers in front of and behind
+    # the box, palm off to the side.
+    good = _hand_grasp(contact, [0, 0, 1], [1, 0, 0], inside)
+    assert np.isfinite(_ONE_VIS(field, ctx, good))
+    # Closing parallel to the face, approaching along +z: one finger cuts through the face.
+    through = _hand_grasp(contact, [1, 0, 0], [0, 0, 1], [0, 0, 0])
+    pts = _camera_points(through.pose, float(through.width))
+    assert np.any(_states(field, pts) == voxels.SURFACE)
+    assert _ONE_VIS(field, ctx, through) == -np.inf
+    # Approaching from below (-y): misses the face but the palm and fingers sink into the table.
+    below = _hand_grasp(contact, [0, 0, 1], [0, -1, 0], inside)
+    assert not np.any(_states(field, _camera_points(below.pose, float(below.width))) == voxels.SURFACE)
+    assert _ONE_VIS(field, ctx, below) == -np.inf
+    no_table = GraspContext(SceneCollision(table[0], jnp.zeros_like(table[1])), ctx.part, ctx.config)
+    assert np.isfinite(_ONE_VIS(field, no_table, below))
+    # The object must fit: an opening narrower than the antipodal distance is inadmissible.
+    narrow = good._replace(width=jnp.float32(DEPTH - 0.002))
+    assert _ONE_VIS(field, ctx, narrow) == -np.inf
+
+
+def test_visible_weight_terms_hand_computed(field, table):
+    cfg = GraspConfig()
+    ctx = _context(table, cfg)
+    contact = np.array([-0.0125, 0.001, FRONT_Z])
+    offset = np.array([0.0, 0.001, DEPTH / 2 + 0.002])
+    tilt = 0.2
+    closing = np.array([np.sin(tilt), 0.0, np.cos(tilt)])
+    approach = np.array([np.cos(tilt), 0.0, -np.sin(tilt)])
+    g = _hand_grasp(contact, closing, approach, offset)
+    # Part mass in the 2 cm cube around the contact, counted by hand over voxel centres
+    # (-0.062 + 0.004 i in x and y, 0.462 + 0.004 k in z) inside it: x -0.022..-0.006 of which
+    # 4 lie on the box (all on the handle strip), y -0.006..0.010 (5), z 0.494..0.510 (5): two
+    # empty layers, the surface (p = 0.95) and two occluded layers (p = 0.3).
+    n_x, n_y = 4, 5
+    mass = n_x * n_y * (0.95 + 2 * 0.3) * VOXEL**3 / 0.02**3
+    expected = (
+        np.log(0.95)
+        + np.log(mass)
+        + (np.cos(tilt) - 1) / cfg.align_temperature
+        - np.sum((contact + [0, 0, DEPTH / 2] - (contact + offset)) ** 2) / (2 * cfg.center_sigma**2)
+    )
+    assert np.isclose(_ONE_VIS(field, ctx, g), expected, rtol=1e-4)
+
+
+def test_best_occluded_grasp_lies_in_empty_space(field, table, big_run):
+    out, cfg = big_run, CFG_BIG
+    occluded = np.asarray(out.routine) == grasp.OCCLUDED
+    assert occluded.sum() == 1024 and np.isfinite(np.asarray(out.log_weight)[occluded]).sum() > 10
+    dist = np.asarray(occluded_distance(field))
+    occ_centres = np.asarray(voxels.voxel_centers(field.grid, (32, 32, 32)))[np.asarray(field.state) == voxels.OCCLUDED]
+    tp, tv = (np.asarray(a) for a in table)
+    for i in _best_of(out, grasp.OCCLUDED, 4):
+        pose = np.asarray(out.pose[i])
+        pts = _camera_points(pose, float(out.width[i]))
+        assert np.all(_states(field, pts) == voxels.NULL)
+        d_table = np.linalg.norm(pts[:, None] - tp[tv][None], axis=-1).min()
+        assert d_table > cfg.collision_radius
+        # The fingers straddle the box: the occluded body lies between the finger inner faces.
+        local = (occ_centres - pose[:3, 3]) @ pose[:3, :3]
+        assert np.all(np.abs(local[:, 0]) < 0.5 * float(out.width[i]))
+        d_occ = np.linalg.norm(pts[:, None] - occ_centres[None], axis=-1).min()
+        assert d_occ > 0.0
+        assert np.dot(-pose[:3, 2], [0.0, 0.0, -1.0]) > 0  # approach from the seen side
+    assert dist.max() < 1.0  # some occluded voxel exists, so no "far" sentinel
+
+
+def test_occluded_distance_matches_brute_force():
+    rng = np.random.default_rng(0)
+    shape = (7, 5, 4)
+    state = rng.choice([0, 1, 2], size=shape, p=[0.6, 0.2, 0.2]).astype(np.int8)
+    voxel = np.array([0.004, 0.006, 0.003], np.float32)
+    origin = np.array([0.01, -0.02, 0.3], np.float32)
+    f = make_field(state, np.zeros((*shape, 3)), np.zeros((1, *shape)), np.zeros((*shape, 1)), origin, voxel)
+    centres = np.asarray(voxels.voxel_centers(f.grid, shape))
+    occ = centres[state == voxels.OCCLUDED]
+    brute = np.linalg.norm(centres[..., None, :] - occ, axis=-1).min(-1)
+    dist = occluded_distance(f)
+    np.testing.assert_allclose(dist, brute, atol=1e-6)
+    # Anywhere, in or outside the grid, the read-out is within half a voxel diagonal of the
+    # truth from above (a lower bound at voxel resolution); inside the grid from both sides.
+    half_diag = 0.5 * float(np.linalg.norm(voxel))
+    lo, hi = origin, origin + np.asarray(shape) * voxel
+    queries = lo - 0.01 + rng.uniform(0, 1, (300, 3)) * (hi - lo + 0.02)
+    est = np.asarray(jax.vmap(distance_at, in_axes=(None, None, 0))(f, dist, jnp.asarray(queries, jnp.float32)))
+    true = np.linalg.norm(queries[:, None] - occ[None], axis=-1).min(-1)
+    assert np.all(est <= true + half_diag + 1e-6)
+    inside = np.all((queries >= lo) & (queries < hi), axis=1)
+    assert inside.sum() > 0 and (~inside).sum() > 50
+    assert np.all(np.abs(est - true)[inside] <= half_diag + 1e-6)
+    # Far outside, the estimate approaches the truth (the lower bound is tight at a distance).
+    far = np.array([[0.5, 0.0, 0.3]])
+    est_far = float(distance_at(f, dist, jnp.asarray(far[0], jnp.float32)))
+    true_far = np.linalg.norm(far - occ, axis=-1).min()
+    assert abs(est_far - true_far) < 0.05 * true_far
+
+
+def test_empty_or_invalid_fields_give_all_neg_inf_without_nan(field, table):
+    empty = field._replace(state=jnp.zeros_like(field.state))
+    invalid = field._replace(valid=jnp.asarray(False))
+    for f in (empty, invalid):
+        out = infer_grasps(f, *table, 0, jax.random.key(2), CFG_SMALL)
+        for leaf in jax.tree.leaves(out):
+            assert not np.any(np.isnan(np.asarray(leaf, np.float64)))
+        assert np.all(np.asarray(out.log_weight) == -np.inf)
+        assert not bool(out.any_feasible)
+        assert np.all((np.asarray(out.best) >= 0) & (np.asarray(out.best) < 64))
+
+
+_ONE = {VISIBLE_GRASP: _ONE_VIS, OCCLUDED_GRASP: jax.jit(weigh_occluded)}
+
+
+def _finite_first(samples, logw, k):
+    order = np.argsort(-np.asarray(logw), kind="stable")[:k]
+    return [jax.tree.map(lambda a, i=i: a[i], samples) for i in order]
+
+
+@pytest.mark.parametrize("aff", [VISIBLE_GRASP, OCCLUDED_GRASP], ids=["visible", "occluded"])
+def test_vmapped_weighting_equals_a_loop_and_eager(field, table, aff):
+    ctx = _context(table, CFG_SMALL)
+    samples = _draw(aff, field, ctx, jax.random.key(4), 32)
+    batched = np.asarray(_weigh(aff, field, ctx, samples))
+    assert np.isfinite(batched).sum() >= 2 and np.isinf(batched).sum() >= 2
+    looped = [float(_ONE[aff](field, ctx, jax.tree.map(lambda a, i=i: a[i], samples))) for i in range(32)]
+    np.testing.assert_allclose(batched, looped, rtol=1e-5)
+    # Eager (op by op) equals compiled, on the best particle.
+    with jax.disable_jit():
+        for particle in _finite_first(samples, batched, 1):
+            eager = float(aff.log_density(field, ctx, particle))
+            np.testing.assert_allclose(eager, float(_ONE[aff](field, ctx, particle)), rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_full_inference_jit_matches_eager(field, table):
+    key = jax.random.key(3)
+    compiled = infer_grasps(field, *table, 0, key, CFG_SMALL)
+    with jax.disable_jit():
+        eager = infer_grasps(field, *table, 0, key, CFG_SMALL)
+    np.testing.assert_allclose(eager.pose, compiled.pose, atol=1e-5)
+    np.testing.assert_allclose(eager.width, compiled.width, atol=1e-6)
+    finite = np.isfinite(np.asarray(compiled.log_weight))
+    np.testing.assert_array_equal(np.isfinite(np.asarray(eager.log_weight)), finite)
+    np.testing.assert_allclose(np.asarray(eager.log_weight)[finite], np.asarray(compiled.log_weight)[finite], atol=1e-3)
+
+
+def test_mixing_normalises_the_union(field, table):
+    key = jax.random.key(5)
+    out = infer_grasps(field, *table, 0, key, CFG_SMALL)
+    ctx = _context(table, CFG_SMALL)
+    k_vis, k_occ = jax.random.split(key)
+    vis = _draw(VISIBLE_GRASP, field, ctx, k_vis, 32)
+    occ = _draw(OCCLUDED_GRASP, field, ctx, k_occ, 32)
+    np.testing.assert_allclose(out.pose, np.concatenate([vis.pose, occ.pose]), atol=1e-6)
+    raw = jnp.concatenate([_weigh(VISIBLE_GRASP, field, ctx, vis), _weigh(OCCLUDED_GRASP, field, ctx, occ)])
+    assert np.isfinite(np.asarray(raw)).sum() > 0
+    expected = np.asarray(raw) - float(jax.nn.logsumexp(raw))
+    np.testing.assert_allclose(out.log_weight, expected, atol=1e-4)
+    np.testing.assert_array_equal(out.routine, [grasp.VISIBLE] * 32 + [grasp.OCCLUDED] * 32)
+    np.testing.assert_array_equal(out.best, np.argsort(-expected, kind="stable")[:4])
+
+
+def test_normalisation_is_safe():
+    out = normalize_log_weights(jnp.array([-jnp.inf, -jnp.inf]))
+    assert np.all(np.asarray(out) == -np.inf)
+    out = normalize_log_weights(jnp.array([0.0, jnp.nan, np.log(3.0), -jnp.inf]))
+    np.testing.assert_allclose(np.exp(out), [0.25, 0.0, 0.75, 0.0], atol=1e-6)
+
+
+def test_new_scene_of_the_same_shape_does_not_recompile(field, table):
+    infer_grasps(field, *table, 0, jax.random.key(6), CFG_SMALL)
+    before = grasp._infer_grasps._cache_size()
+    moved = field._replace(grid=field.grid._replace(origin=field.grid.origin + 0.01))
+    infer_grasps(moved, table[0] + 0.01, table[1], 0, jax.random.key(7), CFG_SMALL)
+    retuned = GraspConfig(num_particles=64, top_k=4, center_sigma=0.01, gripper=GripperConfig(max_opening=0.1))
+    infer_grasps(field, *table, 0, jax.random.key(8), retuned)
+    assert grasp._infer_grasps._cache_size() == before
+
+
+def test_bad_inputs_raise_input_errors(field, table):
+    key = jax.random.key(0)
+    with pytest.raises(InputError, match="scene_points"):
+        infer_grasps(field, table[0][:, :2], table[1], 0, key)
+    with pytest.raises(InputError, match="scene_valid"):
+        infer_grasps(field, *table[:1], table[1][:10], 0, key)
+    with pytest.raises(InputError, match="part"):
+        infer_grasps(field, *table, 3, key)
+    with pytest.raises(InputError, match="normals"):
+        infer_grasps(field._replace(normals=field.normals[..., :2]), *table, 0, key)
+    with pytest.raises(InputError, match="top_k"):
+        GraspConfig(num_particles=8, top_k=9)
+    with pytest.raises(InputError, match="visible_fraction"):
+        GraspConfig(visible_fraction=1.5)

@@ -1,0 +1,236 @@
+r"""A two-finger parallel-jaw gripper as three boxes: geometry, collision points, mesh.
+
+Gripper frame (DESIGN.md conventions), metres. Origin O at the midpoint between the fingertip
+pads; x = closing direction (from the -x finger towards the +x finger), z = approach direction
+(palm → object), y = z × x. Looking along +y, with z pointing down the page::
+
+          ┌──────────────────────────────────┐  z = tip_extent - finger_length - palm_depth
+          │               palm               │
+          └───┬───┬──────────────────┬───┬───┘  z = tip_extent - finger_length
+              │   │                  │   │
+              │   │        O ────────┼───┼──► x
+              │   │        │         │   │
+              └───┘        ▼ z       └───┘      z = tip_extent (fingertips)
+             -x finger               +x finger
+                  |<---- width ----->|          inner faces at x = ±width/2
+          |<---------- palm_width ---------->|
+
+Each finger is ``finger_thickness`` thick along x, ``finger_width`` wide along y and spans z in
+[tip_extent - finger_length, tip_extent]; the palm is ``palm_width`` × ``palm_height`` ×
+``palm_depth`` along x, y, z, centred on the z axis behind the fingers. An object held at O
+sits between the finger pads, ``tip_extent`` short of the tips.
+
+Configs are frozen dataclasses registered as pytrees: the sample counts are static (they fix
+array shapes), the dimensions are traced (changing them does not recompile).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from vimex_jax.errors import InputError
+from vimex_jax.geometry import se3
+
+_DIMENSIONS = (
+    "max_opening",
+    "finger_length",
+    "finger_width",
+    "finger_thickness",
+    "tip_extent",
+    "palm_width",
+    "palm_height",
+    "palm_depth",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class GripperConfig:
+    """Dimensions of the gripper (metres) and how densely collision points sample it.
+
+    max_opening:      largest distance between the finger inner faces (default 8 cm).
+    finger_length:    finger extent along z, palm face to fingertip.
+    finger_width:     finger extent along y.
+    finger_thickness: finger extent along x.
+    tip_extent:       how far the fingertips reach past the origin along +z (the pad centre is
+                      ``tip_extent`` behind the tips).
+    palm_width:       palm extent along x; ``None`` = ``max_opening + 2 * finger_thickness``.
+    palm_height:      palm extent along y.
+    palm_depth:       palm extent along z.
+    finger_samples:   static (nx, ny, nz) lattice per finger; points on its faces are kept.
+    palm_samples:     static (nx, ny, nz) lattice of the palm.
+
+    The default spacing (about 5 mm) is finer than a 4 mm-voxel grid's diagonal would let a
+    thin wall slip between points only at grazing angles; use denser lattices for finer grids.
+    """
+
+    max_opening: float = 0.08
+    finger_length: float = 0.045
+    finger_width: float = 0.02
+    finger_thickness: float = 0.01
+    tip_extent: float = 0.01
+    palm_width: float | None = None
+    palm_height: float = 0.02
+    palm_depth: float = 0.02
+    finger_samples: tuple[int, int, int] = (3, 5, 12)
+    palm_samples: tuple[int, int, int] = (21, 5, 5)
+
+    def __post_init__(self):
+        if self.palm_width is None:
+            object.__setattr__(self, "palm_width", self.max_opening + 2 * self.finger_thickness)
+        for name in _DIMENSIONS:
+            value = getattr(self, name)
+            # Traced or placeholder leaves appear when JAX rebuilds the config; only check numbers.
+            if isinstance(value, (int, float)) and not value >= 0:
+                raise InputError(f"GripperConfig.{name} must be >= 0 metres, got {value}")
+        for name in ("finger_samples", "palm_samples"):
+            counts = getattr(self, name)
+            if len(counts) != 3 or any(int(n) != n or n < 2 for n in counts):
+                raise InputError(f"GripperConfig.{name} must be three integers >= 2, got {counts}")
+            object.__setattr__(self, name, tuple(int(n) for n in counts))
+
+    @property
+    def num_points(self) -> int:
+        """P, the number of collision points (static)."""
+        return 2 * len(_box_lattice(self.finger_samples)) + len(_box_lattice(self.palm_samples))
+
+
+jax.tree_util.register_dataclass(
+    GripperConfig, data_fields=list(_DIMENSIONS), meta_fields=["finger_samples", "palm_samples"]
+)
+
+
+class Boxes(NamedTuple):
+    """Axis-aligned boxes in the gripper frame: ``lo``, ``hi`` (B, 3) metres, B = 3
+    (the -x finger, the +x finger, the palm)."""
+
+    lo: Float[Array, "B 3"]
+    hi: Float[Array, "B 3"]
+
+
+def gripper_boxes(config: GripperConfig, width: Float[Array, ""] | float) -> Boxes:
+    """The two fingers and the palm at opening ``width`` (metres, inner face to inner face)."""
+    c = config
+    half = 0.5 * jnp.asarray(width, jnp.float32)
+    z_tip = c.tip_extent
+    z_base = c.tip_extent - c.finger_length
+    fy = 0.5 * c.finger_width
+    lo = jnp.stack(
+        [
+            jnp.stack([-half - c.finger_thickness, -fy, z_base]),
+            jnp.stack([half, -fy, z_base]),
+            jnp.stack([-0.5 * c.palm_width, -0.5 * c.palm_height, z_base - c.palm_depth]),
+        ]
+    )
+    hi = jnp.stack(
+        [
+            jnp.stack([-half, fy, z_tip]),
+            jnp.stack([half + c.finger_thickness, fy, z_tip]),
+            jnp.stack([0.5 * c.palm_width, 0.5 * c.palm_height, z_base]),
+        ]
+    )
+    return Boxes(lo.astype(jnp.float32), hi.astype(jnp.float32))
+
+
+def _box_lattice(counts: tuple[int, int, int]) -> np.ndarray:
+    """Points of a unit-cube lattice with ``counts`` per axis that lie on the cube's faces."""
+    axes = [np.linspace(0.0, 1.0, n) for n in counts]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    on_face = np.any((grid == 0.0) | (grid == 1.0), axis=1)
+    return grid[on_face].astype(np.float32)
+
+
+def gripper_points(config: GripperConfig, width: Float[Array, ""] | float) -> Float[Array, "P 3"]:
+    """Collision sample points on the faces of fingers and palm, gripper frame, metres.
+
+    P = ``config.num_points`` is fixed by the static sample counts; ``width`` only moves them.
+    """
+    boxes = gripper_boxes(config, width)
+    pieces = []
+    for b, counts in enumerate((config.finger_samples, config.finger_samples, config.palm_samples)):
+        unit = jnp.asarray(_box_lattice(counts))
+        pieces.append(boxes.lo[b] + unit * (boxes.hi[b] - boxes.lo[b]))
+    return jnp.concatenate(pieces, axis=0)
+
+
+def box_distance(boxes: Boxes, points: Float[Array, "S 3"]) -> Float[Array, "S"]:
+    """Euclidean distance (metres) from each point to the nearest box (0 inside a box)."""
+    gap = jnp.maximum(boxes.lo[None] - points[:, None], 0.0) + jnp.maximum(points[:, None] - boxes.hi[None], 0.0)
+    return jnp.min(jnp.linalg.norm(gap, axis=-1), axis=1)
+
+
+def collides_with_points(
+    config: GripperConfig,
+    pose: Float[Array, "4 4"],
+    width: Float[Array, ""],
+    points: Float[Array, "S 3"],
+    valid: Bool[Array, "S"],
+    radius: Float[Array, ""] | float,
+) -> Bool[Array, ""]:
+    """Whether any valid camera-frame point lies within ``radius`` metres of the gripper solid.
+
+    Exact against the three boxes (not their sample points), O(S) per pose.
+    """
+    local = se3.transform_points(se3.inverse(pose), points)
+    near = box_distance(gripper_boxes(config, width), local) <= radius
+    return jnp.any(near & valid)
+
+
+class GripperMesh(NamedTuple):
+    """Triangle mesh of the gripper: ``vertices`` (24, 3) metres, ``triangles`` (36, 3) int32,
+    outward-facing (counter-clockwise seen from outside)."""
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+
+
+# Corner i of a box has bits (x, y, z) = (i & 1, i >> 1 & 1, i >> 2 & 1).
+_CUBE_TRIANGLES = np.array(
+    [
+        [0, 2, 1], [1, 2, 3],  # -z
+        [4, 5, 6], [5, 7, 6],  # +z
+        [0, 1, 4], [1, 5, 4],  # -y
+        [2, 6, 3], [3, 6, 7],  # +y
+        [0, 4, 2], [2, 4, 6],  # -x
+        [1, 3, 5], [3, 7, 5],  # +x
+    ],
+    dtype=np.int32,
+)
+
+
+def gripper_mesh(config: GripperConfig, width: float, pose: np.ndarray | None = None) -> GripperMesh:
+    """The gripper at opening ``width`` as a triangle mesh, in the gripper frame or, given a 4×4
+    ``pose`` (gripper → camera), in the camera frame. NumPy in, NumPy out (for .ply writing).
+
+    Raises InputError for a width outside [0, max_opening] or a pose that is not 4×4.
+    """
+    if not 0.0 <= float(width) <= float(config.max_opening) + 1e-9:
+        raise InputError(f"gripper width must be in [0, {config.max_opening}] metres, got {width}")
+    boxes = gripper_boxes(config, float(width))
+    lo, hi = np.asarray(boxes.lo), np.asarray(boxes.hi)
+    bits = np.array([[(i >> a) & 1 for a in range(3)] for i in range(8)], dtype=np.float32)
+    verts = np.concatenate([lo[b] + bits * (hi[b] - lo[b]) for b in range(len(lo))])
+    tris = np.concatenate([_CUBE_TRIANGLES + 8 * b for b in range(len(lo))])
+    if pose is not None:
+        pose = np.asarray(pose, dtype=np.float32)
+        if pose.shape != (4, 4):
+            raise InputError(f"gripper pose must be a 4x4 matrix, got shape {pose.shape}")
+        verts = verts @ pose[:3, :3].T + pose[:3, 3]
+    return GripperMesh(verts.astype(np.float32), tris)
+
+
+def to_open3d(mesh: GripperMesh):
+    """The mesh as an ``open3d.geometry.TriangleMesh`` with vertex normals (imports open3d)."""
+    import open3d as o3d
+
+    out = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(mesh.vertices.astype(np.float64)),
+        o3d.utility.Vector3iVector(mesh.triangles),
+    )
+    out.compute_vertex_normals()
+    return out

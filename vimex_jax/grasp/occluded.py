@@ -1,0 +1,135 @@
+"""The occluded (top-down) grasp (paper section 6): both contacts unseen, fingers straddling.
+
+Decision variable: the fingertip centre ``x_mid``, parametrised by T_end. Proposal, following
+the paper ("samples points x_mid within m_obj, samples a rotation axis ŵ with ŵ·n_mid > 0 and
+an angle α"):
+
+* a surface point ``x_s`` uniform over the surface voxels (jittered), with outward normal ``n``;
+* the axis ``ŵ ~ normalise(n + axis_sigma · ε)``, reflected across the tangent plane when it
+  points inwards, so ``ŵ · n > 0``; the approach is ``z = -ŵ`` (from the seen side, into the
+  object) and ``α ~ U[0, π)`` turns the closing axis about it (the gripper is symmetric under
+  a half turn);
+* ``x_mid = x_s + d · z`` with ``d ~ U[insert_depth_min, insert_depth_max]``: the fingertips go
+  past the seen surface so that the fingers straddle the object's unseen body — a top-down grasp
+  holds the object between two faces the camera does not see;
+* the opening is ``max_opening``: without metadata the width is unknown, so the gripper opens
+  fully and closes on contact.
+
+Log-weight (every term ≤ 0 at its best)::
+
+    mass_weight · log( ∫_V p[A(x) = A_part] dx / |V| )          part mass in a cube around x_mid
+  + (min(d_occ, cap) - cap) / occ_temperature                   clearance from the occluded body
+  -inf unless: x_s is a surface voxel, ŵ · n > 0, width ≤ max_opening, every gripper point lies
+  in a NULL voxel (or outside the grid), and no valid scene point is within collision_radius.
+
+``d_occ`` is the smallest distance from a gripper point to an occluded voxel centre, read from an
+exact Euclidean distance transform of the occluded voxels (:func:`occluded_distance`), computed
+once per field even under ``vmap`` because it does not depend on the particle.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from vimex_jax.fields import ObjectField
+from vimex_jax.geometry import se3, voxels
+from vimex_jax.grasp.affordance import Affordance, part_mass, sample_state_point, state_at, voxel_index
+from vimex_jax.grasp.gripper import collides_with_points, gripper_points
+from vimex_jax.grasp.particles import GraspContext, GraspSample
+from vimex_jax.grasp.visible import frame_pose, perpendicular, stored_normal, unit
+
+NEG_INF = -jnp.inf
+# Squared distance standing for "no occluded voxel": 100 m, far beyond any cap, still finite.
+_FAR2 = 1e4
+
+
+def _min_plus_along(f: Float[Array, "X Y Z"], axis: int, spacing: Float[Array, ""]) -> Float[Array, "X Y Z"]:
+    """``g[i] = min_j f[j] + ((i - j) · spacing)²`` along ``axis`` (one pass of the separable
+    squared-distance transform; O(n²) per line, fine for the grid sizes used here)."""
+    f = jnp.moveaxis(f, axis, 0)
+    n = f.shape[0]
+    i = jnp.arange(n, dtype=jnp.float32)
+    step2 = ((i[:, None] - i[None, :]) * spacing) ** 2
+    g = jnp.min(f[None] + step2.reshape(n, n, *([1] * (f.ndim - 1))), axis=1)
+    return jnp.moveaxis(g, 0, axis)
+
+
+def occluded_distance(field: ObjectField) -> Float[Array, "X Y Z"]:
+    """Distance (metres) from each voxel centre to the nearest OCCLUDED voxel centre.
+
+    Exact Euclidean (the squared distance is separable over axes, so three 1D min-plus passes
+    give it), anisotropic voxels allowed. 100 m everywhere when no voxel is occluded.
+    """
+    f = jnp.where(field.state == voxels.OCCLUDED, 0.0, _FAR2).astype(jnp.float32)
+    for axis in range(3):
+        f = _min_plus_along(f, axis, field.grid.voxel_size[axis])
+    return jnp.sqrt(jnp.minimum(f, _FAR2))
+
+
+def distance_at(field: ObjectField, dist: Float[Array, "X Y Z"], x: Float[Array, "3"]) -> Float[Array, ""]:
+    """Distance from ``x`` to the occluded voxels, from the transform ``dist``, at voxel
+    resolution (never more than half a voxel diagonal above the true distance).
+
+    Inside the grid: the value at ``x``'s voxel. Outside: with ``q`` the projection of ``x`` on
+    the grid box, ``sqrt(dist(q)² + ‖x - q‖²)``: every occluded centre lies in the convex box, so
+    the angle at ``q`` is obtuse and this does not overestimate, and it tends to the truth far
+    from the grid.
+    """
+    lo = field.grid.origin
+    hi = lo + jnp.asarray(field.state.shape, jnp.float32) * field.grid.voxel_size
+    q = jnp.clip(x, lo, hi)
+    idx, _ = voxel_index(field, q)
+    d_q = dist[idx[0], idx[1], idx[2]]
+    return jnp.sqrt(d_q**2 + jnp.sum((x - q) ** 2))
+
+
+def sample_occluded(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
+    """One occluded-grasp proposal (section 6). See the module docstring for the distribution."""
+    cfg = context.config
+    k_pt, k_axis, k_depth, k_alpha = jax.random.split(key, 4)
+    x_s = sample_state_point(k_pt, field, voxels.SURFACE)
+    n = stored_normal(field, x_s)
+    w = unit(n + cfg.axis_sigma * jax.random.normal(k_axis, (3,)))
+    w = jnp.where(jnp.dot(w, n) > 0, w, unit(w - 2.0 * jnp.dot(w, n) * n))
+    # A draw exactly in the tangent plane (probability 0) would stay there; fall back to n.
+    w = jnp.where(jnp.dot(w, n) > 1e-6, w, n)
+    approach = -w
+    depth = jax.random.uniform(k_depth, (), minval=cfg.insert_depth_min, maxval=cfg.insert_depth_max)
+    alpha = jax.random.uniform(k_alpha, (), maxval=jnp.pi)
+    closing = se3.rotation_about_axis(approach, alpha) @ perpendicular(approach)
+    x_mid = x_s + depth * approach
+    width = jnp.asarray(cfg.gripper.max_opening, jnp.float32)
+    return GraspSample(frame_pose(closing, approach, x_mid), width, x_s)
+
+
+def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
+    """Unnormalised log-weight of one occluded grasp (section 6); ``-inf`` when a constraint
+    fails. Pure in (field, context, particle)."""
+    cfg = context.config
+    grip = cfg.gripper
+    pose, width, x_s = particle.pose, particle.width, particle.contact
+    x_mid, approach = pose[:3, 3], pose[:3, 2]
+    n = stored_normal(field, x_s)
+
+    points = se3.transform_points(pose, gripper_points(grip, width))
+    all_empty = jnp.all(jax.vmap(state_at, in_axes=(None, 0))(field, points) == voxels.NULL)
+    hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision_radius)
+
+    dist = occluded_distance(field)
+    d_occ = jnp.min(jax.vmap(distance_at, in_axes=(None, None, 0))(field, dist, points))
+    clearance = (jnp.minimum(d_occ, cfg.occ_distance_cap) - cfg.occ_distance_cap) / cfg.occ_temperature
+    log_mass = cfg.mass_weight * jnp.log(jnp.maximum(part_mass(field, context.part, x_mid, cfg.mass_half_extent), 0.0))
+
+    ok = (
+        (state_at(field, x_s) == voxels.SURFACE)
+        & (jnp.dot(-approach, n) > 0)
+        & (width <= grip.max_opening)
+        & all_empty
+        & ~hits_scene
+    )
+    return jnp.where(ok, log_mass + clearance, NEG_INF)
+
+
+OCCLUDED_GRASP = Affordance(sample_occluded, weigh_occluded, "occluded grasp")

@@ -1,0 +1,197 @@
+"""Grasp particles: the types both grasp routines share, mixing, and the best k (paper section 6).
+
+A grasp is a 4×4 pose (gripper → camera, DESIGN.md gripper frame), an opening width, a
+log-weight, the routine that proposed it and the part it targets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from vimex_jax.errors import InputError
+from vimex_jax.grasp.affordance import best_indices, normalize_log_weights
+from vimex_jax.grasp.gripper import GripperConfig
+
+VISIBLE = 0
+OCCLUDED = 1
+
+_TRACED = (
+    "clearance",
+    "mid_sigma",
+    "tilt_sigma",
+    "center_sigma",
+    "align_temperature",
+    "mass_half_extent",
+    "mass_weight",
+    "collision_radius",
+    "axis_sigma",
+    "insert_depth_min",
+    "insert_depth_max",
+    "occ_distance_cap",
+    "occ_temperature",
+)
+_STATIC = ("num_particles", "visible_fraction", "top_k")
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspConfig:
+    """Sampling and weighting of the two grasp particle filters (section 6). Metres, radians.
+
+    Static (fix shapes; a change recompiles):
+      num_particles:     total particles P over both routines (default 1024).
+      visible_fraction:  share of P drawn by the visible routine, the rest occluded (0.5).
+      top_k:             how many best particles to index (16).
+    Traced (a change reuses the compilation):
+      gripper:           the :class:`GripperConfig`.
+      clearance:         visible: opening = antipodal distance + clearance (1 cm, 5 mm a side).
+      mid_sigma:         visible: std of the fingertip-centre proposal around
+                         ``x_c - R/2 n_c`` (3 mm).
+      tilt_sigma:        visible: std of the closing-axis perturbation away from the normal
+                         (0.05, in units of the unit normal, i.e. about 3°).
+      center_sigma:      visible weight: Gaussian penalty std on
+                         ``‖x_c - R/2 n_c - x_mid‖`` (5 mm).
+      align_temperature: visible weight: ``(|ŵ·n_c| - 1) / align_temperature`` (0.05).
+      mass_half_extent:  half edge of the cube V of the part-mass term (1 cm).
+      mass_weight:       multiplies ``log(mean part probability in V)`` (1).
+      collision_radius:  scene points nearer than this to the gripper solid collide (5 mm).
+      axis_sigma:        occluded: std of the rotation axis ŵ around the surface normal (0.3).
+      insert_depth_min/max: occluded: how far past the sampled surface point the fingertip
+                         centre goes along the approach, uniform (0 to 2 cm).
+      occ_distance_cap:  occluded weight: the min gripper-to-occluded distance is rewarded up to
+                         this distance (1 cm) ...
+      occ_temperature:   ... as ``(min(d, cap) - cap) / occ_temperature`` (5 mm), so the term is
+                         0 at best, like every other term.
+    """
+
+    num_particles: int = 1024
+    visible_fraction: float = 0.5
+    top_k: int = 16
+    gripper: GripperConfig = GripperConfig()
+    clearance: float = 0.01
+    mid_sigma: float = 0.003
+    tilt_sigma: float = 0.05
+    center_sigma: float = 0.005
+    align_temperature: float = 0.05
+    mass_half_extent: float = 0.01
+    mass_weight: float = 1.0
+    collision_radius: float = 0.005
+    axis_sigma: float = 0.3
+    insert_depth_min: float = 0.0
+    insert_depth_max: float = 0.02
+    occ_distance_cap: float = 0.01
+    occ_temperature: float = 0.005
+
+    def __post_init__(self):
+        if int(self.num_particles) != self.num_particles or self.num_particles < 1:
+            raise InputError(f"GraspConfig.num_particles must be a positive integer, got {self.num_particles}")
+        if not 0.0 <= self.visible_fraction <= 1.0:
+            raise InputError(f"GraspConfig.visible_fraction must be in [0, 1], got {self.visible_fraction}")
+        if not 1 <= self.top_k <= self.num_particles:
+            raise InputError(f"GraspConfig.top_k must be in [1, num_particles={self.num_particles}], got {self.top_k}")
+        for name in _TRACED:
+            value = getattr(self, name)
+            # Traced or placeholder leaves appear when JAX rebuilds the config; only check numbers.
+            if isinstance(value, (int, float)) and not value >= 0:
+                raise InputError(f"GraspConfig.{name} must be >= 0, got {value}")
+        for name in ("center_sigma", "align_temperature", "occ_temperature", "mid_sigma"):
+            value = getattr(self, name)
+            if isinstance(value, (int, float)) and not value > 0:
+                raise InputError(f"GraspConfig.{name} must be > 0, got {value}")
+
+    @property
+    def num_visible(self) -> int:
+        """Particles drawn by the visible routine (static)."""
+        return int(round(self.visible_fraction * self.num_particles))
+
+    @property
+    def num_occluded(self) -> int:
+        """Particles drawn by the occluded routine (static)."""
+        return self.num_particles - self.num_visible
+
+
+jax.tree_util.register_dataclass(GraspConfig, data_fields=["gripper", *_TRACED], meta_fields=list(_STATIC))
+
+
+class SceneCollision(NamedTuple):
+    """Observed scene points outside the object the gripper must not touch (e.g. the table).
+
+    points: (S, 3) metres, camera frame, padded; valid: (S,) which rows are real points.
+    """
+
+    points: Float[Array, "S 3"]
+    valid: Bool[Array, "S"]
+
+
+class GraspContext(NamedTuple):
+    """What a grasp log-density reads besides the field: the scene, the targeted part index and
+    the config (a pytree, so its traced numbers do not recompile)."""
+
+    scene: SceneCollision
+    part: Int[Array, ""]
+    config: GraspConfig
+
+
+class GraspSample(NamedTuple):
+    """One grasp particle's decision variables.
+
+    pose:    (4, 4) gripper → camera.
+    width:   () opening, metres.
+    contact: (3,) the sampled surface point (visible: the contact x_c; occluded: the surface
+             point the approach passes through).
+    """
+
+    pose: Float[Array, "4 4"]
+    width: Float[Array, ""]
+    contact: Float[Array, "3"]
+
+
+class GraspParticles(NamedTuple):
+    """Every grasp particle of both routines, mixed and normalised (section 6).
+
+    pose:       (P, 4, 4) gripper → camera.
+    width:      (P,) opening, metres.
+    contact:    (P, 3) sampled surface point, metres.
+    log_weight: (P,) normalised log-weights; ``-inf`` marks violated constraints; all ``-inf``
+                when no grasp is admissible (never NaN).
+    routine:    (P,) int32, ``VISIBLE`` (0) or ``OCCLUDED`` (1).
+    part:       (P,) int32, the targeted part.
+    best:       (K,) indices into P sorted by weight, heaviest first.
+    """
+
+    pose: Float[Array, "P 4 4"]
+    width: Float[Array, "P"]
+    contact: Float[Array, "P 3"]
+    log_weight: Float[Array, "P"]
+    routine: Int[Array, "P"]
+    part: Int[Array, "P"]
+    best: Int[Array, "K"]
+
+    @property
+    def any_feasible(self) -> Bool[Array, ""]:
+        """Whether at least one particle has non-zero weight."""
+        return jnp.any(jnp.isfinite(self.log_weight))
+
+
+def mix(
+    sets: dict[int, tuple[GraspSample, Float[Array, "Pr"]]], part: Int[Array, ""], top_k: int
+) -> GraspParticles:
+    """Concatenate per-routine particles ``{routine: (samples, unnormalised log-weights)}`` and
+    normalise them jointly (section 6: "the two particle filters ... are then mixed").
+
+    The routines' shares of the particles are fixed by the config; weights are normalised over
+    the union, so a routine whose particles satisfy the loss better carries more of the mass.
+    A routine with no admissible particle contributes only ``-inf``; all ``-inf`` stays ``-inf``.
+    """
+    pieces = [(routine, s, w) for routine, (s, w) in sorted(sets.items()) if w.shape[0] > 0]
+    pose = jnp.concatenate([s.pose for _, s, _ in pieces])
+    width = jnp.concatenate([s.width for _, s, _ in pieces])
+    contact = jnp.concatenate([s.contact for _, s, _ in pieces])
+    logw = normalize_log_weights(jnp.concatenate([w for _, _, w in pieces]))
+    routine = jnp.concatenate([jnp.full(w.shape, r, jnp.int32) for r, _, w in pieces])
+    part_ids = jnp.full(logw.shape, part, jnp.int32)
+    return GraspParticles(pose, width, contact, logw, routine, part_ids, best_indices(logw, top_k))

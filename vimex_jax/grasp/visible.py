@@ -1,0 +1,125 @@
+"""The visible grasp (paper section 6): one contact on the seen surface, closing along its normal.
+
+Decision variable: the contact ``x_c`` on the object surface, parametrised by the end-effector
+pose T_end. Proposal: ``x_c`` uniform over surface voxels (jittered inside the voxel); the
+fingertip centre ``x_mid ~ N(x_c - R(x_c)/2 · n_c, mid_sigma²)`` with ``R`` the expected antipodal
+distance (``field.metadata[..., 0]``) and ``n_c`` the outward normal; the closing axis ``-n_c``
+slightly perturbed (``tilt_sigma``); the approach direction perpendicular to it at an angle
+``α ~ U[0, 2π)`` about it; opening ``R + clearance``.
+
+Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 0 at its best)::
+
+    log p[A(x_c) = A_part]                                     part probability at the contact
+  + mass_weight · log( ∫_V p[A(x) = A_part] dx / |V| )         part mass in a cube around x_c
+  + (|ŵ · n_c| - 1) / align_temperature                         closing axis along the normal
+  - ‖x_c - R/2 · n_c - x_mid‖² / (2 center_sigma²)              midpoint half R inside
+  -inf unless: x_c is a surface voxel; R > 0 (metadata present), R < width ≤ max_opening and
+  R + clearance ≤ max_opening; no gripper point in a SURFACE voxel; no valid scene point
+  within collision_radius of the gripper.
+
+``ObjectField`` stores the *expected* metadata, not ``p[R(x) = R_i]`` per record, so the
+metadata-probability factor is the presence test ``R > 0`` (zero off the surface, as 5.3 says).
+The far finger may pass through OCCLUDED voxels: section 6 forbids only the visible surface,
+and the object's unseen back is exactly where that finger has to go.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from vimex_jax.fields import ObjectField
+from vimex_jax.geometry import se3, voxels
+from vimex_jax.grasp.affordance import (
+    Affordance,
+    metadata_at,
+    normal_at,
+    part_mass,
+    part_prob_at,
+    sample_state_point,
+    state_at,
+)
+from vimex_jax.grasp.gripper import collides_with_points, gripper_points
+from vimex_jax.grasp.particles import GraspContext, GraspSample
+
+NEG_INF = -jnp.inf
+# Towards the camera: the normal assumed where none is stored, so the draw stays defined.
+_DEFAULT_NORMAL = jnp.array([0.0, 0.0, -1.0])
+
+
+def unit(v: Float[Array, "3"]) -> Float[Array, "3"]:
+    """``v / ‖v‖``, and 0 for the zero vector (no NaN)."""
+    norm = jnp.linalg.norm(v)
+    return jnp.where(norm > 1e-12, v / jnp.maximum(norm, 1e-12), 0.0)
+
+
+def perpendicular(v: Float[Array, "3"]) -> Float[Array, "3"]:
+    """A unit vector perpendicular to the unit vector ``v`` (deterministic, smooth away from
+    the switch between reference axes)."""
+    ref = jnp.where(jnp.abs(v[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0]))
+    return unit(ref - jnp.dot(ref, v) * v)
+
+
+def frame_pose(
+    closing: Float[Array, "3"], approach: Float[Array, "3"], origin: Float[Array, "3"]
+) -> Float[Array, "4 4"]:
+    """Gripper → camera pose with x = ``closing``, z = ``approach`` (orthonormal), y = z × x."""
+    rot = jnp.stack([closing, jnp.cross(approach, closing), approach], axis=1)
+    return se3.pose(rot, origin)
+
+
+def stored_normal(field: ObjectField, x: Float[Array, "3"]) -> Float[Array, "3"]:
+    """The unit normal at ``x``, or the camera-facing default where the field has none."""
+    n = unit(normal_at(field, x))
+    return jnp.where(jnp.linalg.norm(n) > 0.5, n, _DEFAULT_NORMAL)
+
+
+def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
+    """One visible-grasp proposal (section 6). See the module docstring for the distribution."""
+    cfg = context.config
+    k_pt, k_mid, k_tilt, k_alpha = jax.random.split(key, 4)
+    x_c = sample_state_point(k_pt, field, voxels.SURFACE)
+    n = stored_normal(field, x_c)
+    r = metadata_at(field, x_c)[0]
+    x_mid = x_c - 0.5 * r * n + cfg.mid_sigma * jax.random.normal(k_mid, (3,))
+    closing = unit(-n + cfg.tilt_sigma * jax.random.normal(k_tilt, (3,)))
+    alpha = jax.random.uniform(k_alpha, (), maxval=2.0 * jnp.pi)
+    approach = se3.rotation_about_axis(closing, alpha) @ perpendicular(closing)
+    width = jnp.clip(r + cfg.clearance, 0.0, cfg.gripper.max_opening)
+    return GraspSample(frame_pose(closing, approach, x_mid), width, x_c)
+
+
+def weigh_visible(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
+    """Unnormalised log-weight of one visible grasp (section 6); ``-inf`` when a constraint
+    fails. Pure in (field, context, particle): a hand-made pose is weighed the same way."""
+    cfg = context.config
+    grip = cfg.gripper
+    x_c, pose, width = particle.contact, particle.pose, particle.width
+    n = unit(normal_at(field, x_c))
+    r = metadata_at(field, x_c)[0]
+    x_mid, closing = pose[:3, 3], pose[:3, 0]
+
+    log_part = jnp.log(part_prob_at(field, context.part, x_c))
+    log_mass = cfg.mass_weight * jnp.log(jnp.maximum(part_mass(field, context.part, x_c, cfg.mass_half_extent), 0.0))
+    align = (jnp.abs(jnp.dot(closing, n)) - 1.0) / cfg.align_temperature
+    err = x_c - 0.5 * r * n - x_mid
+    center = -jnp.dot(err, err) / (2.0 * cfg.center_sigma**2)
+
+    points = se3.transform_points(pose, gripper_points(grip, width))
+    hits_surface = jnp.any(jax.vmap(state_at, in_axes=(None, 0))(field, points) == voxels.SURFACE)
+    hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision_radius)
+    ok = (
+        (state_at(field, x_c) == voxels.SURFACE)
+        & (r > 0)
+        & (r < width)
+        & (width <= grip.max_opening)
+        & (r + cfg.clearance <= grip.max_opening)
+        & ~hits_surface
+        & ~hits_scene
+    )
+    total = log_part + log_mass + align + center
+    return jnp.where(ok, total, NEG_INF)
+
+
+VISIBLE_GRASP = Affordance(sample_visible, weigh_visible, "visible grasp")
