@@ -1,0 +1,198 @@
+"""Engine throughput: scenes/s and latency per stage for one RGB-D scene (paper Fig. 1).
+
+Each stage of the compiled path (proposals, crops + featurizer, any-top-K, fields, grasps) is
+jitted on its own and timed warm, then the fused whole (``Engine``'s single compiled function),
+for the classical featurizer and DINOv2 ViT-S/14 and ViT-B/14 with random weights (speed only).
+The task is built from synthetic exemplar views (vimex_jax.sim); the negative store is a
+synthetic set of random unit descriptors (global on the device, a working set's spatial too).
+
+    python benchmarks/engine.py                      # 640x480, 4096 particles, all featurizers
+    python benchmarks/engine.py --quick              # 320x240, 256 particles, classical only
+    python benchmarks/engine.py --featurizers classical dinov2_vits14 --particles 1024
+
+Writes a Markdown table to stdout and benchmarks/results/engine.json.
+Goals (warm, 2 CPU cores): <= 0.3 s per scene classical, <= 1.5 s ViT-S/14.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import markdown_table, time_alternating, write_json  # noqa: E402
+
+GOALS = {"classical": 0.3, "dinov2_vits14": 1.5}
+
+
+class SyntheticNegatives:
+    """M random unit global descriptors; spatial descriptors drawn per index on demand."""
+
+    def __init__(self, m: int, p: int, d: int, seed: int = 0):
+        rng = np.random.default_rng(seed)
+        g = rng.normal(size=(m, d)).astype(np.float32)
+        self._glb = g / np.linalg.norm(g, axis=1, keepdims=True)
+        self.dim, self.num_patches = d, p
+        self.ids = np.arange(m, dtype=np.int64)
+        self.seed = seed
+
+    def __len__(self):
+        return len(self._glb)
+
+    def global_chunk(self, start, stop):
+        return self._glb[start:stop]
+
+    def spatial(self, idx):
+        out = np.stack([np.random.default_rng([self.seed, int(i)]).normal(size=(self.num_patches, self.dim))
+                        for i in idx]).astype(np.float32)
+        return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def make_featurizer(name: str):
+    from vimex_jax.features.classical import ClassicalFeaturizer
+
+    if name == "classical":
+        return ClassicalFeaturizer()
+    from vimex_jax.backbone import dinov2
+    from vimex_jax.features.dinov2 import DinoV2Featurizer
+
+    cfg = dinov2.config_for(name)
+    return DinoV2Featurizer(cfg, dinov2.init_params(cfg, jax.random.key(0)))
+
+
+def build_task(featurizer, intr, objects, views_per_object):
+    """Positives, one scribbled part per object part and a memory from the mesh (as vimex demo)."""
+    from vimex_jax import sim
+    from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories
+    from vimex_jax.scribbles import make_part, part_descriptors
+    from vimex_jax.task import TaskDescription
+
+    task = TaskDescription(featurizer.identity(), c_mean=0.1)
+    for name in objects:
+        views = sim.exemplar_views(name, views_per_object, 0, intrinsics=intr)
+        desc, tr = featurizer.describe(np.stack([v.rgb for v in views]), np.stack([v.mask(0) for v in views]))
+        task.add_object(name, k=3)
+        task.add_positive(name, np.asarray(desc.glb), np.asarray(desc.spatial), [f"{name}_{i}" for i in range(len(views))])
+        obj = views[0].objects[0].object
+        t0 = jax.tree.map(lambda x: np.asarray(x)[0], tr)
+        for part in obj.part_names:
+            if views[0].part_mask(0, part).sum() < 30:
+                continue
+            try:
+                a = part_descriptors(np.asarray(desc.spatial[0]), sim.scribbles_from_parts(views[0], part), t0,
+                                     featurizer, mask=views[0].mask(0))
+            except Exception:  # a part too thin to scribble on in this view: skip it
+                continue
+            task.add_part(name, make_part(part, a))
+        pvs = [PosedView(desc.spatial[i], jax.tree.map(lambda x: x[i], tr), v.intrinsics.to_camera(),
+                         v.objects[0].object_to_camera, v.depth) for i, v in enumerate(views)]
+        task.set_memory(name, pool_memories([memory_from_mesh((obj.vertices, obj.triangles), pvs,
+                                                              featurizer.patch_size, featurizer.stride)]))
+    return task
+
+
+def bench_one(name: str, args) -> list[dict]:
+    from vimex_jax import engine as eng_mod
+    from vimex_jax import sim
+    from vimex_jax.geometry.voxels import VoxelConfig
+    from vimex_jax.grasp import GraspConfig
+
+    w, h = args.size
+    intr = sim.default_intrinsics(w, h, 600.0 * w / 640)
+    featurizer = make_featurizer(name)
+    t0 = time.perf_counter()
+    task = build_task(featurizer, intr, args.objects, args.views)
+    negs = SyntheticNegatives(args.negatives, featurizer.grid[0] * featurizer.grid[1], featurizer.dim)
+    config = eng_mod.EngineConfig.for_featurizer(
+        featurizer, image_size=(h, w), max_proposals=args.proposals, max_objects=len(args.objects),
+        max_positives=args.views, max_parts=3, working_set=args.working_set,
+        voxels=VoxelConfig(shape=(args.grid,) * 3), grasp=GraspConfig(num_particles=args.particles),
+        negatives_dtype=args.dtype)
+    engine = eng_mod.Engine(task, featurizer, config, negatives=negs)
+    build_s = time.perf_counter() - t0
+    scene = sim.make_scene(list(args.objects), seed=1, intrinsics=intr)
+    rgb, depth, intr_c = engine._check_scene(scene.rgb, scene.depth, intr._asdict())
+    key = jax.random.key(0)
+    cfg, arrays, params = engine.config, engine.arrays, featurizer.params
+
+    # Each stage alone, fed the previous stage's (precomputed) outputs.
+    f_prop = jax.jit(lambda r, d, k: eng_mod.stage_proposals(cfg, r, d, intr_c, k))
+    points, props = f_prop(rgb, depth, key)
+    f_desc = jax.jit(lambda p, r, pr: eng_mod.stage_describe(cfg, p, r, pr))
+    glb, spatial, crop_t, valid = f_desc(params, rgb, props)
+    f_rec = jax.jit(lambda a, g, s, v: eng_mod.stage_recognise(cfg, a, g, s, v))
+    rec, assigned = f_rec(arrays, glb, spatial, valid)
+    # Time fields and grasps on full slots, as if every proposal were a detection.
+    slots = eng_mod.Slots(jnp.arange(cfg.detections, dtype=jnp.int32),
+                          jnp.zeros(cfg.detections, jnp.int32), props.valid[: cfg.detections])
+    f_fields = jax.jit(lambda a, d, m, s, t, sl: eng_mod.stage_fields(cfg, a, d, intr_c, m, s, t, sl))
+    fields = f_fields(arrays, depth, props.masks, spatial, crop_t, slots)
+    f_grasps = jax.jit(lambda a, pt, m, f, sl, k: eng_mod.stage_grasps(cfg, a, pt, m, f, sl, k))
+    t0 = time.perf_counter()
+    jax.block_until_ready(engine.infer_output(scene.rgb, scene.depth, intr._asdict(), key=0))
+    compile_s = time.perf_counter() - t0
+    fns = {
+        "proposals": lambda: f_prop(rgb, depth, key),
+        "crops+featurize": lambda: f_desc(params, rgb, props),
+        "any-top-K": lambda: f_rec(arrays, glb, spatial, valid),
+        "fields": lambda: f_fields(arrays, depth, props.masks, spatial, crop_t, slots),
+        "grasps": lambda: f_grasps(arrays, points, props.masks, fields, slots, key),
+        "fused (Engine)": lambda: engine._infer(arrays, params, rgb, depth, intr_c, key, None),
+    }
+    times = time_alternating(fns, repeats=args.repeats, warmup=1)
+    out = engine.infer(scene.rgb, scene.depth, intr._asdict(), key=0)
+    rows = []
+    for stage, sec in times.items():
+        rows.append({"featurizer": name, "stage": stage, "seconds": sec,
+                     "scenes_per_s": 1.0 / sec if stage.startswith("fused") else None})
+    rows.append({"featurizer": name, "stage": "build engine (host)", "seconds": build_s, "scenes_per_s": None})
+    rows.append({"featurizer": name, "stage": "first call (compile)", "seconds": compile_s, "scenes_per_s": None})
+    print(f"{name}: {len(out)} detection(s): {[d.object for d in out]}", file=sys.stderr)
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--featurizers", nargs="+", default=["classical", "dinov2_vits14", "dinov2_vitb14"])
+    ap.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"))
+    ap.add_argument("--particles", type=int, default=4096, help="grasp particles per (detection, part)")
+    ap.add_argument("--proposals", type=int, default=8)
+    ap.add_argument("--grid", type=int, default=32)
+    ap.add_argument("--working-set", type=int, default=32)
+    ap.add_argument("--negatives", type=int, default=10000)
+    ap.add_argument("--views", type=int, default=4)
+    ap.add_argument("--objects", nargs="+", default=["mug_red", "pan_black"])
+    ap.add_argument("--dtype", default="float32", help="on-device negatives dtype")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--quick", action="store_true", help="320x240, 256 particles, 16^3 grid, classical only")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.size, args.particles, args.grid, args.featurizers = (320, 240), 256, 16, ["classical"]
+        args.negatives, args.repeats = 2000, 2
+    rows = []
+    for name in args.featurizers:
+        rows.extend(bench_one(name, args))
+    table = markdown_table(
+        ["featurizer", "stage", "seconds", "scenes/s"],
+        [[r["featurizer"], r["stage"], r["seconds"], "" if r["scenes_per_s"] is None else r["scenes_per_s"]]
+         for r in rows])
+    print(f"Engine, {args.size[0]}x{args.size[1]}, {args.proposals} proposal slots, {args.particles} particles "
+          f"per (detection, part), {args.grid}^3 grid, {args.negatives} negatives, working set {args.working_set}\n")
+    print(table)
+    for name, goal in GOALS.items():
+        fused = [r["seconds"] for r in rows if r["featurizer"] == name and r["stage"].startswith("fused")]
+        if fused:
+            print(f"\n{name}: {fused[0]:.3f} s per scene (goal <= {goal} s): {'met' if fused[0] <= goal else 'NOT met'}")
+    path = write_json("engine", {"args": {k: v for k, v in vars(args).items()}, "rows": rows, "goals_s": GOALS})
+    print(f"\nwrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

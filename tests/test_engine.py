@@ -1,0 +1,251 @@
+"""The compiled scene → grasps engine: one compilation, embeddable, exact recognition, errors.
+
+One small engine (320×240 scenes, 16³ grids, few particles, classical featurizer) is built once
+for the module from synthetic exemplar views of two task objects; every test reuses it.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vimex_jax import engine as E
+from vimex_jax import sim
+from vimex_jax.errors import InputError, MismatchError, VimexError
+from vimex_jax.features.classical import ClassicalFeaturizer
+from vimex_jax.geometry.voxels import VoxelConfig
+from vimex_jax.grasp import GraspConfig
+from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories
+from vimex_jax.recognition import stats as nstats
+from vimex_jax.recognition.distance import SinkhornConfig
+from vimex_jax.recognition.source import ArraySource
+from vimex_jax.recognition.topk import SearchConfig, brute_force
+from vimex_jax.scribbles import make_part, part_descriptors
+from vimex_jax.sim.scenes import look_at
+from vimex_jax.task import TaskDescription
+
+INTR = sim.default_intrinsics(320, 240, 300.0)
+OBJECTS = ("mug_red", "pan_black")
+SINKHORN = SinkhornConfig(iterations=50, momentum=1.5)
+
+
+def _describe(f, views):
+    d, t = f.describe(np.stack([v.rgb for v in views]), np.stack([v.mask(0) for v in views]))
+    return np.asarray(d.glb), np.asarray(d.spatial), t
+
+
+def _build_task(f):
+    """Two objects with positives, scribbled parts and memories; each object's negatives are the
+    other object's and a drill's exemplar views (the user's "other cups")."""
+    views = {n: sim.exemplar_views(n, 3, 0, intrinsics=INTR) for n in OBJECTS + ("drill_blue",)}
+    desc = {n: _describe(f, v) for n, v in views.items()}
+    flat = lambda s: s.reshape(s.shape[0], -1, s.shape[-1])  # noqa: E731
+    stats = nstats.accumulate(nstats.NegativeStats.empty(f.dim), np.concatenate([flat(d[1]) for d in desc.values()]))
+    task = TaskDescription(f.identity(), c_mean=nstats.c_mean(stats))
+    negatives = {}
+    for name in OBJECTS:
+        glb, spatial, tr = desc[name]
+        task.add_object(name, k=2)
+        task.add_positive(name, glb, spatial, [f"{name}_{i}" for i in range(len(glb))])
+        obj = views[name][0].objects[0].object
+        for part in obj.part_names:
+            annotations = []
+            for i, v in enumerate(views[name]):
+                if v.part_mask(0, part).sum() < 50:
+                    continue
+                t = jax.tree.map(lambda x: np.asarray(x)[i], tr)
+                try:
+                    annotations.append(part_descriptors(spatial[i], sim.scribbles_from_parts(v, part, seed=i), t, f,
+                                                        mask=v.mask(0)))
+                except InputError:  # too thin a part in this view to scribble on
+                    pass
+            if annotations:
+                task.add_part(name, make_part(part, annotations, stats))
+        posed = [PosedView(spatial[i], jax.tree.map(lambda x: x[i], tr), v.intrinsics.to_camera(),
+                           v.objects[0].object_to_camera, v.depth) for i, v in enumerate(views[name])]
+        task.set_memory(name, pool_memories([memory_from_mesh((obj.vertices, obj.triangles), posed)], capacity=512))
+        others = [n for n in desc if n != name]
+        negatives[name] = ArraySource(np.concatenate([desc[n][0] for n in others]),
+                                      np.concatenate([flat(desc[n][1]) for n in others]), name=f"negatives of {name}")
+    return task, negatives
+
+
+@pytest.fixture(scope="module")
+def setup():
+    f = ClassicalFeaturizer()
+    task, negatives = _build_task(f)
+    config = E.EngineConfig.for_featurizer(
+        f, image_size=(240, 320), max_proposals=4, max_objects=2, max_positives=3, max_parts=3,
+        max_memory=512, max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN,
+        voxels=VoxelConfig(shape=(16, 16, 16)), grasp=GraspConfig(num_particles=32, top_k=4),
+        collision_points=64)
+    engine = E.Engine(task, f, config, negatives=negatives)
+    return engine, negatives
+
+
+@pytest.fixture(scope="module")
+def two_object_scene():
+    return sim.make_scene(list(OBJECTS), seed=3, intrinsics=INTR)
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def test_two_task_objects_found_with_right_labels(setup, two_object_scene):
+    engine, _ = setup
+    scene = two_object_scene
+    result = engine.infer(scene.rgb, scene.depth, INTR._asdict(), key=0)
+    assert {d.object for d in result} == set(OBJECTS)
+    for name in OBJECTS:
+        truth = scene.mask(scene.names.index(name))
+        # The depth proposer may split an object; its biggest piece is recognised as it.
+        on_it = [d for d in result if (d.mask & truth).sum() > 0.8 * d.mask.sum()]
+        assert max(on_it, key=lambda d: d.mask.sum()).object == name
+    for det in result:
+        assert det.label and det.neighbours and det.neighbours[0].is_positive
+        assert det.neighbours[0].id.startswith(det.object)
+        assert det.field.valid and set(det.part_prob) == set(engine.task.objects[det.object].parts)
+        probs = np.stack(list(det.part_prob.values()))
+        assert np.all(probs >= 0) and np.all(probs.sum(0) <= 1 + 1e-5)
+        for part, grasps in det.best_grasps.items():
+            lw = [g.log_weight for g in grasps]
+            assert lw == sorted(lw, reverse=True)
+
+
+def test_recognition_equals_exhaustive_search(setup, two_object_scene):
+    """Where the engine says exact, its label and nearest-positive distance are brute force's
+    over every positive and negative (same solver)."""
+    engine, negatives = setup
+    scene = two_object_scene
+    out = jax.tree.map(np.asarray, engine.infer_output(scene.rgb, scene.depth, INTR._asdict(), key=0))
+    feats = engine.featurizer.describe(scene.rgb[None].repeat(out.proposals.masks.shape[0], 0), out.proposals.masks)[0]
+    search = SearchConfig(sinkhorn=SINKHORN, chunk=8)
+    rec = out.recognition
+    checked = 0
+    for q in np.flatnonzero(out.proposals.valid):
+        qz = np.asarray(feats.spatial[q]).reshape(-1, engine.featurizer.dim)
+        for o, name in enumerate(OBJECTS):
+            obj = engine.task.objects[name]
+            pos = ArraySource(obj.glb, obj.spatial)
+            ref = brute_force(np.asarray(feats.glb[q]), qz, pos, negatives[name], obj.k, search)
+            d_pos = ref.distances[ref.is_positive]
+            assert bool(rec.label[q, o]) == (ref.rank < obj.k) or not rec.exact[q, o]
+            if rec.exact[q, o]:
+                assert bool(rec.label[q, o]) == ref.label
+                # brute force's K list may not reach the nearest positive; only compare when it does
+                if len(d_pos):
+                    np.testing.assert_allclose(rec.best_positive[q, o], d_pos[0], atol=2e-4)
+                checked += 1
+    assert checked > 0
+
+
+def test_ten_scenes_one_compilation(setup):
+    engine, _ = setup
+    engine.traces = 0
+    before = engine.cache_size()
+    names = sim.instance_names()
+    for seed in range(10):
+        objects = [names[(seed + j) % len(names)] for j in range(1 + seed % 3)]
+        scene = sim.make_scene(objects, seed=seed, intrinsics=INTR)
+        result = engine.infer(scene.rgb, scene.depth, INTR._asdict(), key=seed)
+        assert all(d.object in OBJECTS for d in result)
+    assert engine.traces <= (1 if before == 0 else 0)
+    assert engine.cache_size() == 1
+
+
+def test_empty_table_gives_empty_result(setup):
+    engine, _ = setup
+    scene = sim.compose_scene([], np.zeros((0, 4, 4)), look_at(np.array([0.6, 0.0, 0.5]), np.zeros(3)), INTR)
+    result = engine.infer(scene.rgb, scene.depth, INTR._asdict())
+    assert len(result) == 0
+    assert not result.output.slot_valid.any()
+    assert np.all(result.output.grasps.log_weight == -np.inf)
+
+
+def test_user_jit_and_vmap_equal_engine(setup, two_object_scene):
+    engine, _ = setup
+    scenes = [two_object_scene, sim.make_scene(["pan_black"], seed=5, intrinsics=INTR)]
+    cfg, arrays, params = engine.config, engine.arrays, engine.featurizer.params
+    intr = INTR.to_camera()
+    keys = jnp.stack([jax.random.key(0), jax.random.key(1)])
+
+    @jax.jit
+    def robot_step(x, rgbs, depths, ks):
+        def one(rgb, depth, k):
+            return E.infer_arrays(cfg, arrays, params, rgb, depth, intr, k)
+
+        return jnp.sin(x) * 2.0, jax.vmap(one)(rgbs, depths, ks)
+
+    mine, out = robot_step(jnp.arange(3.0), jnp.stack([s.rgb for s in scenes]),
+                           jnp.stack([jnp.asarray(s.depth) for s in scenes]), keys)
+    np.testing.assert_allclose(mine, np.sin(np.arange(3.0)) * 2.0, rtol=1e-6)
+    for i, s in enumerate(scenes):
+        ref = jax.tree.map(np.asarray, engine.infer_output(s.rgb, s.depth, INTR._asdict(), key=i))
+        got = jax.tree.map(lambda x: np.asarray(x)[i], out)
+        np.testing.assert_array_equal(got.proposals.masks, ref.proposals.masks)
+        np.testing.assert_array_equal(got.assigned, ref.assigned)
+        np.testing.assert_array_equal(got.recognition.label, ref.recognition.label)
+        np.testing.assert_allclose(got.recognition.best_positive, ref.recognition.best_positive, atol=1e-4)
+        np.testing.assert_allclose(got.fields.part_prob, ref.fields.part_prob, atol=1e-4)
+        np.testing.assert_allclose(got.grasps.pose, ref.grasps.pose, atol=1e-4)
+        fin = np.isfinite(ref.grasps.log_weight)
+        assert (np.isfinite(got.grasps.log_weight) == fin).mean() > 0.99
+        both = fin & np.isfinite(got.grasps.log_weight)
+        np.testing.assert_allclose(got.grasps.log_weight[both], ref.grasps.log_weight[both], atol=1e-3)
+
+
+def test_masks_from_sam_format(setup, two_object_scene):
+    engine, _ = setup
+    scene = two_object_scene
+    sam = [{"segmentation": scene.mask(i), "area": int(scene.mask(i).sum())} for i in range(len(scene.objects))]
+    result = engine.infer(scene.rgb, scene.depth, INTR._asdict(), masks=sam)
+    by_object = {d.object: d for d in result}
+    assert set(by_object) == set(OBJECTS)
+    for name, det in by_object.items():
+        assert _iou(det.mask, scene.mask(scene.names.index(name))) == 1.0
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda s: dict(rgb=s.rgb[..., 0]), "rgb must be an"),
+        (lambda s: dict(rgb=s.rgb.astype(np.float32)), "uint8"),
+        (lambda s: dict(depth=s.depth[:-1]), "depth has shape"),
+        (lambda s: dict(depth=np.full_like(s.depth, np.nan)), "no valid pixel"),
+        (lambda s: dict(intrinsics=sim.default_intrinsics(640, 480)._asdict()), "intrinsics"),
+        (lambda s: dict(masks=[np.ones((10, 10), bool)]), "mask proposal 0"),
+    ],
+)
+def test_input_errors(setup, two_object_scene, change, match):
+    engine, _ = setup
+    s = two_object_scene
+    args = dict(rgb=s.rgb, depth=s.depth, intrinsics=INTR._asdict(), masks=None)
+    args.update(change(s))
+    with pytest.raises(VimexError, match=match):
+        engine.infer(**args)
+
+
+def test_task_of_another_featurizer_is_refused(setup):
+    engine, negatives = setup
+    with pytest.raises(MismatchError, match="featurizer"):
+        E.Engine(engine.task, ClassicalFeaturizer(stride=7), negatives=negatives)
+
+
+def test_config_checks():
+    with pytest.raises(InputError, match="max_detections"):
+        E.EngineConfig(max_proposals=4, max_detections=5)
+    with pytest.raises(InputError, match="working_set"):
+        E.EngineConfig(working_set=0)
+
+
+@pytest.mark.slow
+def test_infer_batch_equals_infer(setup, two_object_scene):
+    engine, _ = setup
+    scenes = [two_object_scene, sim.make_scene(["mug_red"], seed=7, intrinsics=INTR)]
+    batch = engine.infer_batch([s.rgb for s in scenes], [s.depth for s in scenes], INTR._asdict(), key=jax.random.key(3))
+    keys = jax.random.split(jax.random.key(3), 2)
+    for s, k, res in zip(scenes, keys, batch):
+        ref = engine.infer(s.rgb, s.depth, INTR._asdict(), key=k)
+        assert [d.object for d in res] == [d.object for d in ref]
+        np.testing.assert_allclose(res.output.recognition.best_positive, ref.output.recognition.best_positive, atol=1e-4)

@@ -1,0 +1,865 @@
+"""The engine: one compiled RGB-D scene → detections → fields → grasps path (paper Fig. 1, §5).
+
+Everything from the mask proposals to the grasp particles runs as ONE jitted JAX function on
+padded, fixed shapes sized by a frozen :class:`EngineConfig`, so a new scene of the same shape
+never recompiles:
+
+1. proposals: the built-in :class:`~vimex_jax.proposals.DepthProposer` (or masks given by the
+   caller, e.g. SAM's, padded with :func:`~vimex_jax.proposals.from_sam`);
+2. section 4 crops of every proposal slot and the featurizer's :meth:`apply`;
+3. any-top-K recognition of every (proposal, task object) pair (section 5.1, DESIGN.md "Where the
+   negatives live"): the global descriptors of *all* store negatives are on the device, and the
+   spatial descriptors of the positives, the user-added negatives and a per-object *working set*
+   of hard negatives (the store negatives nearest to the positives by appearance, chosen when
+   the engine is built). On-device candidates are bounded by the row/column transport bound and
+   the lowest-bound ones are solved with ott-jax Sinkhorn; every other negative contributes only
+   its appearance bound ``d >= -max(0, g·g')``. A crop is positive iff fewer than K negatives are
+   nearer than its nearest positive; ``exact`` says that no negative whose bound could beat that
+   threshold was left unsolved (so the label equals the exhaustive search's);
+4. each proposal goes to at most one task object (positive, nearest best positive); the first
+   ``max_detections`` slots (detections first) get an :class:`~vimex_jax.fields.ObjectField`
+   with that object's parts and memory (section 5.2, 5.3) and grasp particles for every part
+   (section 6), masked by validity, so shapes never depend on the scene.
+
+Public API: :class:`EngineConfig`, :class:`Engine` (``infer`` → :class:`EngineResult`, a list of
+:class:`Detection`; ``infer_batch``), and the pure :func:`infer_arrays`, which a robot stack can
+call inside its own ``jax.jit`` / ``jax.vmap`` (no host callbacks).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from vimex_jax.errors import FileFormatError, InputError, MismatchError
+from vimex_jax.features import preprocess
+from vimex_jax.features.base import Featurizer
+from vimex_jax.fields import FieldConfig, ObjectField, object_field
+from vimex_jax.geometry import camera, voxels
+from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps
+from vimex_jax.proposals import DepthProposerConfig, Proposals, _propose, from_sam
+from vimex_jax.recognition.distance import SinkhornConfig, d_ot, transport_bound
+
+# Kinds of neighbour in a decision's explanation.
+POSITIVE = 0
+USER_NEGATIVE = 1
+STORE_NEGATIVE = 2
+KIND_NAMES = {POSITIVE: "positive", USER_NEGATIVE: "user negative", STORE_NEGATIVE: "store negative"}
+
+
+# --------------------------------------------------------------------------------------- config
+
+
+@dataclasses.dataclass(frozen=True)
+class EngineConfig:
+    """Every size of the compiled path (static: a change recompiles). Metres, pixels.
+
+    image_size:      (H, W) of the scenes.
+    crop_size, patch_size, stride: the featurizer's crop and patch grid (checked against it).
+    max_proposals:   Q, mask-proposal slots per scene.
+    max_detections:  slots that get fields and grasps (detections are packed first); ``None``
+                     means every proposal slot.
+    max_objects, max_positives, max_user_negatives, max_excluded, max_parts, max_memory,
+    metadata_dim:    the padded task sizes (:class:`~vimex_jax.task.TaskCapacity`).
+    max_k:           neighbours reported per decision; every object's K must be <= it.
+    working_set:     W, store negatives per object whose spatial descriptors live on the device.
+    positive_solves, negative_solves: Sinkhorn solves per (proposal, object) among the positives
+                     and among the on-device negatives, lowest transport bound first.
+    slack:           margin for Sinkhorn's marginal error in the pruning tests (as in topk).
+    negatives_dtype: storage of the on-device negative descriptors ("float32" or "bfloat16").
+    sinkhorn:        the transport solver (ott-jax), fixed iteration count.
+    voxels:          the object grid (shape, tolerance, margins).
+    memory_chunk, surface_block: the metadata softmax streaming (FieldConfig).
+    grasp:           particles per (detection, part) and the grasp loss (GraspConfig).
+    collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
+    collision_stride: pixel stride of the point image they are drawn from;
+    collision_reach: metres around the object's box beyond which scene points are ignored.
+    proposer:        the built-in DepthProposer (its max_proposals is set to ``max_proposals``).
+    featurizer:      the :class:`Featurizer` whose ``apply`` runs inside (set by :class:`Engine`
+                     or :meth:`for_featurizer`; compared by identity).
+    """
+
+    image_size: tuple[int, int] = (480, 640)
+    crop_size: int = 224
+    patch_size: int = 14
+    stride: int = 14
+    max_proposals: int = 8
+    max_detections: int | None = None
+    max_objects: int = 4
+    max_positives: int = 16
+    max_user_negatives: int = 8
+    max_excluded: int = 64
+    max_parts: int = 4
+    max_memory: int = 4096
+    metadata_dim: int = 1
+    max_k: int = 8
+    working_set: int = 32
+    positive_solves: int = 4
+    negative_solves: int = 4
+    slack: float = 1e-3
+    negatives_dtype: str = "float32"
+    sinkhorn: SinkhornConfig = SinkhornConfig(iterations=50, momentum=1.5)
+    voxels: voxels.VoxelConfig = voxels.VoxelConfig()
+    memory_chunk: int = 1024
+    surface_block: int = 1024
+    grasp: GraspConfig = GraspConfig()
+    collision_points: int = 256
+    collision_stride: int = 4
+    collision_reach: float = 0.12
+    proposer: DepthProposerConfig = DepthProposerConfig()
+    featurizer: Featurizer | None = dataclasses.field(default=None, repr=False)
+
+    def __post_init__(self):
+        if len(self.image_size) != 2 or min(self.image_size) < 1:
+            raise InputError(f"EngineConfig.image_size must be (H, W) positive, got {self.image_size}")
+        object.__setattr__(self, "image_size", tuple(int(n) for n in self.image_size))
+        positive = ("crop_size", "patch_size", "stride", "max_proposals", "max_objects", "max_positives",
+                    "max_user_negatives", "max_excluded", "max_parts", "max_memory", "metadata_dim",
+                    "max_k", "working_set", "positive_solves", "negative_solves", "memory_chunk",
+                    "surface_block", "collision_points", "collision_stride")
+        for name in positive:
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise InputError(f"EngineConfig.{name} must be a positive integer, got {value!r}")
+        if self.max_detections is not None and not 1 <= self.max_detections <= self.max_proposals:
+            raise InputError(
+                f"EngineConfig.max_detections must be in [1, max_proposals={self.max_proposals}], "
+                f"got {self.max_detections}")
+        if self.negatives_dtype not in ("float32", "bfloat16", "float16"):
+            raise InputError(f"EngineConfig.negatives_dtype must be float32, bfloat16 or float16, got "
+                             f"{self.negatives_dtype!r}")
+        if not self.slack >= 0:
+            raise InputError(f"EngineConfig.slack must be >= 0, got {self.slack}")
+        if self.proposer.max_proposals != self.max_proposals:
+            object.__setattr__(self, "proposer",
+                               dataclasses.replace(self.proposer, max_proposals=self.max_proposals))
+
+    @classmethod
+    def for_featurizer(cls, featurizer: Featurizer, **overrides) -> "EngineConfig":
+        """A config whose crop and patch grid are the featurizer's (``overrides`` set the rest)."""
+        return cls(crop_size=int(featurizer.image_size), patch_size=int(featurizer.patch_size),
+                   stride=int(featurizer.stride), featurizer=featurizer, **overrides)
+
+    @property
+    def detections(self) -> int:
+        """Slots that get fields and grasps (static)."""
+        return self.max_proposals if self.max_detections is None else self.max_detections
+
+    @property
+    def field_config(self) -> FieldConfig:
+        return FieldConfig(self.voxels, self.patch_size, self.stride, self.memory_chunk, self.surface_block)
+
+    def capacity(self):
+        """The :class:`~vimex_jax.task.TaskCapacity` the engine pads a task to."""
+        from vimex_jax.task import TaskCapacity
+
+        return TaskCapacity(objects=self.max_objects, positives=self.max_positives,
+                            negatives=self.max_user_negatives, excluded=self.max_excluded,
+                            parts=self.max_parts, memory=self.max_memory, metadata_dim=self.metadata_dim)
+
+
+# --------------------------------------------------------------------------------------- arrays
+
+
+class EngineArrays(NamedTuple):
+    """Everything of the task the compiled path reads (a pytree; O objects, P patches, D dims).
+
+    task:          the padded :class:`~vimex_jax.task.TaskArrays` (positives, user negatives,
+                   K, parts, memory, c_mean).
+    neg_glb:       (S, D) global descriptors of every store negative of every object (stores
+                   concatenated; at least one row, padding marked in ``neg_candidate``).
+    neg_candidate: (O, S) store rows that are negatives of object o and NOT in its working set
+                   (excluded rows removed): only their appearance bound is known on the device.
+    ws_index:      (O, W) row of ``neg_glb`` of each working-set negative.
+    ws_glb:        (O, W, D) and ws_spatial (O, W, P, D) their descriptors; ws_valid (O, W).
+    """
+
+    task: Any
+    neg_glb: Float[Array, "S D"]
+    neg_candidate: Bool[Array, "O S"]
+    ws_index: Int[Array, "O W"]
+    ws_glb: Float[Array, "O W D"]
+    ws_spatial: Float[Array, "O W P D"]
+    ws_valid: Bool[Array, "O W"]
+
+
+class Recognition(NamedTuple):
+    """Decisions of every (proposal, object) pair, (Q, O) unless stated.
+
+    label:          any-top-K positive (False for padding slots and padding objects).
+    rank:           negatives found nearer than the nearest positive, capped at K.
+    best_positive:  d to the nearest positive (+inf when the object has none).
+    exact:          no negative whose bound could beat ``best_positive`` was left unsolved
+                    (neither off the device nor beyond the solve budget).
+    num_uncertain:  how many such negatives there were (grow ``working_set`` when > 0).
+    marginal_error: the largest Sinkhorn marginal error of the pair's solves.
+    nn_distance:    (Q, O, Kmax) the nearest solved candidates' d, ascending (+inf padding).
+    nn_kind:        (Q, O, Kmax) POSITIVE / USER_NEGATIVE / STORE_NEGATIVE.
+    nn_index:       (Q, O, Kmax) index in its set (positive, user negative, or row of neg_glb).
+    nn_valid:       (Q, O, Kmax) a real neighbour among the object's first K.
+    """
+
+    label: Bool[Array, "Q O"]
+    rank: Int[Array, "Q O"]
+    best_positive: Float[Array, "Q O"]
+    exact: Bool[Array, "Q O"]
+    num_uncertain: Int[Array, "Q O"]
+    marginal_error: Float[Array, "Q O"]
+    nn_distance: Float[Array, "Q O K"]
+    nn_kind: Int[Array, "Q O K"]
+    nn_index: Int[Array, "Q O K"]
+    nn_valid: Bool[Array, "Q O K"]
+
+
+class EngineOutput(NamedTuple):
+    """The padded result of one scene (a pytree; add a leading batch axis under vmap).
+
+    proposals:   the Q mask proposals (masks (Q, H, W), valid, area).
+    crop:        the Q crop transforms (image pixel → crop pixel).
+    recognition: the (Q, O) decisions.
+    assigned:    (Q,) task object of each proposal, -1 for none.
+    slot_proposal: (Dn,) the proposal in each detection slot (detections first, by proposal).
+    slot_object: (Dn,) its object (-1 when the slot is empty); slot_valid (Dn,).
+    fields:      ObjectField with leading (Dn,) axis; ``valid`` False on empty slots.
+    grasps:      GraspParticles with leading (Dn, N) axes (N = max_parts); all ``-inf``
+                 log-weights on empty slots and padded parts.
+    part_valid:  (Dn, N) whether part n of the slot's object exists.
+    """
+
+    proposals: Proposals
+    crop: preprocess.CropTransform
+    recognition: Recognition
+    assigned: Int[Array, "Q"]
+    slot_proposal: Int[Array, "Dn"]
+    slot_object: Int[Array, "Dn"]
+    slot_valid: Bool[Array, "Dn"]
+    fields: ObjectField
+    grasps: GraspParticles
+    part_valid: Bool[Array, "Dn N"]
+
+
+# ---------------------------------------------------------------------------- the pure path
+
+
+def _recognise_pair(config: EngineConfig, qg, qz, s_store, obj) -> tuple:
+    """Any-top-K decision of one crop against one object, on the device (section 5.1).
+
+    qg (D,), qz (P, D): the crop; s_store (S,): its inner products with every store negative;
+    obj: that object's slices of :class:`EngineArrays` (positives, user negatives, working set,
+    the off-device mask, K).
+    """
+    (pos_glb, pos_z, pos_ok, un_glb, un_z, un_ok, ws_glb, ws_z, ws_ok, ws_index, off_device, k,
+     valid_obj) = obj
+    slack = config.slack
+    inf = jnp.float32(jnp.inf)
+
+    def bounds(glb, z, ok):
+        s = glb.astype(jnp.float32) @ qg
+        tb = jax.vmap(lambda zc: transport_bound(qz, zc.astype(jnp.float32)))(z)
+        return s, jnp.where(ok, jnp.maximum(s, 0.0) * tb, inf)
+
+    def solve(z, s, bound, n):
+        """The n lowest-bound candidates: their index, d, whether solved, marginal errors."""
+        neg_bound, idx = jax.lax.top_k(-bound, n)
+        picked = jnp.isfinite(neg_bound)
+        ot = jax.vmap(lambda zc: d_ot(qz, zc.astype(jnp.float32), config=config.sinkhorn))(z[idx])
+        d = jnp.where(picked, jnp.maximum(s[idx], 0.0) * ot.cost, inf)
+        err = jnp.max(jnp.where(picked, ot.marginal_error, 0.0), initial=0.0)
+        solved = jnp.zeros(bound.shape, bool).at[idx].set(picked)
+        return idx, d, solved, err
+
+    s_pos, b_pos = bounds(pos_glb, pos_z, pos_ok)
+    neg_glb = jnp.concatenate([un_glb, ws_glb])
+    neg_z = jnp.concatenate([un_z, ws_z])
+    neg_ok = jnp.concatenate([un_ok, ws_ok])
+    s_neg, b_neg = bounds(neg_glb, neg_z, neg_ok)
+
+    n_pos = min(config.positive_solves, b_pos.shape[0])
+    n_neg = min(config.negative_solves, b_neg.shape[0])
+    p_idx, d_pos, p_solved, err_p = solve(pos_z, s_pos, b_pos, n_pos)
+    n_idx, d_neg, n_solved, err_n = solve(neg_z, s_neg, b_neg, n_neg)
+
+    best = jnp.min(d_pos)  # +inf when the object has no positive
+    has_pos = jnp.isfinite(best) & valid_obj
+    # A candidate "could beat" the threshold when bound - slack < best (topk's pruning rule).
+    pos_unsure = jnp.sum(~p_solved & pos_ok & (b_pos - slack < best))
+    near = jnp.sum(d_neg < best)
+    neg_unsure = jnp.sum(~n_solved & neg_ok & (b_neg - slack < best))
+    app_bound = -jnp.maximum(s_store, 0.0)
+    off_unsure = jnp.sum(off_device & (app_bound - slack < best))
+    uncertain = (pos_unsure + neg_unsure + off_unsure).astype(jnp.int32)
+    label = has_pos & (near < k)
+    # K solved negatives nearer than the best positive settle the label whatever is unsolved
+    # (unsolved positives could only lower `best`, i.e. make those negatives not nearer: the
+    # positives count then matters too).
+    exact = ((near >= k) & (pos_unsure == 0)) | (uncertain == 0) | ~valid_obj
+
+    kmax = config.max_k
+    n_un = un_glb.shape[0]
+    pad = max(0, kmax - n_pos - n_neg)
+    cand_d = jnp.concatenate([d_pos, d_neg, jnp.full((pad,), inf)])
+    cand_kind = jnp.concatenate([
+        jnp.full((n_pos,), POSITIVE, jnp.int32),
+        jnp.where(n_idx < n_un, USER_NEGATIVE, STORE_NEGATIVE).astype(jnp.int32),
+        jnp.full((pad,), -1, jnp.int32),
+    ])
+    ws_row = ws_index[jnp.clip(n_idx - n_un, 0, ws_index.shape[0] - 1)]
+    cand_index = jnp.concatenate([p_idx, jnp.where(n_idx < n_un, n_idx, ws_row), jnp.full((pad,), -1, jnp.int32)])
+    # Order by distance; ties: positives first, then by index (topk's fixed candidate order).
+    order = jnp.lexsort((cand_index, cand_kind, cand_d))[:kmax]
+    nn_d = cand_d[order]
+    nn_valid = jnp.isfinite(nn_d) & (jnp.arange(kmax) < k) & valid_obj
+    nn_kind = jnp.where(nn_valid, cand_kind[order], -1)
+    nn_index = jnp.where(nn_valid, cand_index[order], -1)
+    nn_d = jnp.where(nn_valid, nn_d, inf)
+    rank = jnp.minimum(near, k).astype(jnp.int32)
+    return (label, rank, jnp.where(valid_obj, best, inf), exact, uncertain,
+            jnp.maximum(err_p, err_n), nn_d, nn_kind, nn_index, nn_valid)
+
+
+def _recognise(config: EngineConfig, arrays: EngineArrays, glb, spatial, valid) -> Recognition:
+    """All (Q, O) decisions; glb (Q, D), spatial (Q, P, D), valid (Q,)."""
+    t = arrays.task
+    s_store = glb @ arrays.neg_glb.astype(jnp.float32).T  # (Q, S): the whole store in one matmul
+    obj = (t.pos_glb, t.pos_spatial, t.pos_valid, t.neg_glb, t.neg_spatial, t.neg_valid,
+           arrays.ws_glb, arrays.ws_spatial, arrays.ws_valid, arrays.ws_index, arrays.neg_candidate,
+           t.k, t.object_valid)
+    per_object = jax.vmap(functools.partial(_recognise_pair, config), in_axes=(None, None, None, 0))
+
+    def one_query(args):
+        qg, qz, s, ok = args
+        label, rank, best, exact, unsure, err, nn_d, nn_kind, nn_index, nn_valid = per_object(qg, qz, s, obj)
+        # A padding slot is no crop at all: nothing to explain.
+        return (label & ok, jnp.where(ok, rank, 0), jnp.where(ok, best, jnp.inf), exact | ~ok,
+                jnp.where(ok, unsure, 0), jnp.where(ok, err, 0.0), jnp.where(ok, nn_d, jnp.inf),
+                jnp.where(ok, nn_kind, -1), jnp.where(ok, nn_index, -1), nn_valid & ok)
+
+    # lax.map: one proposal at a time keeps the (O, candidates, P, P) cost tensors small.
+    out = jax.lax.map(one_query, (glb, spatial, s_store, valid))
+    return Recognition(*out)
+
+
+def _collision_points(config: EngineConfig, points: camera.PointImage, mask, grid: voxels.VoxelGrid):
+    """The scene points nearest to the object's box, outside its mask: (S, 3) and valid (S,)."""
+    s = config.collision_stride
+    pts = points.points[::s, ::s].reshape(-1, 3)
+    ok = (points.valid & ~mask)[::s, ::s].reshape(-1)
+    lo = grid.origin
+    hi = grid.origin + grid.voxel_size * jnp.asarray(config.voxels.shape, jnp.float32)
+    gap = jnp.linalg.norm(jnp.maximum(lo - pts, 0.0) + jnp.maximum(pts - hi, 0.0), axis=-1)
+    gap = jnp.where(ok, gap, jnp.inf)
+    n = min(config.collision_points, gap.shape[0])
+    neg_gap, idx = jax.lax.top_k(-gap, n)
+    return pts[idx], (-neg_gap) <= config.collision_reach
+
+
+# The stages below are the fused path's pieces, separate so the benchmark can time each.
+
+
+def stage_proposals(config: EngineConfig, rgb, depth, intr, key) -> tuple[camera.PointImage, Proposals]:
+    """Back-projection and the built-in depth proposals of one scene."""
+    points = camera.backproject(depth.astype(jnp.float32), intr)
+    return points, _propose(config.proposer, rgb, points.points, points.valid, key)
+
+
+def stage_describe(config: EngineConfig, params, rgb, proposals: Proposals):
+    """Section 4 crops of every proposal slot and their descriptors: glb (Q, D), spatial
+    (Q, h, w, D) float32, the crop transforms and the slot validity (Q,)."""
+    crops, crop_t = jax.vmap(lambda m: preprocess.crop_square(rgb, m, config.crop_size))(proposals.masks)
+    desc = config.featurizer.apply(params, crops)
+    return desc.glb.astype(jnp.float32), desc.spatial.astype(jnp.float32), crop_t, proposals.valid & crop_t.valid
+
+
+def stage_recognise(config: EngineConfig, arrays: EngineArrays, glb, spatial, valid):
+    """Decisions of every (proposal, object) and the assignment of proposals to objects."""
+    q = glb.shape[0]
+    rec = _recognise(config, arrays, glb, spatial.reshape(q, -1, spatial.shape[-1]), valid)
+    # Each proposal goes to its nearest positive object among those that accept it.
+    score = jnp.where(rec.label, rec.best_positive, jnp.inf)
+    assigned = jnp.where(jnp.any(rec.label, axis=1), jnp.argmin(score, axis=1), -1).astype(jnp.int32)
+    return rec, assigned
+
+
+class Slots(NamedTuple):
+    """The detection slots: proposal (Dn,), object (Dn,) (-1 empty), valid (Dn,)."""
+
+    proposal: Int[Array, "Dn"]
+    object: Int[Array, "Dn"]
+    valid: Bool[Array, "Dn"]
+
+
+def detection_slots(config: EngineConfig, assigned) -> Slots:
+    """Pack the assigned proposals first into ``config.detections`` slots."""
+    proposal = jnp.argsort(assigned < 0, stable=True)[: config.detections].astype(jnp.int32)
+    obj = assigned[proposal]
+    return Slots(proposal, obj, obj >= 0)
+
+
+def stage_fields(config: EngineConfig, arrays: EngineArrays, depth, intr, masks, spatial, crop_t,
+                 slots: Slots) -> ObjectField:
+    """Part and metadata fields of every detection slot with its object's parts and memory."""
+    t = arrays.task
+    obj = jnp.maximum(slots.object, 0)
+    parts = jax.tree.map(lambda x: x[obj], t.parts)
+    memory = jax.tree.map(lambda x: x[obj], t.memory)
+    depth = depth.astype(jnp.float32)
+
+    def field_of(mask, sp, tr, pt, mem, ok):
+        f = object_field(depth, mask, intr, sp, tr, pt, mem, t.c_mean, config.field_config)
+        return f._replace(valid=f.valid & ok)
+
+    return jax.vmap(field_of)(masks[slots.proposal], spatial[slots.proposal],
+                              jax.tree.map(lambda x: x[slots.proposal], crop_t), parts, memory, slots.valid)
+
+
+def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.PointImage, masks, fields: ObjectField,
+                 slots: Slots, key) -> tuple[GraspParticles, Bool[Array, "Dn N"]]:
+    """Grasp particles of every (detection slot, part); padded parts and empty slots get -inf."""
+    part_valid = arrays.task.parts.valid[jnp.maximum(slots.object, 0)] & slots.valid[:, None]
+    dn, n_parts = part_valid.shape
+    keys = jax.random.split(key, dn * n_parts).reshape(dn, n_parts, *key.shape)
+
+    def grasps_of(field, mask, part_ok, slot_keys):
+        scene_pts, scene_ok = _collision_points(config, points, mask, field.grid)
+
+        def one_part(part, k, ok):
+            g = infer_grasps(field, scene_pts, scene_ok, part, k, config.grasp)
+            return g._replace(log_weight=jnp.where(ok, g.log_weight, -jnp.inf))
+
+        return jax.vmap(one_part)(jnp.arange(n_parts, dtype=jnp.int32), slot_keys, part_ok)
+
+    return jax.vmap(grasps_of)(fields, masks[slots.proposal], part_valid, keys), part_valid
+
+
+def _infer_scene(config: EngineConfig, arrays: EngineArrays, params, rgb, depth, intr, key, proposals):
+    """One scene → :class:`EngineOutput` (pure; ``proposals`` None → DepthProposer)."""
+    k_prop, k_grasp = jax.random.split(key)
+    if proposals is None:
+        points, proposals = stage_proposals(config, rgb, depth, intr, k_prop)
+    else:
+        points = camera.backproject(depth.astype(jnp.float32), intr)
+    glb, spatial, crop_t, valid = stage_describe(config, params, rgb, proposals)
+    rec, assigned = stage_recognise(config, arrays, glb, spatial, valid)
+    slots = detection_slots(config, assigned)
+    fields = stage_fields(config, arrays, depth, intr, proposals.masks, spatial, crop_t, slots)
+    grasps, part_valid = stage_grasps(config, arrays, points, proposals.masks, fields, slots, k_grasp)
+    return EngineOutput(proposals, crop_t, rec, assigned, slots.proposal, slots.object, slots.valid,
+                        fields, grasps, part_valid)
+
+
+def infer_arrays(
+    config: EngineConfig,
+    task_arrays: EngineArrays,
+    featurizer_params: Any,
+    rgb: Array,
+    depth: Float[Array, "H W"],
+    intrinsics_arrays: camera.CameraIntrinsics,
+    key: PRNGKeyArray,
+    masks: Proposals | Bool[Array, "Q H W"] | None = None,
+) -> EngineOutput:
+    """The whole scene → grasps path as a pure function of arrays (paper Fig. 1, sections 5–6).
+
+    config: static (hashable; close over it or pass it as a static argument); its ``featurizer``
+    supplies ``apply``. task_arrays: :attr:`Engine.arrays`. rgb (H, W, 3) uint8; depth (H, W)
+    metres (0 or NaN missing); intrinsics_arrays: ``camera.CameraIntrinsics``; key: a PRNG key
+    (RANSAC and grasp sampling). masks: None (built-in depth proposer), a :class:`Proposals` of
+    ``max_proposals`` slots, or a (Q, H, W) bool array (all slots with a pixel are valid).
+    No host callbacks and no Python checks on values: call it inside your own ``jax.jit`` or
+    ``jax.vmap``; :class:`Engine` validates user input before calling it.
+    """
+    if config.featurizer is None:
+        raise InputError("EngineConfig.featurizer is not set: build the config with "
+                         "EngineConfig.for_featurizer(featurizer) or use Engine")
+    if masks is not None and not isinstance(masks, Proposals):
+        masks = jnp.asarray(masks, bool)
+        area = masks.sum((1, 2)).astype(jnp.float32)
+        masks = Proposals(masks, area > 0, area)
+    return _infer_scene(config, task_arrays, featurizer_params, rgb, depth, intrinsics_arrays, key, masks)
+
+
+# ------------------------------------------------------------------------ building the arrays
+
+
+def _open_store(path: str):
+    from vimex_jax.recognition.store import NegativeStore
+
+    return NegativeStore.open(path)
+
+
+def build_arrays(task, config: EngineConfig, negatives=None) -> tuple[EngineArrays, list]:
+    """Pad ``task`` to ``config`` and choose each object's working set (host side, NumPy).
+
+    negatives: None (open each object's referenced store), one ``DescriptorSource`` for every
+    object, or a dict {object name: source or None}. Returns the arrays and a list of
+    ``(source, start)``, one per concatenated store, to map rows of ``neg_glb`` back to ids.
+    Raises InputError when the task does not fit the config, FileFormatError when a store is
+    missing, MismatchError when a store's descriptors do not match the task's.
+    """
+    from vimex_jax.recognition.topk import appearance_scores
+
+    ta = task.arrays(config.capacity())
+    names = task.object_names()
+    for name in names:
+        if task.objects[name].k > config.max_k:
+            raise InputError(f"object {name!r} has K = {task.objects[name].k} but EngineConfig.max_k is "
+                             f"{config.max_k}; raise max_k")
+    sources: list = []  # (source, start)
+    keyed: dict = {}
+    per_object = []
+    for name in names:
+        obj = task.objects[name]
+        if isinstance(negatives, dict):
+            src = negatives.get(name)
+        elif negatives is not None:
+            src = negatives
+        elif obj.negatives is not None:
+            src = obj.negatives.path
+        else:
+            src = None
+        if isinstance(src, str):
+            ident = ("path", src)
+            if ident not in keyed:
+                try:
+                    keyed[ident] = _open_store(src)
+                except FileNotFoundError as err:
+                    raise FileFormatError(f"object {name!r}: negative store {src} is missing ({err})") from None
+            src = keyed[ident]
+        per_object.append(src)
+        if src is not None and all(s is not src for s, _ in sources):
+            if src.dim != task.dim or src.num_patches != task.num_patches:
+                raise MismatchError(
+                    f"object {name!r}: negatives have D={src.dim}, P={src.num_patches}; the task has "
+                    f"D={task.dim}, P={task.num_patches} (another featurizer)")
+            start = sum(len(s) for s, _ in sources)
+            sources.append((src, start))
+    total = sum(len(s) for s, _ in sources)
+    s_rows = max(total, 1)
+    dtype = jnp.dtype(config.negatives_dtype)
+    d, p = task.dim, task.num_patches
+    neg_glb = np.zeros((s_rows, d), np.float32)
+    for src, start in sources:
+        for c in range(0, len(src), 65536):
+            stop = min(c + 65536, len(src))
+            neg_glb[start + c: start + stop] = np.asarray(src.global_chunk(c, stop), np.float32)
+    o_n, w = ta.object_valid.shape[0], config.working_set
+    candidate = np.zeros((o_n, s_rows), bool)
+    ws_index = np.zeros((o_n, w), np.int32)
+    ws_valid = np.zeros((o_n, w), bool)
+    ws_spatial = np.zeros((o_n, w, p, d), np.float32)
+    for i, (name, src) in enumerate(zip(names, per_object)):
+        if src is None:
+            continue
+        start = next(st for s, st in sources if s is src)
+        obj = task.objects[name]
+        allowed = np.ones(len(src), bool)
+        excluded = np.asarray(obj.excluded, np.int64)
+        allowed[excluded[excluded < len(src)]] = False
+        npos = len(obj.image_names)
+        if npos:
+            score = appearance_scores(obj.glb, src).max(axis=0)
+        else:
+            score = np.zeros(len(src), np.float32)
+        score = np.where(allowed, score, -np.inf)
+        n = min(w, int(allowed.sum()))
+        pick = np.argpartition(-score, n - 1)[:n] if 0 < n < len(score) else np.flatnonzero(allowed)[:n]
+        pick = pick[np.lexsort((pick, -score[pick]))]
+        ws_index[i, :n] = start + pick
+        ws_valid[i, :n] = True
+        if n:
+            ws_spatial[i, :n] = np.asarray(src.spatial(np.sort(pick)), np.float32)[np.argsort(np.argsort(pick))]
+        mask = allowed.copy()
+        mask[pick] = False
+        candidate[i, start: start + len(src)] = mask
+    ws_glb = neg_glb[ws_index] * ws_valid[..., None]
+    arrays = EngineArrays(
+        task=jax.tree.map(jnp.asarray, ta),
+        neg_glb=jnp.asarray(neg_glb, dtype),
+        neg_candidate=jnp.asarray(candidate),
+        ws_index=jnp.asarray(ws_index),
+        ws_glb=jnp.asarray(ws_glb, dtype),
+        ws_spatial=jnp.asarray(ws_spatial, dtype),
+        ws_valid=jnp.asarray(ws_valid),
+    )
+    return arrays, sources
+
+
+# ------------------------------------------------------------------------ the friendly result
+
+
+@dataclasses.dataclass(frozen=True)
+class Neighbour:
+    """One of a decision's nearest neighbours: ``kind`` "positive" / "user negative" /
+    "store negative", ``index`` in its set, ``id`` (image name of a positive or user negative,
+    store id of a store negative), ``distance`` d."""
+
+    kind: str
+    index: int
+    id: Any
+    distance: float
+
+    @property
+    def is_positive(self) -> bool:
+        return self.kind == "positive"
+
+
+@dataclasses.dataclass(frozen=True)
+class Grasp:
+    """One grasp: ``pose`` (4, 4) gripper → camera, ``width`` metres, ``log_weight`` (normalised
+    over the part's particles), ``part`` name, ``routine`` "visible" / "occluded"."""
+
+    pose: np.ndarray
+    width: float
+    log_weight: float
+    part: str
+    routine: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Detection:
+    """One recognised object in a scene, with its explanation, fields and grasps.
+
+    object, object_index: the task object; proposal: the mask slot; mask (H, W) bool.
+    label, rank, k, best_positive, exact, num_uncertain, marginal_error: the decision (section
+    5.1; see :class:`Recognition`); neighbours: its nearest neighbours, nearest first.
+    field: the :class:`ObjectField` (NumPy); part_names; part_prob: {part: (X, Y, Z)};
+    metadata: (X, Y, Z, R) expected metadata (antipodal distance in channel 0).
+    grasps: {part: GraspParticles (NumPy, all particles)}; best_grasps: {part: [Grasp, ...]}
+    heaviest first, only grasps with a finite weight.
+    """
+
+    object: str
+    object_index: int
+    proposal: int
+    mask: np.ndarray
+    label: bool
+    rank: int
+    k: int
+    best_positive: float
+    exact: bool
+    num_uncertain: int
+    marginal_error: float
+    neighbours: list
+    field: ObjectField
+    part_names: list
+    part_prob: dict
+    metadata: np.ndarray
+    grasps: dict
+    best_grasps: dict
+
+
+class EngineResult(list):
+    """The detections of one scene (a list of :class:`Detection`), with the padded
+    :class:`EngineOutput` as ``.output`` (NumPy). Empty when nothing of the task is in view."""
+
+    def __init__(self, detections: Sequence[Detection], output: EngineOutput):
+        super().__init__(detections)
+        self.output = output
+
+
+def _slice(tree, *idx):
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+def _build_result(engine: "Engine", out: EngineOutput) -> EngineResult:
+    out = jax.tree.map(np.asarray, out)
+    task = engine.task
+    names = task.object_names()
+    rec = out.recognition
+    detections = []
+    routines = {0: "visible", 1: "occluded"}
+    for slot in range(out.slot_proposal.shape[0]):
+        if not out.slot_valid[slot]:
+            continue
+        q, o = int(out.slot_proposal[slot]), int(out.slot_object[slot])
+        obj = task.objects[names[o]]
+        neighbours = []
+        for j in np.flatnonzero(rec.nn_valid[q, o]):
+            kind, index = int(rec.nn_kind[q, o, j]), int(rec.nn_index[q, o, j])
+            neighbours.append(Neighbour(KIND_NAMES[kind], index, engine._neighbour_id(o, kind, index),
+                                        float(rec.nn_distance[q, o, j])))
+        field = _slice(out.fields, slot)
+        part_names = list(obj.parts)
+        grasps, best = {}, {}
+        for n, part in enumerate(part_names):
+            g = _slice(out.grasps, slot, n)
+            grasps[part] = g
+            best[part] = [Grasp(g.pose[i], float(g.width[i]), float(g.log_weight[i]), part,
+                                routines.get(int(g.routine[i]), str(int(g.routine[i]))))
+                          for i in g.best if np.isfinite(g.log_weight[i])]
+        detections.append(Detection(
+            object=names[o], object_index=o, proposal=q, mask=out.proposals.masks[q],
+            label=bool(rec.label[q, o]), rank=int(rec.rank[q, o]), k=int(obj.k),
+            best_positive=float(rec.best_positive[q, o]), exact=bool(rec.exact[q, o]),
+            num_uncertain=int(rec.num_uncertain[q, o]), marginal_error=float(rec.marginal_error[q, o]),
+            neighbours=neighbours, field=field, part_names=part_names,
+            part_prob={p: field.part_prob[n] for n, p in enumerate(part_names)},
+            metadata=field.metadata, grasps=grasps, best_grasps=best,
+        ))
+    return EngineResult(detections, out)
+
+
+# ---------------------------------------------------------------------------------- the class
+
+
+def _check_identity(task, featurizer: Featurizer) -> None:
+    from vimex_jax.task import _describe_identity, _identity_diff
+
+    diff = _identity_diff(task.featurizer, featurizer.identity())
+    if diff:
+        raise MismatchError(
+            f"the task was built with featurizer {_describe_identity(task.featurizer)} but the engine was "
+            f"given {_describe_identity(featurizer.identity())} ({diff}); describe the task again with "
+            "this featurizer or pass the one it was built with")
+
+
+class Engine:
+    """A task, a featurizer and a config, compiled into one scene → grasps function.
+
+    ``Engine(task, featurizer, config=None, negatives=None)``: ``config`` defaults to
+    :meth:`EngineConfig.for_featurizer`; its crop and patch grid must be the featurizer's.
+    ``negatives`` overrides the stores the task references (see :func:`build_arrays`).
+    Edits to the task after construction take effect after :meth:`refresh`.
+
+    Raises MismatchError when the task was built with another featurizer (or the config's grid
+    disagrees with it), InputError when the task does not fit the config.
+    """
+
+    def __init__(self, task, featurizer: Featurizer, config: EngineConfig | None = None, negatives=None):
+        if not isinstance(featurizer, Featurizer):
+            raise InputError(f"featurizer must be a vimex_jax Featurizer, got {type(featurizer).__name__}")
+        _check_identity(task, featurizer)
+        config = EngineConfig.for_featurizer(featurizer) if config is None else config
+        grid = (config.crop_size, config.patch_size, config.stride)
+        want = (int(featurizer.image_size), int(featurizer.patch_size), int(featurizer.stride))
+        if grid != want:
+            raise MismatchError(
+                f"EngineConfig (crop_size, patch_size, stride) = {grid} but the featurizer "
+                f"{featurizer.name!r} uses {want}; build the config with EngineConfig.for_featurizer")
+        if config.featurizer is not featurizer:
+            config = dataclasses.replace(config, featurizer=featurizer)
+        self.task = task
+        self.featurizer = featurizer
+        self.config = config
+        self._negatives = negatives
+        self.traces = 0
+        self.refresh()
+
+        def traced(arrays, params, rgb, depth, intr, key, proposals):
+            self.traces += 1  # runs only while tracing: counts compilations
+            return _infer_scene(self.config, arrays, params, rgb, depth, intr, key, proposals)
+
+        self._infer = jax.jit(traced)
+        self._infer_batch = jax.jit(jax.vmap(traced, in_axes=(None, None, 0, 0, 0, 0, 0)))
+
+    def refresh(self) -> None:
+        """Re-read the task (after edits) and the negative stores into :attr:`arrays`."""
+        self.arrays, self._sources = build_arrays(self.task, self.config, self._negatives)
+
+    def _neighbour_id(self, o: int, kind: int, index: int):
+        obj = self.task.objects[self.task.object_names()[o]]
+        if kind == POSITIVE:
+            return obj.image_names[index] if index < len(obj.image_names) else index
+        if kind == USER_NEGATIVE:
+            return obj.negative_names[index] if index < len(obj.negative_names) else index
+        for src, start in self._sources:
+            if start <= index < start + len(src):
+                return int(np.asarray(src.ids)[index - start])
+        return index
+
+    # -- input checks ----------------------------------------------------------------------------
+    def _check_scene(self, rgb, depth, intrinsics):
+        h, w = self.config.image_size
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[-1] != 3:
+            raise InputError(f"rgb must be an (H, W, 3) RGB image, got shape {rgb.shape}")
+        if rgb.dtype != np.uint8:
+            raise InputError(f"rgb must be uint8 (0..255), got dtype {rgb.dtype}")
+        if rgb.shape[:2] != (h, w):
+            raise InputError(f"rgb is {rgb.shape[1]}x{rgb.shape[0]} (width x height) but the engine is "
+                             f"configured for {w}x{h} images (EngineConfig.image_size)")
+        depth = np.asarray(depth)
+        if depth.ndim != 2 or depth.shape != (h, w):
+            raise InputError(f"depth has shape {depth.shape} but the rgb image is {(h, w)}")
+        depth = camera.load_depth(depth)
+        if not np.isfinite(depth).any():
+            raise InputError("depth has no valid pixel (all missing, zero or NaN)")
+        if isinstance(intrinsics, (list, tuple, np.ndarray)) and np.shape(intrinsics) in ((3, 3), (9,)):
+            intr = camera.intrinsics_from(intrinsics, width=w, height=h)
+        else:
+            intr = camera.intrinsics_from(intrinsics)
+        camera.check_image_size(intr, rgb, "rgb")
+        return jnp.asarray(rgb), jnp.asarray(depth), intr
+
+    def _proposals(self, masks):
+        if masks is None:
+            return None
+        if isinstance(masks, Proposals):
+            if masks.masks.shape != (self.config.max_proposals, *self.config.image_size):
+                raise InputError(f"proposals must hold {self.config.max_proposals} masks of "
+                                 f"{self.config.image_size}, got {masks.masks.shape}")
+            return masks
+        return from_sam(masks, self.config.image_size, self.config.max_proposals)
+
+    @staticmethod
+    def _key(key):
+        if key is None:
+            return jax.random.key(0)
+        if isinstance(key, (int, np.integer)):
+            return jax.random.key(int(key))
+        return key
+
+    # -- inference -------------------------------------------------------------------------------
+    def infer_output(self, rgb, depth, intrinsics, masks=None, key=None) -> EngineOutput:
+        """The padded :class:`EngineOutput` of one scene (validated input, compiled once)."""
+        rgb, depth, intr = self._check_scene(rgb, depth, intrinsics)
+        return self._infer(self.arrays, self.featurizer.params, rgb, depth, intr, self._key(key),
+                           self._proposals(masks))
+
+    def infer(self, rgb, depth, intrinsics, masks=None, key=None) -> EngineResult:
+        """Detections of the task's objects in one RGB-D scene, with fields and grasps.
+
+        rgb (H, W, 3) uint8; depth (H, W) metres (float; 0/NaN missing) or uint16 millimetres;
+        intrinsics: anything ``camera.intrinsics_from`` accepts (a 3×3 K uses the image size);
+        masks: None (built-in depth proposer), SAM's list of dicts, a list of (H, W) masks, a
+        (K, H, W) array, or :class:`Proposals`; key: a PRNG key or int seed (default 0).
+        Returns an :class:`EngineResult` (empty list when no task object is in view).
+        Raises InputError for a wrong image shape or dtype, a depth of another shape or with no
+        valid pixel, intrinsics for another image size, malformed masks.
+        """
+        return _build_result(self, self.infer_output(rgb, depth, intrinsics, masks, key))
+
+    def infer_batch(self, rgbs, depths, intrinsics, masks=None, key=None) -> list[EngineResult]:
+        """:meth:`infer` for B scenes of one shape at once (``jax.vmap`` of the pure path).
+
+        rgbs (B, H, W, 3), depths (B, H, W); intrinsics one for all or a list of B; masks None or
+        a list of B per-scene mask sets; key one key (split per scene) or None.
+        """
+        rgbs, depths = list(rgbs), list(depths)
+        b = len(rgbs)
+        if len(depths) != b:
+            raise InputError(f"infer_batch got {b} rgb images but {len(depths)} depth images")
+        if b == 0:
+            return []
+        intrs = list(intrinsics) if isinstance(intrinsics, (list, tuple)) else [intrinsics] * b
+        if len(intrs) != b:
+            raise InputError(f"infer_batch got {b} scenes but {len(intrs)} intrinsics")
+        checked = [self._check_scene(r, d, i) for r, d, i in zip(rgbs, depths, intrs)]
+        if masks is not None and len(masks) != b:
+            raise InputError(f"infer_batch got {b} scenes but {len(masks)} mask sets")
+        props = None if masks is None else [self._proposals(m) for m in masks]
+        stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+        keys = jax.random.split(self._key(key), b)
+        out = self._infer_batch(self.arrays, self.featurizer.params, stack([c[0] for c in checked]),
+                                stack([c[1] for c in checked]), stack([c[2] for c in checked]), keys,
+                                None if props is None else stack(props))
+        return [_build_result(self, _slice(out, i)) for i in range(b)]
+
+    def cache_size(self) -> int:
+        """Compiled variants of the single-scene function (1 after any number of same-shape scenes)."""
+        return self._infer._cache_size()
