@@ -43,7 +43,7 @@ from vimex_jax.features.base import Featurizer
 from vimex_jax.fields import FieldConfig, ObjectField, object_field
 from vimex_jax.geometry import camera, voxels
 from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps
-from vimex_jax.proposals import DepthProposerConfig, Proposals, _propose, from_sam
+from vimex_jax.proposals import DepthProposerConfig, Proposals, propose_masks, from_sam
 from vimex_jax.recognition.distance import SinkhornConfig, d_ot, transport_bound
 
 # Kinds of neighbour in a decision's explanation.
@@ -365,7 +365,7 @@ def _collision_points(config: EngineConfig, points: camera.PointImage, mask, gri
 def stage_proposals(config: EngineConfig, rgb, depth, intr, key) -> tuple[camera.PointImage, Proposals]:
     """Back-projection and the built-in depth proposals of one scene."""
     points = camera.backproject(depth.astype(jnp.float32), intr)
-    return points, _propose(config.proposer, rgb, points.points, points.valid, key)
+    return points, propose_masks(config.proposer, rgb, points.points, points.valid, key)
 
 
 def stage_describe(config: EngineConfig, params, rgb, proposals: Proposals):
@@ -708,13 +708,13 @@ def _build_result(engine: "Engine", out: EngineOutput) -> EngineResult:
 
 
 def _check_identity(task, featurizer: Featurizer) -> None:
-    from vimex_jax.task import _describe_identity, _identity_diff
+    from vimex_jax.task import describe_identity, identity_diff
 
-    diff = _identity_diff(task.featurizer, featurizer.identity())
+    diff = identity_diff(task.featurizer, featurizer.identity())
     if diff:
         raise MismatchError(
-            f"the task was built with featurizer {_describe_identity(task.featurizer)} but the engine was "
-            f"given {_describe_identity(featurizer.identity())} ({diff}); describe the task again with "
+            f"the task was built with featurizer {describe_identity(task.featurizer)} but the engine was "
+            f"given {describe_identity(featurizer.identity())} ({diff}); describe the task again with "
             "this featurizer or pass the one it was built with")
 
 

@@ -142,7 +142,8 @@ def connected_components(links_right: Bool[Array, "h w"], links_down: Bool[Array
     return jnp.where(active, labels, -1)
 
 
-def _propose(config: DepthProposerConfig, rgb, points, valid, key) -> Proposals:
+def propose_masks(config: DepthProposerConfig, rgb, points, valid, key) -> Proposals:
+    """The depth proposer as a pure function (see the module docstring); jit-able, config static."""
     f = config.downsample
     h, w = valid.shape
     hs, ws = h // f, w // f
@@ -202,13 +203,13 @@ class DepthProposer:
         return self.config.max_proposals
 
     def propose(self, rgb, points, valid, key) -> Proposals:
-        return _propose(self.config, rgb, points, valid, key)
+        return propose_masks(self.config, rgb, points, valid, key)
 
     def __call__(self, rgb, points, valid, key) -> Proposals:
         return _jit_propose(self.config, rgb, points, valid, key)
 
 
-_jit_propose = jax.jit(_propose, static_argnums=0)
+_jit_propose = jax.jit(propose_masks, static_argnums=0)
 
 
 def from_sam(

@@ -214,11 +214,11 @@ class TaskDescription:
         del self.objects[self._object(name).name]
 
     def _check_negatives(self, name: str, ref: NegativeRef | None) -> None:
-        if ref is not None and _identity_diff(ref.featurizer, self.featurizer):
+        if ref is not None and identity_diff(ref.featurizer, self.featurizer):
             raise MismatchError(
                 f"object {name!r}: negative store {ref.path} was built with featurizer "
-                f"{_describe_identity(ref.featurizer)} but the task uses {_describe_identity(self.featurizer)} "
-                f"({_identity_diff(ref.featurizer, self.featurizer)})"
+                f"{describe_identity(ref.featurizer)} but the task uses {describe_identity(self.featurizer)} "
+                f"({identity_diff(ref.featurizer, self.featurizer)})"
             )
 
     def set_negatives(self, name: str, ref: NegativeRef | None) -> None:
@@ -413,7 +413,7 @@ class TaskDescription:
         f = self.featurizer
         lines = [
             f"format version {self.format_version}",
-            f"featurizer {_describe_identity(f)}, descriptor size {self.dim}, grid {f['grid'][0]}x{f['grid'][1]}",
+            f"featurizer {describe_identity(f)}, descriptor size {self.dim}, grid {f['grid'][0]}x{f['grid'][1]}",
             f"c_mean {self.c_mean:.6f}",
             f"{len(self.objects)} object(s)",
         ]
@@ -555,14 +555,14 @@ class TaskDescription:
         if expect_featurizer is not None:
             if int(saved.get("dim", -1)) != int(expect_featurizer.get("dim", -2)):
                 raise MismatchError(
-                    f"{path}: descriptor size {saved.get('dim')} (featurizer {_describe_identity(saved)}) but the "
-                    f"current featurizer {_describe_identity(expect_featurizer)} gives {expect_featurizer.get('dim')}"
+                    f"{path}: descriptor size {saved.get('dim')} (featurizer {describe_identity(saved)}) but the "
+                    f"current featurizer {describe_identity(expect_featurizer)} gives {expect_featurizer.get('dim')}"
                 )
-            diff = _identity_diff(saved, expect_featurizer)
+            diff = identity_diff(saved, expect_featurizer)
             if diff:
                 raise MismatchError(
-                    f"{path}: built with featurizer {_describe_identity(saved)}, current is "
-                    f"{_describe_identity(expect_featurizer)} ({diff})"
+                    f"{path}: built with featurizer {describe_identity(saved)}, current is "
+                    f"{describe_identity(expect_featurizer)} ({diff})"
                 )
         flat = _read_arrays(path, manifest)
         try:
@@ -595,11 +595,12 @@ class TaskDescription:
 _IDENTITY_KEYS = ("name", "dim", "patch_size", "stride", "image_size", "grid")
 
 
-def _describe_identity(ident: dict) -> str:
+def describe_identity(ident: dict) -> str:
+    """A featurizer identity in one readable phrase, for error messages."""
     return f"{ident.get('name')!r} (dim {ident.get('dim')}, stride {ident.get('stride')}, image size {ident.get('image_size')})"
 
 
-def _identity_diff(a: dict, b: dict) -> str:
+def identity_diff(a: dict, b: dict) -> str:
     """'' when two featurizer identities agree, else which keys differ and how."""
     keys = sorted(set(a) | set(b), key=lambda k: (_IDENTITY_KEYS.index(k) if k in _IDENTITY_KEYS else 99, k))
     diffs = [f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in keys if _norm(a.get(k)) != _norm(b.get(k))]

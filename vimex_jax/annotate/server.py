@@ -254,9 +254,9 @@ class Workspace:
             self._featurizer = make_featurizer(f["name"], weights=self._weights, stride=int(f["stride"]),
                                                image_size=int(f["image_size"]))
         from vimex_jax.errors import MismatchError
-        from vimex_jax.task import _identity_diff
+        from vimex_jax.task import identity_diff
 
-        diff = _identity_diff(self._featurizer.identity(), self.task.featurizer)
+        diff = identity_diff(self._featurizer.identity(), self.task.featurizer)
         if diff:
             raise MismatchError(f"{self.task_path}: built with another featurizer than the one given ({diff})")
         return self._featurizer

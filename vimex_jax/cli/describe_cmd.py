@@ -125,7 +125,7 @@ def build(args) -> None:
     from vimex_jax import io, scribbles
     from vimex_jax.errors import InputError, MismatchError
     from vimex_jax.features.registry import make_featurizer
-    from vimex_jax.task import NegativeRef, TaskDescription, _identity_diff
+    from vimex_jax.task import NegativeRef, TaskDescription, identity_diff
 
     images_dir = Path(args.images)
     if not images_dir.is_dir():
@@ -141,7 +141,7 @@ def build(args) -> None:
         from vimex_jax.recognition.store import NegativeStore
 
         store = NegativeStore.open(args.negatives)
-        diff = _identity_diff(store.featurizer_identity, identity)
+        diff = identity_diff(store.featurizer_identity, identity)
         if diff:
             raise MismatchError(f"--negatives {args.negatives}: store was built with another featurizer ({diff})")
         stats = store.stats
