@@ -1,0 +1,189 @@
+"""Affordance benchmark (paper section 7): grasp a named part, end to end, on synthetic scenes.
+
+Protocol (``sim.benchmark_scenes``): 3 categories (mug, pan, drill) x 4 poses x 2 parts of the
+category's first instance, plus the same for its second instance. The task is described from
+the FIRST instance only (5 exemplar views, scribbles from its part labels, memory from its
+mesh), with the weight-free classical featurizer and a small store of background negatives;
+the three categories are three objects of one task. For each case the engine runs on the
+scene, the detection that covers the object (IoU >= 0.5) with the right category is taken, and
+its best grasp of the asked part is judged by the referee (``sim.GraspEvaluator``):
+antipodal, collision-free, on the part; success = all three. The paper reports 12/12.
+
+Failures are attributed to the first stage that failed: recognition (no correct detection),
+no grasp (no particle with finite weight), then antipodal / collision / off-part.
+
+    python benchmarks/grasp_sim.py                 # 48 cases at 640x480
+    python benchmarks/grasp_sim.py --quick         # first instances only, 2 poses
+    python benchmarks/grasp_sim.py --out /tmp/g    # pictures elsewhere
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))
+
+import numpy as np  # noqa: E402
+
+from _common import RESULTS, markdown_table, write_json  # noqa: E402
+
+
+def first_failure(recognised: bool, found: bool, antipodal: bool, collision_free: bool, on_part: bool) -> str:
+    if not recognised:
+        return "recognition"
+    if not found:
+        return "no grasp"
+    if not antipodal:
+        return "not antipodal"
+    if not collision_free:
+        return "collision"
+    if not on_part:
+        return "off part"
+    return ""
+
+
+def scene_picture(case, det, intrinsics, top: int = 3):
+    """RGB with the asked part's best grasps drawn, beside the part's field heatmap."""
+    from vimex_jax import visualize
+
+    rgb = case.scene.rgb
+    if det is None:
+        return visualize.side_by_side(rgb, visualize.part_heatmap(rgb, np.full(rgb.shape[:2], np.nan), title="not recognised"))
+    best = det.best_grasps.get(case.part_name, [])[:top]
+    drawn = visualize.draw_grasps(rgb, np.stack([g.pose for g in best]) if best else np.zeros((0, 4, 4)),
+                                  [g.width for g in best], intrinsics)
+    grid = det.field.grid
+    prob = visualize.part_probability_image(det.part_prob[case.part_name], np.asarray(grid.origin),
+                                            np.asarray(grid.voxel_size), case.scene.depth, intrinsics, det.mask)
+    return visualize.side_by_side(drawn, visualize.part_heatmap(rgb, prob, title=f"p[{case.part_name}]"))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="first instances only, 2 poses (12 cases)")
+    ap.add_argument("--poses", type=int, default=None, help="poses per instance (default 4, quick 2)")
+    ap.add_argument("--no-second-instance", action="store_true", help="skip the second instances")
+    ap.add_argument("--particles", type=int, default=1024, help="grasp particles per part (default 1024)")
+    ap.add_argument("--seed", type=int, default=0, help="benchmark and exemplar seed (default 0)")
+    ap.add_argument("--out", default=os.path.join(RESULTS, "grasp_sim"), help="folder for the per-scene pictures")
+    ap.add_argument("--grasp", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a GraspConfig number, e.g. --grasp mass_weight=4 (repeatable)")
+    ap.add_argument("--name", default="grasp_sim", help="results file stem (default grasp_sim)")
+    args = ap.parse_args(argv)
+
+    from tqdm import tqdm
+
+    from vimex_jax import demo, visualize
+    from vimex_jax.engine import Engine
+    from vimex_jax.features.registry import make_featurizer
+    from vimex_jax.sim import CATALOG, GraspEvaluator, benchmark_scenes
+
+    poses = args.poses or (2 if args.quick else 4)
+    second = not (args.quick or args.no_second_instance)
+    instances = tuple(names[0] for names in CATALOG.values())
+    config = demo.DemoConfig(instances=instances, negative_instances=(), backgrounds=24,
+                             particles=args.particles, max_proposals=4, seed=args.seed)
+    intrinsics = config.intrinsics.to_camera()
+    featurizer = make_featurizer("classical")
+    t0 = time.perf_counter()
+    described = demo.build_task(featurizer, config)
+    t_describe = time.perf_counter() - t0
+    import dataclasses
+
+    from vimex_jax.grasp import GraspConfig
+
+    grasp = GraspConfig(num_particles=config.particles, top_k=min(16, config.particles))
+    try:
+        grasp = dataclasses.replace(grasp, **{k: float(v) for k, v in (o.split("=", 1) for o in args.grasp)})
+    except (ValueError, TypeError) as err:
+        ap.error(f"--grasp takes FIELD=VALUE with a GraspConfig number field ({err})")
+    engine = Engine(described.task, featurizer, demo.engine_config(featurizer, config, len(instances), grasp=grasp))
+
+    os.makedirs(args.out, exist_ok=True)
+    rows, cases_doc, infer_times = [], [], []
+    cache: dict[int, tuple] = {}
+    cases = list(benchmark_scenes(args.seed, poses=poses, second_instance=second, intrinsics=config.intrinsics))
+    for case in tqdm(cases, desc="cases", unit="case", file=sys.stderr, disable=None):
+        key = id(case.scene)
+        if key not in cache:
+            t1 = time.perf_counter()
+            result = engine.infer(case.scene.rgb, case.scene.depth, intrinsics, key=args.seed)
+            infer_times.append(time.perf_counter() - t1)
+            cache.clear()
+            cache[key] = (result, demo.match_detections(case.scene, result), GraspEvaluator(case.scene))
+        result, matches, referee = cache[key]
+        det = next((d for d, gt in zip(result, matches) if gt == case.target_object and d.object == case.category), None)
+        best = det.best_grasps.get(case.part_name, []) if det is not None else []
+        verdict = dict(antipodal=False, collision_free=False, on_part=False, success=False)
+        if best:
+            g = best[0]
+            e = referee.evaluate(np.asarray(g.pose)[None], np.asarray([np.clip(g.width, 1e-4, referee.gripper.max_opening)]),
+                                 case.target_object, case.part_name)
+            verdict = {k: bool(getattr(e, k)[0]) for k in verdict}
+        labels = [d.object for d in result]
+        failure = first_failure(det is not None, bool(best), verdict["antipodal"], verdict["collision_free"], verdict["on_part"])
+        second_inst = case.instance != case.annotated_instance
+        stem = f"{case.instance}_pose{case.pose_index}_{case.part_name}"
+        visualize.write_png(os.path.join(args.out, f"{stem}.png"), scene_picture(case, det, intrinsics))
+        rows.append([case.category, case.instance, case.pose_index, case.part_name, "yes" if det is not None else "no",
+                     *("yes" if verdict[k] else "no" for k in ("antipodal", "collision_free", "on_part", "success")),
+                     failure or "-"])
+        cases_doc.append({"category": case.category, "instance": case.instance, "second_instance": second_inst,
+                          "pose": case.pose_index, "part": case.part_name, "recognised": det is not None,
+                          "detections": labels, "exact": bool(det.exact) if det is not None else None,
+                          **verdict, "failure": failure or None,
+                          "best_grasp": None if not best else {"pose": np.asarray(best[0].pose).tolist(),
+                                                               "width": float(best[0].width),
+                                                               "routine": best[0].routine,
+                                                               "log_weight": float(best[0].log_weight)},
+                          "picture": f"{stem}.png"})
+
+    def rate(sel):
+        n = len(sel)
+        return (sum(c["success"] for c in sel) / n if n else float("nan")), n
+
+    first_rate, n1 = rate([c for c in cases_doc if not c["second_instance"]])
+    second_rate, n2 = rate([c for c in cases_doc if c["second_instance"]])
+    all_rate, n = rate(cases_doc)
+    causes = {}
+    for c in cases_doc:
+        if c["failure"]:
+            causes[c["failure"]] = causes.get(c["failure"], 0) + 1
+    headers = ["category", "instance", "pose", "part", "recognised", "antipodal", "collision-free", "on-part",
+               "success", "first failure"]
+    table = markdown_table(headers, rows)
+    summary = markdown_table(["set", "cases", "success rate"], [
+        ["first instance (annotated)", n1, f"{100 * first_rate:.1f} %"],
+        ["second instance", n2, f"{100 * second_rate:.1f} %" if n2 else "-"],
+        ["all", n, f"{100 * all_rate:.1f} %"],
+    ])
+    med = float(np.median(infer_times[1:])) if len(infer_times) > 1 else float("nan")
+    print(table)
+    print()
+    print(summary)
+    print()
+    print("failures by first failing stage: " + (", ".join(f"{k} {v}" for k, v in sorted(causes.items())) or "none"))
+    print(f"describe {t_describe:.1f} s; engine per scene: first (compile) {infer_times[0]:.1f} s, then median {med:.2f} s")
+    print(f"pictures in {args.out}")
+    md_path = os.path.join(RESULTS, f"{args.name}.md")
+    with open(md_path, "w") as f:
+        f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n" + table + "\n")
+    path = write_json(args.name, {
+        "config": {"grasp_overrides": args.grasp, "poses": poses, "second_instance": second, "particles": args.particles, "seed": args.seed,
+                   "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
+        "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
+        "failures": causes,
+        "seconds": {"describe": t_describe, "first_scene": infer_times[0], "median_scene": med},
+        "cases": cases_doc,
+    })
+    print(f"wrote {path} and {md_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

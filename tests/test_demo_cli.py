@@ -1,0 +1,124 @@
+"""`vimex demo --quick` end to end through the entry point: files exist and hold what the engine returned."""
+
+import contextlib
+import io
+import json
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+
+from vimex_jax import outputs
+from vimex_jax.cli import main
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    """One quick demo scene; every Engine.infer result is recorded for the checks below."""
+    from vimex_jax import engine
+
+    out = tmp_path_factory.mktemp("demo")
+    results = []
+    original = engine.Engine.infer
+
+    def recording(self, *args, **kwargs):
+        r = original(self, *args, **kwargs)
+        results.append(r)
+        return r
+
+    engine.Engine.infer = recording
+    stdout = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(stdout):
+            rc = main(["demo", "--quick", "--scenes", "1", "--seed", "1", "--out", str(out)])
+    finally:
+        engine.Engine.infer = original
+    return rc, out, results, stdout.getvalue()
+
+
+def test_demo_writes_everything_and_reports(demo_run):
+    rc, out, results, text = demo_run
+    assert rc == 0
+    assert len(results) == 1
+    for name in ("task/manifest.json", "negatives.store", "scene0_detections.png", "scene0_grasps.png",
+                 "scene0_grasps.json", "scene0_graspnet.npy", "scene0_scene.ply", "summary.json"):
+        assert (out / name).exists(), name
+    assert "grasp success:" in text and "scene 0:" in text
+    summary = json.loads((out / "summary.json").read_text())
+    graded = summary["scenes"][0]["grasps"]
+    ok = sum(g["success"] for g in graded)
+    assert f"grasp success: {ok}/{len(graded)}" in text
+    for g in graded:
+        assert g["success"] == (g["antipodal"] and g["collision_free"] and g["on_part"])
+    assert [d["object"] for d in summary["scenes"][0]["detections"]] == [d.object for d in results[0]]
+
+
+def test_demo_pictures_are_images_of_the_scene(demo_run):
+    _, out, results, _ = demo_run
+    det = cv2.imread(str(out / "scene0_detections.png"))
+    grasps = cv2.imread(str(out / "scene0_grasps.png"))
+    assert grasps.shape == (240, 320, 3)
+    assert det.shape[0] >= 240 and det.shape[1] >= 320
+    for i, d in enumerate(results[0]):
+        for part in d.part_names:
+            img = cv2.imread(str(out / f"scene0_{i}_{d.object}_{part}_field.png"))
+            assert img is not None and img.shape == (240, 320, 3)
+
+
+def test_demo_grasp_files_match_the_returned_grasps(demo_run):
+    _, out, results, _ = demo_run
+    want = outputs.records_from_result(results[0], top=5)
+    got = outputs.read_grasps_json(out / "scene0_grasps.json")
+    assert len(got) == len(want)
+    for a, b in zip(want, got):
+        np.testing.assert_allclose(b.pose, a.pose, atol=1e-6)
+        assert (b.width, b.part, b.routine, b.object, b.detection) == pytest.approx(
+            (a.width, a.part, a.routine, a.object, a.detection))
+        assert b.log_weight == pytest.approx(a.log_weight)
+    for d in results[0]:  # the JSON holds each part's heaviest grasps, heaviest first
+        for part in d.part_names:
+            mine = [g for g in got if g.object == d.object and g.part == part and g.detection == results[0].index(d)]
+            best = d.best_grasps[part][: len(mine)]
+            np.testing.assert_allclose([g.log_weight for g in mine], [g.log_weight for g in best], atol=1e-6)
+    arr = np.load(out / "scene0_graspnet.npy")
+    assert arr.shape == (len(got), 17)
+    back = outputs.from_graspnet(arr)
+    np.testing.assert_allclose(back.poses, np.stack([g.pose for g in got]) if got else np.zeros((0, 4, 4)), atol=1e-9)
+    np.testing.assert_allclose(back.widths, [g.width for g in got])
+    np.testing.assert_array_equal(back.object_ids, [g.detection for g in got])
+    mesh = o3d.io.read_triangle_mesh(str(out / "scene0_scene.ply"))
+    assert len(mesh.triangles) == 36 * len(got)
+
+
+def test_demo_saved_task_loads_with_its_store(demo_run):
+    from vimex_jax.recognition.store import NegativeStore
+    from vimex_jax.task import TaskDescription
+
+    _, out, _, _ = demo_run
+    task = TaskDescription.load(out / "task")
+    assert task.object_names() == ["mug", "drill"]
+    store = NegativeStore.open(out / "negatives.store")
+    assert all(o.negatives.count == len(store) for o in task.objects.values())
+    assert {p for o in task.objects.values() for p in o.parts} == {"body", "handle", "top"}
+
+
+def test_demo_rejects_a_bad_scene_count(capsys):
+    assert main(["demo", "--scenes", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["vimex demo: error: --scenes must be >= 1, got 0"]
+
+
+def test_bench_lists_and_refuses_unknown_names(capsys, tmp_path, monkeypatch):
+    assert main(["bench", "--list"]) == 0
+    listed = capsys.readouterr().out
+    assert "grasp_sim" in listed and "Affordance benchmark" in listed
+    assert main(["bench", "no_such_bench"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no benchmark 'no_such_bench'" in err[0]
+    (tmp_path / "echo.py").write_text('"""Exits with its argument."""\nimport sys\nsys.exit(int(sys.argv[1]))\n')
+    monkeypatch.setenv("VIMEX_BENCHMARKS", str(tmp_path))
+    assert main(["bench", "echo", "3"]) == 3
+    monkeypatch.setenv("VIMEX_BENCHMARKS", str(tmp_path / "gone"))
+    assert main(["bench", "--list"]) == 2
+    assert "VIMEX_BENCHMARKS" in capsys.readouterr().err
