@@ -1,5 +1,7 @@
 """OT distance: equal to POT, vmap equal to a loop, zero weights ignored, bounds hold."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -133,9 +135,54 @@ def test_bounds_hold_and_row_bound_matches_formula(sets):
 def test_bad_inputs_raise_input_error():
     with pytest.raises(InputError, match="epsilon"):
         dist.SinkhornConfig(epsilon=0.0)
+    with pytest.raises(InputError, match="backend"):
+        dist.SinkhornConfig(backend="pot")
     with pytest.raises(InputError, match="spatial"):
         dist.check_descriptors("positives", np.ones((2, 4)), np.ones((2, 4)))
     with pytest.raises(InputError, match="NaN"):
         dist.check_descriptors("positives", np.full((1, 4), np.nan), np.ones((1, 3, 4)))
     with pytest.raises(InputError, match="all-zero"):
         dist.check_descriptors("negatives", np.ones((1, 4)), np.ones((1, 3, 4)), np.zeros((1, 3)))
+
+
+def test_defaults_converge_on_high_contrast_sets():
+    """Tight clusters (within-cluster cosine ~0.9) in unequal proportions, half of them unshared:
+    plain Sinkhorn at 200 iterations stays above the 1e-3 search slack here; the defaults
+    (300 iterations, momentum 1.7) must reach it and POT's cost."""
+    rng = np.random.default_rng(7)
+    centres = unit(rng.normal(size=(8, 64)))
+    z1 = clustered_set(rng, 256, 64, centres[:4], noise=0.3)
+    z2 = np.stack([clustered_set(rng, 256, 64, centres[rng.choice(8, 4, replace=False)], noise=0.3)
+                   for _ in range(4)])
+    w1, w2 = np.ones(256, np.float32), np.ones((4, 256), np.float32)
+    r = dist.transport_one_to_many(z1, w1, z2, w2)
+    plain_cfg = dist.SinkhornConfig(momentum=1.0, iterations=200)
+    plain = dist.transport_one_to_many(z1, w1, z2, w2, config=plain_cfg)
+    assert float(np.max(plain.marginal_error)) > 1e-3  # the case is hard
+    assert float(np.max(r.marginal_error)) <= 1e-3 and bool(np.all(r.converged))
+    for c in range(4):
+        ref = pot_cost(z1, z2[c], 0.02)
+        assert abs(float(r.cost[c]) - ref) <= 1e-3 * abs(ref)
+
+
+def test_kernel_backend_equals_ott_backend(sets):
+    z1, z2 = jnp.asarray(sets[0]), jnp.asarray(sets[3])
+    w1 = np.ones(len(sets[0]), np.float32)
+    w1[:3] = 0
+    ours = d_ot(z1, z2, w1, config=TIGHT)
+    # ott from its zero start with momentum 1.7 stalls near 5e-5 here; plain is its reference.
+    ott_cfg = dist.SinkhornConfig(iterations=3000, momentum=1.0, backend="ott")
+    ref = d_ot(z1, z2, w1, config=ott_cfg)
+    np.testing.assert_allclose(float(ours.cost), float(ref.cost), rtol=1e-5)
+    assert bool(ours.converged) and bool(ref.converged)
+
+
+def test_pairs_at_once_does_not_change_results(sets):
+    rng = np.random.default_rng(8)
+    z2 = np.stack([sets[0], sets[2], sets[0][::-1]])
+    w2 = rng.uniform(0.1, 1.0, (3, 24)).astype(np.float32)
+    w1 = np.ones(len(sets[1]), np.float32)
+    one = dist.transport_one_to_many(sets[1], w1, z2, w2, config=TIGHT)
+    three = dist.transport_one_to_many(sets[1], w1, z2, w2,
+                                       config=dataclasses.replace(TIGHT, pairs_at_once=3))
+    np.testing.assert_allclose(np.asarray(three.cost), np.asarray(one.cost), rtol=1e-5)

@@ -5,8 +5,10 @@
   between the marginal weights of the two descriptor sets (uniform over all patches by default),
 - combined ``d = -d_ac * d_ot = max(0, g1·g2) * d_ot`` in [-1, 1].
 
-Sinkhorn comes from ott-jax. Every function here is written for one pair; the batched versions
-at the bottom are ``jax.vmap`` of it, jitted once per (config, shapes).
+Sinkhorn runs in kernels/sinkhorn.py by default (held equal to ott-jax there; ott-jax stays
+selectable with ``SinkhornConfig(backend="ott")``). Every function here is written for one pair;
+the batched versions at the bottom map it over pairs (``SinkhornConfig.pairs_at_once``), jitted
+once per (config, shapes).
 
 Padding and foreground-only matching enter as zero marginal weights: a row of weight 0 receives
 no mass, so garbage in padded rows changes nothing.
@@ -27,6 +29,7 @@ from ott.problems.linear import linear_problem
 from ott.solvers.linear import acceleration, sinkhorn
 
 from vimex_jax.errors import InputError
+from vimex_jax.kernels.sinkhorn import sinkhorn_kernel  # kernels/, installed as vimex_jax.kernels
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,26 +40,45 @@ class SinkhornConfig:
                 value has the same meaning for every pair; ott's default *relative* epsilon
                 (a fraction of the mean cost) would be ill-defined here because the mean cosine
                 can be ~0 or negative. 0.02 is 1 % of the cost range: the plan is close to the
-                unregularised one (entropy bias on <P,C> below ~1e-2 on DINOv2-like sets)
-                while Sinkhorn still converges in tens to a few hundred iterations.
-    iterations: fixed number of Sinkhorn iterations (min == max, so ott runs a ``lax.scan``
-                and ``vmap`` over candidates has no data-dependent trip count). 200 brings
-                clustered (DINOv2-like) sets at epsilon 0.02 to ~1e-4 marginal error and
-                ~1e-4 relative cost error; random high-dimensional sets need far fewer.
-    threshold:  marginal error (ott's L1 norm of the row-marginal violation) below which a
-                solve is reported ``converged``. It does not stop the loop.
-    lse_mode:   log-domain updates (stable for any epsilon). ``False`` uses kernel scaling,
-                faster but may underflow when ``cost range / epsilon`` exceeds ~80 in float32.
+                unregularised one (entropy bias on <P,C> below ~1e-2 on DINOv2-like sets).
+    iterations: fixed number of Sinkhorn iterations (no data-dependent trip count, so ``vmap``
+                and ``lax.map`` over candidates compile to one loop).
     momentum:   over-relaxation of the dual updates (ott ``acceleration.Momentum``); 1.0 is
-                plain Sinkhorn-Knopp as in the paper and POT; ~1.5 reaches the same accuracy
-                in about half the iterations on clustered sets.
+                plain Sinkhorn-Knopp as in the paper and POT.
+    threshold:  marginal error (L1, rows + columns) below which a solve is reported
+                ``converged``. It does not stop the loop.
+    backend:    "kernel" (default): kernels/sinkhorn.py, kernel-mode scaling in float32 started
+                from the c-transform potentials and re-stabilised on the fly, ~10x faster than
+                ott-jax here and held equal to it by tests/test_kernels_sinkhorn.py; "ott":
+                ott-jax's ``Sinkhorn`` (the reference).
+    pairs_at_once: pairs solved together by the batched entry points (``lax.map`` with this
+                batch size; 1 = one pair after the other). 1 is fastest on CPUs (1.7x over
+                vmapping 16 pairs at 961x961: one 3.7 MB kernel stays in cache for all its
+                iterations); on a GPU set it to the chunk size to run the chunk as one vmap.
+    lse_mode:   ott backend only: log-domain updates (stable for any epsilon); ``False`` is
+                ott's kernel mode, which rebuilds exp(-C/eps) in every matvec and overflows
+                float32 for epsilon below 1/88 ~ 0.0114 on costs in [-1, 1].
+
+    Defaults (300 iterations, momentum 1.7, epsilon 0.02), measured on unit descriptors: on
+    D=768, P=256 and 961, six pairs per case, random sets converge in < 25 iterations (marginal
+    error ~1e-7) and clustered sets (2-32 centres, within-cluster cosine 0.3-0.96, Dirichlet
+    proportions, centres partly unshared) reach marginal error <= 1.1e-5 at 150 iterations and
+    <= 8.2e-6 at 200. The harder D=64 case of tests/test_distance.py needs more (1.9e-3 at 200,
+    1.2e-6 at 300), hence 300. For comparison on the D=768 sets at 200 iterations: plain
+    Sinkhorn (momentum 1.0) left up to 4e-2, momentum 1.5 up to 1.7e-2. Momentum 1.8 and 1.9
+    diverge on low-contrast sets (error ~2 at 150 iterations), so 1.7 is the largest safe value
+    found. A solve that still misses the slack is reported (``converged`` False, and the search's
+    ``Decision.exact``), never silently accepted. Cost: ~0.3 ms per iteration per 961x961 pair
+    and ~0.02 ms per 256x256 pair on the 2-core CPU, besides the cost-matrix matmul.
     """
 
     epsilon: float = 0.02
-    iterations: int = 200
+    iterations: int = 300
     threshold: float = 1e-3
     lse_mode: bool = True
-    momentum: float = 1.0
+    momentum: float = 1.7
+    backend: str = "kernel"
+    pairs_at_once: int = 1
 
     def __post_init__(self):
         if not self.epsilon > 0:
@@ -65,6 +87,11 @@ class SinkhornConfig:
             raise InputError(f"SinkhornConfig.iterations must be >= 1, got {self.iterations}")
         if not 0.0 < self.momentum < 2.0:
             raise InputError(f"SinkhornConfig.momentum must be in (0, 2), got {self.momentum}")
+        if self.backend not in ("kernel", "ott"):
+            raise InputError(
+                f"SinkhornConfig.backend must be 'kernel' or 'ott', got {self.backend!r}")
+        if self.pairs_at_once < 1:
+            raise InputError(f"SinkhornConfig.pairs_at_once must be >= 1, got {self.pairs_at_once}")
 
     def solver(self) -> sinkhorn.Sinkhorn:
         """The ott-jax solver for this config (error checked once, after the last iteration)."""
@@ -84,8 +111,9 @@ class OTResult(NamedTuple):
     """Result of one entropic transport solve.
 
     cost:            <P, C>, the transport cost without the entropy term.
-    converged:       ott's flag: final marginal error below ``config.threshold``, no NaN.
-    marginal_error:  |P1 - a|_1 + |P^T1 - b|_1 of the returned plan.
+    converged:       final marginal error below ``config.threshold`` and the cost finite.
+    marginal_error:  |P1 - a|_1 + |P^T1 - b|_1 of the returned plan; +inf when the solve
+                     produced a non-finite value, so a maximum over solves never hides it.
     """
 
     cost: Float[Array, ""]
@@ -136,11 +164,16 @@ def d_ot(
     c = cost_matrix(z1, z2)
     a = _weights(w1, z1.shape[0], c.dtype)
     b = _weights(w2, z2.shape[0], c.dtype)
-    geom = geometry.Geometry(cost_matrix=c, epsilon=config.epsilon)
-    out = config.solver()(linear_problem.LinearProblem(geom, a=a, b=b))
-    p = out.matrix
-    err = jnp.sum(jnp.abs(p.sum(1) - a)) + jnp.sum(jnp.abs(p.sum(0) - b))
-    return OTResult(jnp.sum(p * c), out.converged, err)
+    if config.backend == "kernel":
+        out = sinkhorn_kernel(c, a, b, config.epsilon, config.iterations, config.momentum)
+        cost, err = out.cost, out.marginal_error
+    else:
+        geom = geometry.Geometry(cost_matrix=c, epsilon=config.epsilon)
+        p = config.solver()(linear_problem.LinearProblem(geom, a=a, b=b)).matrix
+        cost = jnp.sum(p * c)
+        err = jnp.sum(jnp.abs(p.sum(1) - a)) + jnp.sum(jnp.abs(p.sum(0) - b))
+        err = jnp.where(jnp.isfinite(err) & jnp.isfinite(cost), err, jnp.inf)
+    return OTResult(cost, err <= config.threshold, err)
 
 
 def distance(
@@ -196,6 +229,12 @@ def distance_bound(
 # -- batched entry points ----------------------------------------------------------------------
 
 
+def _map_pairs(fn, config: SinkhornConfig, *xs):
+    """``fn`` over the leading axis of ``xs``, ``config.pairs_at_once`` pairs at a time."""
+    batch = None if config.pairs_at_once == 1 else config.pairs_at_once
+    return jax.lax.map(lambda x: fn(*x), xs, batch_size=batch)
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def distance_one_to_many(
     g1: Float[Array, " D"],
@@ -207,8 +246,8 @@ def distance_one_to_many(
     config: SinkhornConfig = SinkhornConfig(),
 ) -> DistanceResult:
     """One query against a chunk of C candidates; every field of the result has shape (C,)."""
-    fn = functools.partial(distance, config=config)
-    return jax.vmap(fn, in_axes=(None, None, 0, 0, None, 0))(g1, z1, g2, z2, w1, w2)
+    fn = lambda g, z, w: distance(g1, z1, g, z, w1, w, config)  # noqa: E731
+    return _map_pairs(fn, config, g2, z2, w2)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -222,8 +261,7 @@ def distance_pairs(
     config: SinkhornConfig = SinkhornConfig(),
 ) -> DistanceResult:
     """C independent pairs (query c against candidate c); fields of shape (C,)."""
-    fn = functools.partial(distance, config=config)
-    return jax.vmap(fn)(g1, z1, g2, z2, w1, w2)
+    return _map_pairs(functools.partial(distance, config=config), config, g1, z1, g2, z2, w1, w2)
 
 
 @jax.jit
@@ -334,5 +372,4 @@ def transport_one_to_many(
     config: SinkhornConfig = SinkhornConfig(),
 ) -> OTResult:
     """:func:`d_ot` of one query set against C candidate sets (fields of shape (C,))."""
-    fn = functools.partial(d_ot, config=config)
-    return jax.vmap(fn, in_axes=(None, 0, None, 0))(z1, z2, w1, w2)
+    return _map_pairs(lambda z, w: d_ot(z1, z, w1, w, config), config, z2, w2)
