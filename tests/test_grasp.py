@@ -179,15 +179,15 @@ def test_visible_weight_terms_hand_computed(field, table):
     closing = np.array([np.sin(tilt), 0.0, np.cos(tilt)])
     approach = np.array([np.cos(tilt), 0.0, -np.sin(tilt)])
     g = _hand_grasp(contact, closing, approach, offset)
-    # Part mass in the 2 cm cube around the contact, counted by hand over voxel centres
-    # (-0.062 + 0.004 i in x and y, 0.462 + 0.004 k in z) inside it: x -0.022..-0.006 of which
-    # 4 lie on the box (all on the handle strip), y -0.006..0.010 (5), z 0.494..0.510 (5): two
-    # empty layers, the surface (p = 0.95) and two occluded layers (p = 0.3).
-    n_x, n_y = 4, 5
-    mass = n_x * n_y * (0.95 + 2 * 0.3) * VOXEL**3 / 0.02**3
+    # Part mass: the mean part probability over the surface voxels in the 2 cm cube around the
+    # contact, counted by hand over voxel centres (-0.062 + 0.004 i in x and y, 0.462 + 0.004 k
+    # in z): x -0.022..-0.006 of which 4 lie on the box (all on the handle strip), y
+    # -0.006..0.010 (5), z 0.494..0.510 of which only the surface layer counts; every one of
+    # those 20 voxels has p = 0.95 (the occluded layers' 0.3 and the empty layers do not count).
+    share = 0.95
     expected = (
         np.log(0.95)
-        + np.log(mass)
+        + cfg.mass_weight * np.log(share)
         + (np.cos(tilt) - 1) / cfg.align_temperature
         - np.sum((contact + [0, 0, DEPTH / 2] - (contact + offset)) ** 2) / (2 * cfg.center_sigma**2)
     )

@@ -17,10 +17,15 @@ an angle α"):
 
 Log-weight (every term ≤ 0 at its best)::
 
-    mass_weight · log( ∫_V p[A(x) = A_part] dx / |V| )          part mass in a cube around x_mid
+    mass_weight · log( mean p[A(x) = A_part] over SURFACE voxels in V )
+                                                                part mass in a cube around x_mid
   + (min(d_occ, cap) - cap) / occ_temperature                   clearance from the occluded body
   -inf unless: x_s is a surface voxel, ŵ · n > 0, width ≤ max_opening, every gripper point lies
   in a NULL voxel (or outside the grid), and no valid scene point is within collision_radius.
+
+The part mass is the visible routine's (:func:`~vimex_jax.grasp.visible.surface_part_share`):
+occluded voxels all carry ``c_A``, so only the seen surface near ``x_mid`` says which part the
+fingers close on.
 
 ``d_occ`` is the smallest distance from a gripper point to an occluded voxel centre, read from an
 exact Euclidean distance transform of the occluded voxels (:func:`occluded_distance`), computed
@@ -35,10 +40,17 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from vimex_jax.fields import ObjectField
 from vimex_jax.geometry import se3, voxels
-from vimex_jax.grasp.affordance import Affordance, part_mass, sample_state_point, state_at, voxel_index
+from vimex_jax.grasp.affordance import Affordance, sample_state_point, state_at, voxel_index
 from vimex_jax.grasp.gripper import collides_with_points, gripper_points
 from vimex_jax.grasp.particles import GraspContext, GraspSample
-from vimex_jax.grasp.visible import frame_pose, perpendicular, stored_normal, unit
+from vimex_jax.grasp.visible import (
+    frame_pose,
+    perpendicular,
+    stored_normal,
+    surface_part_share,
+    surface_sums,
+    unit,
+)
 
 NEG_INF = -jnp.inf
 # Squared distance standing for "no occluded voxel": 100 m, far beyond any cap, still finite.
@@ -120,7 +132,8 @@ def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSam
     dist = occluded_distance(field)
     d_occ = jnp.min(jax.vmap(distance_at, in_axes=(None, None, 0))(field, dist, points))
     clearance = (jnp.minimum(d_occ, cfg.occ_distance_cap) - cfg.occ_distance_cap) / cfg.occ_temperature
-    log_mass = cfg.mass_weight * jnp.log(jnp.maximum(part_mass(field, context.part, x_mid, cfg.mass_half_extent), 0.0))
+    share = surface_part_share(field, surface_sums(field), context.part, x_mid, cfg.mass_half_extent)
+    log_mass = cfg.mass_weight * jnp.log(share)
 
     ok = (
         (state_at(field, x_s) == voxels.SURFACE)

@@ -57,13 +57,19 @@ class GraspConfig:
                          ``‖x_c - R/2 n_c - x_mid‖`` (5 mm).
       align_temperature: visible weight: ``(|ŵ·n_c| - 1) / align_temperature`` (0.05).
       mass_half_extent:  half edge of the cube V of the part-mass term (1 cm).
-      mass_weight:       multiplies ``log(mean part probability in V)`` (1).
+      mass_weight:       multiplies ``log(mean part probability over the seen surface in V)``
+                         (1). On the sim with the classical featurizer the part softmax is 0.38
+                         on the asked part against 0.33 off it (voxel spread 0.01), a log-ratio
+                         of ~0.1, so this weight needs to be ~10-30 there to pick the part; on
+                         high-contrast fields such weights override the collision clearance
+                         (tests/test_grasp.py), hence the neutral default.
       collision_radius:  scene points nearer than this to the gripper solid collide (5 mm).
       axis_sigma:        occluded: std of the rotation axis ŵ around the surface normal (0.3).
       insert_depth_min/max: occluded: how far past the sampled surface point the fingertip
                          centre goes along the approach, uniform (0 to 2 cm).
       occ_distance_cap:  occluded weight: the min gripper-to-occluded distance is rewarded up to
-                         this distance (1 cm) ...
+                         this distance (1 cm; half the opening, 4 cm, centres the fingers on
+                         the unseen body instead) ...
       occ_temperature:   ... as ``(min(d, cap) - cap) / occ_temperature`` (5 mm), so the term is
                          0 at best, like every other term.
     """

@@ -10,12 +10,20 @@ slightly perturbed (``tilt_sigma``); the approach direction perpendicular to it 
 Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 0 at its best)::
 
     log p[A(x_c) = A_part]                                     part probability at the contact
-  + mass_weight · log( ∫_V p[A(x) = A_part] dx / |V| )         part mass in a cube around x_c
+  + mass_weight · log( mean of p[A(x) = A_part] over the SURFACE voxels in V )
+                                                               part mass in a cube around x_c
   + (|ŵ · n_c| - 1) / align_temperature                         closing axis along the normal
   - ‖x_c - R/2 · n_c - x_mid‖² / (2 center_sigma²)              midpoint half R inside
   -inf unless: x_c is a surface voxel; R > 0 (metadata present), R < width ≤ max_opening and
   R + clearance ≤ max_opening; no gripper point in a SURFACE voxel; no valid scene point
   within collision_radius of the gripper.
+
+The part mass is averaged over the *seen surface* in V, not over V's volume: a cube centred on
+the surface is half empty space (p = 0) and its occluded voxels all carry the same ``c_A``
+value, so a volume mean mostly measures how much of the cube is behind the surface and is the
+same for every part; the surface mean is the part evidence the descriptors give, comparable
+between the two routines (the occluded one uses it too). A cube with no surface voxel falls
+back to the volume mean.
 
 ``ObjectField`` stores the *expected* metadata, not ``p[R(x) = R_i]`` per record, so the
 metadata-probability factor is the presence test ``R > 0`` (zero off the surface, as 5.3 says).
@@ -25,9 +33,11 @@ and the object's unseen back is exactly where that finger has to go.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from vimex_jax.fields import ObjectField
 from vimex_jax.geometry import se3, voxels
@@ -75,6 +85,39 @@ def stored_normal(field: ObjectField, x: Float[Array, "3"]) -> Float[Array, "3"]
     return jnp.where(jnp.linalg.norm(n) > 0.5, n, _DEFAULT_NORMAL)
 
 
+class SurfaceSums(NamedTuple):
+    """Summed-area tables of the seen surface, for :func:`surface_part_share` (one per field).
+
+    prob:  (N, X+1, Y+1, Z+1) sums of ``p[A(x) = A_n]`` over SURFACE voxels.
+    count: (X+1, Y+1, Z+1) counts of SURFACE voxels.
+    """
+
+    prob: Float[Array, "N X1 Y1 Z1"]
+    count: Float[Array, "X1 Y1 Z1"]
+
+
+def surface_sums(field: ObjectField) -> SurfaceSums:
+    """The tables of :class:`SurfaceSums`; independent of the particle, so under ``vmap`` over
+    particles XLA computes them once."""
+    surface = (field.state == voxels.SURFACE).astype(jnp.float32)
+    prob = jax.vmap(voxels.summed_area_table)(field.part_prob * surface)
+    return SurfaceSums(prob, voxels.summed_area_table(surface))
+
+
+def surface_part_share(
+    field: ObjectField, sums: SurfaceSums, part: Int[Array, ""], center: Float[Array, "3"], half_extent
+) -> Float[Array, ""]:
+    """Mean ``p[A(x) = A_part]`` over the SURFACE voxels in the cube ``center ± half_extent``;
+    a cube with no surface voxel falls back to the mean over its volume (``part_mass``, the
+    occluded ``c_A`` evidence), so a grasp deep behind the surface is weaker but admissible
+    (section 6's part mass, see the module docstring)."""
+    half = jnp.broadcast_to(jnp.asarray(half_extent, jnp.float32), (3,))
+    total = voxels.box_sum(sums.prob[part], field.grid, center, half)
+    count = voxels.box_sum(sums.count, field.grid, center, half)
+    volume_mean = part_mass(field, part, center, half_extent)
+    return jnp.where(count > 0.5, total / jnp.maximum(count, 1.0), volume_mean)
+
+
 def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
     """One visible-grasp proposal (section 6). See the module docstring for the distribution."""
     cfg = context.config
@@ -101,7 +144,8 @@ def weigh_visible(field: ObjectField, context: GraspContext, particle: GraspSamp
     x_mid, closing = pose[:3, 3], pose[:3, 0]
 
     log_part = jnp.log(part_prob_at(field, context.part, x_c))
-    log_mass = cfg.mass_weight * jnp.log(jnp.maximum(part_mass(field, context.part, x_c, cfg.mass_half_extent), 0.0))
+    share = surface_part_share(field, surface_sums(field), context.part, x_c, cfg.mass_half_extent)
+    log_mass = cfg.mass_weight * jnp.log(share)
     align = (jnp.abs(jnp.dot(closing, n)) - 1.0) / cfg.align_temperature
     err = x_c - 0.5 * r * n - x_mid
     center = -jnp.dot(err, err) / (2.0 * cfg.center_sigma**2)
