@@ -1,14 +1,18 @@
 """Engine throughput: scenes/s and latency per stage for one RGB-D scene (paper Fig. 1).
 
 Each stage of the compiled path (proposals, crops + featurizer, any-top-K, fields, grasps) is
-jitted on its own and timed warm, then the fused whole (``Engine``'s single compiled function),
-for the classical featurizer and DINOv2 ViT-S/14 and ViT-B/14 with random weights (speed only).
+jitted on its own and timed warm, then the fused whole (``Engine``'s two compiled functions: the
+proposer, then recognition to grasps), for the classical featurizer and DINOv2 ViT-S/14 and
+ViT-B/14 with random weights (speed only).
 The task is built from synthetic exemplar views (vimex_jax.sim); the negative store is a
 synthetic set of random unit descriptors (global on the device, a working set's spatial too).
 
     python benchmarks/engine.py                      # 640x480, 4096 particles, all featurizers
     python benchmarks/engine.py --quick              # 320x240, 256 particles, classical only
     python benchmarks/engine.py --featurizers classical dinov2_vits14 --particles 1024
+
+Fields and grasps are timed on the scene's detection slots (the fused path skips empty slots);
+``--full-slots`` adds their cost with every proposal the proposer found taken as a detection.
 
 Writes a Markdown table to stdout and benchmarks/results/engine.json.
 Goals (warm, 2 CPU cores): <= 0.3 s per scene classical, <= 1.5 s ViT-S/14.
@@ -26,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+# The repository root, so a source checkout finds `kernels` (installed as vimex_jax.kernels).
+sys.path.insert(1, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from _common import markdown_table, time_alternating, write_json  # noqa: E402
 
 GOALS = {"classical": 0.3, "dinov2_vits14": 1.5}
@@ -109,9 +115,14 @@ def bench_one(name: str, args) -> list[dict]:
     t0 = time.perf_counter()
     task = build_task(featurizer, intr, args.objects, args.views)
     negs = SyntheticNegatives(args.negatives, featurizer.grid[0] * featurizer.grid[1], featurizer.dim)
+    # Pad the memory to what the task holds (rounded up), as a user sizing the engine would: the
+    # metadata softmax streams over every padded record.
+    records = max([int(np.asarray(o.memory.valid).sum()) for o in task.objects.values() if o.memory is not None],
+                  default=1)
     config = eng_mod.EngineConfig.for_featurizer(
         featurizer, image_size=(h, w), max_proposals=args.proposals, max_objects=len(args.objects),
         max_positives=args.views, max_parts=3, working_set=args.working_set,
+        max_memory=args.max_memory or -(-records // 256) * 256,
         voxels=VoxelConfig(shape=(args.grid,) * 3), grasp=GraspConfig(num_particles=args.particles),
         negatives_dtype=args.dtype)
     engine = eng_mod.Engine(task, featurizer, config, negatives=negs)
@@ -122,38 +133,58 @@ def bench_one(name: str, args) -> list[dict]:
     cfg, arrays, params = engine.config, engine.arrays, featurizer.params
 
     # Each stage alone, fed the previous stage's (precomputed) outputs.
-    f_prop = jax.jit(lambda r, d, k: eng_mod.stage_proposals(cfg, r, d, intr_c, k))
+    # The proposer gets the half of the scene key the Engine gives it, so the slots match.
+    f_prop = jax.jit(lambda r, d, k: eng_mod.stage_proposals(cfg, r, d, intr_c, jax.random.split(k)[0]))
     points, props = f_prop(rgb, depth, key)
     f_desc = jax.jit(lambda p, r, pr: eng_mod.stage_describe(cfg, p, r, pr))
     glb, spatial, crop_t, valid = f_desc(params, rgb, props)
     f_rec = jax.jit(lambda a, g, s, v: eng_mod.stage_recognise(cfg, a, g, s, v))
     rec, assigned = f_rec(arrays, glb, spatial, valid)
-    # Time fields and grasps on full slots, as if every proposal were a detection.
-    slots = eng_mod.Slots(jnp.arange(cfg.detections, dtype=jnp.int32),
-                          jnp.zeros(cfg.detections, jnp.int32), props.valid[: cfg.detections])
+    # Fields and grasps on this scene's detection slots, as in the fused path (empty slots are
+    # skipped there); `full` times them as if every found proposal were a detection.
+    slots = eng_mod.detection_slots(cfg, assigned)
+    full = eng_mod.Slots(jnp.arange(cfg.detections, dtype=jnp.int32),
+                         jnp.zeros(cfg.detections, jnp.int32), props.valid[: cfg.detections])
+    n_det = int(slots.valid.sum())
     f_fields = jax.jit(lambda a, d, m, s, t, sl: eng_mod.stage_fields(cfg, a, d, intr_c, m, s, t, sl))
     fields = f_fields(arrays, depth, props.masks, spatial, crop_t, slots)
     f_grasps = jax.jit(lambda a, pt, m, f, sl, k: eng_mod.stage_grasps(cfg, a, pt, m, f, sl, k))
     t0 = time.perf_counter()
     jax.block_until_ready(engine.infer_output(scene.rgb, scene.depth, intr._asdict(), key=0))
     compile_s = time.perf_counter() - t0
+    props0 = engine._propose(rgb, depth, intr_c, key)
+    hlo_lines = len(engine._infer.lower(arrays, params, rgb, depth, intr_c, key, props0).as_text().splitlines())
     fns = {
         "proposals": lambda: f_prop(rgb, depth, key),
         "crops+featurize": lambda: f_desc(params, rgb, props),
         "any-top-K": lambda: f_rec(arrays, glb, spatial, valid),
-        "fields": lambda: f_fields(arrays, depth, props.masks, spatial, crop_t, slots),
-        "grasps": lambda: f_grasps(arrays, points, props.masks, fields, slots, key),
-        "fused (Engine)": lambda: engine._infer(arrays, params, rgb, depth, intr_c, key, None),
+        f"fields ({n_det} detections)": lambda: f_fields(arrays, depth, props.masks, spatial, crop_t, slots),
+        f"grasps ({n_det} detections)": lambda: f_grasps(arrays, points, props.masks, fields, slots, key),
+        "fused (Engine)": lambda: engine._infer(arrays, params, rgb, depth, intr_c, key,
+                                                engine._propose(rgb, depth, intr_c, key)),
     }
+    if args.full_slots:
+        n_found = int(props.valid.sum())
+        fields_full = f_fields(arrays, depth, props.masks, spatial, crop_t, full)
+        fns[f"fields (all {n_found} proposals)"] = lambda: f_fields(arrays, depth, props.masks, spatial, crop_t,
+                                                                    full)
+        fns[f"grasps (all {n_found} proposals)"] = lambda: f_grasps(arrays, points, props.masks, fields_full,
+                                                                    full, key)
     times = time_alternating(fns, repeats=args.repeats, warmup=1)
     out = engine.infer(scene.rgb, scene.depth, intr._asdict(), key=0)
     rows = []
     for stage, sec in times.items():
         rows.append({"featurizer": name, "stage": stage, "seconds": sec,
                      "scenes_per_s": 1.0 / sec if stage.startswith("fused") else None})
+    # The grasp stage is tuned for grasp quality elsewhere; this shows what the rest costs.
+    rest = times["fused (Engine)"] - times[f"grasps ({n_det} detections)"]
+    rows.append({"featurizer": name, "stage": "fused minus grasps (derived)", "seconds": rest,
+                 "scenes_per_s": None})
     rows.append({"featurizer": name, "stage": "build engine (host)", "seconds": build_s, "scenes_per_s": None})
-    rows.append({"featurizer": name, "stage": "first call (compile)", "seconds": compile_s, "scenes_per_s": None})
-    print(f"{name}: {len(out)} detection(s): {[d.object for d in out]}", file=sys.stderr)
+    rows.append({"featurizer": name, "stage": "first call (compile)", "seconds": compile_s, "scenes_per_s": None,
+                 "stablehlo_lines": hlo_lines})
+    print(f"{name}: {len(out)} detection(s): {[d.object for d in out]}; recognition-to-grasps function: "
+          f"{hlo_lines} StableHLO lines", file=sys.stderr)
     return rows
 
 
@@ -170,6 +201,10 @@ def main(argv=None) -> int:
     ap.add_argument("--objects", nargs="+", default=["mug_red", "pan_black"])
     ap.add_argument("--dtype", default="float32", help="on-device negatives dtype")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--max-memory", type=int, default=0,
+                    help="memory records per object on the device (default: the task's, rounded up to 256)")
+    ap.add_argument("--full-slots", action="store_true",
+                    help="also time fields and grasps with every found proposal taken as a detection")
     ap.add_argument("--quick", action="store_true", help="320x240, 256 particles, 16^3 grid, classical only")
     args = ap.parse_args(argv)
     if args.quick:

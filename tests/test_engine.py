@@ -113,11 +113,13 @@ def test_two_task_objects_found_with_right_labels(setup, two_object_scene):
             assert lw == sorted(lw, reverse=True)
 
 
-def test_recognition_equals_exhaustive_search(setup, two_object_scene):
+@pytest.mark.parametrize("objects", [OBJECTS, ("drill_blue", "mug_red")])
+def test_recognition_equals_exhaustive_search(setup, two_object_scene, objects):
     """Where the engine says exact, its label and nearest-positive distance are brute force's
-    over every positive and negative (same solver)."""
+    over every positive and negative (same solver), with solves skipped where the bounds decide
+    (the drill is every object's negative: its decisions settle on K nearer negatives)."""
     engine, negatives = setup
-    scene = two_object_scene
+    scene = two_object_scene if objects == OBJECTS else sim.make_scene(list(objects), seed=4, intrinsics=INTR)
     out = jax.tree.map(np.asarray, engine.infer_output(scene.rgb, scene.depth, INTR._asdict(), key=0))
     feats = engine.featurizer.describe(scene.rgb[None].repeat(out.proposals.masks.shape[0], 0), out.proposals.masks)[0]
     search = SearchConfig(sinkhorn=SINKHORN, chunk=8)
@@ -138,6 +140,12 @@ def test_recognition_equals_exhaustive_search(setup, two_object_scene):
                     np.testing.assert_allclose(rec.best_positive[q, o], d_pos[0], atol=2e-4)
                 checked += 1
     assert checked > 0
+    cfg = engine.config
+    valid = out.proposals.valid
+    assert np.all(rec.solves[~valid] == 0) and np.all(rec.solves[valid] >= 1)
+    assert rec.solves.max() <= cfg.positive_solves + cfg.negative_solves
+    # The decision shortcut leaves part of the solve budget unused.
+    assert rec.solves.sum() < (cfg.positive_solves + cfg.negative_solves) * rec.solves[valid].size
 
 
 def test_ten_scenes_one_compilation(setup):
@@ -160,6 +168,7 @@ def test_empty_table_gives_empty_result(setup):
     result = engine.infer(scene.rgb, scene.depth, INTR._asdict())
     assert len(result) == 0
     assert not result.output.slot_valid.any()
+    assert not result.output.recognition.solves.any()  # padding slots cost no Sinkhorn solve
     assert np.all(result.output.grasps.log_weight == -np.inf)
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from vimex_jax.errors import InputError
-from vimex_jax.proposals import DepthProposer, DepthProposerConfig, connected_components, from_sam
+from vimex_jax.proposals import DepthProposer, DepthProposerConfig, connected_components, fit_plane, from_sam
 
 H, W, F = 120, 160, 100.0
 
@@ -101,3 +101,19 @@ def test_from_sam_format():
         from_sam([{"segmentation": np.zeros((3, 3), bool)}], (10, 12), 2)
     with pytest.raises(InputError, match="RLE"):
         from_sam([{"segmentation": {"counts": "x", "size": [10, 12]}}], (10, 12), 2)
+
+
+def test_fit_plane_samples_only_valid_points():
+    """1 % valid points on z = 0.8 among invalid ones on another plane: a sampler that drew
+    invalid points would find no hypothesis with valid inliers (P(valid triple) ~ 1e-6)."""
+    rng = np.random.default_rng(0)
+    n = 20000
+    xy = rng.uniform(-0.5, 0.5, (n, 2))
+    valid = np.zeros(n, bool)
+    valid[rng.choice(n, 200, replace=False)] = True
+    z = np.where(valid, 0.8, 0.3 + 0.5 * xy[:, 0])
+    pts = np.concatenate([xy, z[:, None]], 1).astype(np.float32)
+    plane = fit_plane(jax.numpy.asarray(pts), jax.numpy.asarray(valid), jax.random.key(0), 32, 0.005)
+    np.testing.assert_allclose(np.abs(np.asarray(plane.normal)), [0.0, 0.0, 1.0], atol=1e-4)
+    # Oriented towards the camera at the origin: height of the camera = offset = 0.8.
+    np.testing.assert_allclose(float(plane.offset), 0.8, atol=1e-4)

@@ -1,8 +1,9 @@
 """The engine: one compiled RGB-D scene → detections → fields → grasps path (paper Fig. 1, §5).
 
-Everything from the mask proposals to the grasp particles runs as ONE jitted JAX function on
-padded, fixed shapes sized by a frozen :class:`EngineConfig`, so a new scene of the same shape
-never recompiles:
+Everything from the mask proposals to the grasp particles is one pure JAX function
+(:func:`infer_arrays`) on padded, fixed shapes sized by a frozen :class:`EngineConfig`, so a new
+scene of the same shape never recompiles (:class:`Engine` compiles the built-in proposer apart, so
+that scenes with and without caller masks share one compiled recognition-to-grasps function):
 
 1. proposals: the built-in :class:`~vimex_jax.proposals.DepthProposer` (or masks given by the
    caller, e.g. SAM's, padded with :func:`~vimex_jax.proposals.from_sam`);
@@ -11,15 +12,22 @@ never recompiles:
    negatives live"): the global descriptors of *all* store negatives are on the device, and the
    spatial descriptors of the positives, the user-added negatives and a per-object *working set*
    of hard negatives (the store negatives nearest to the positives by appearance, chosen when
-   the engine is built). On-device candidates are bounded by the row/column transport bound and
-   the lowest-bound ones are solved with ott-jax Sinkhorn; every other negative contributes only
-   its appearance bound ``d >= -max(0, g·g')``. A crop is positive iff fewer than K negatives are
-   nearer than its nearest positive; ``exact`` says that no negative whose bound could beat that
-   threshold was left unsolved (so the label equals the exhaustive search's);
+   the engine is built). On-device candidates are bounded by the appearance bound, tightened by
+   the row/column transport bound where that can matter, and the lowest-bound ones are solved
+   with distance.py's Sinkhorn: positives first, then negatives only while one can still change
+   the decision (a crop is positive iff fewer than K negatives are nearer than its nearest
+   positive). Every other negative contributes only its appearance bound
+   ``d >= -max(0, g·g')``; ``exact`` says that no negative whose bound could beat that threshold
+   was left unsolved (so the label equals the exhaustive search's);
 4. each proposal goes to at most one task object (positive, nearest best positive); the first
    ``max_detections`` slots (detections first) get an :class:`~vimex_jax.fields.ObjectField`
    with that object's parts and memory (section 5.2, 5.3) and grasp particles for every part
    (section 6), masked by validity, so shapes never depend on the scene.
+
+Padding costs little: padding proposal slots, padding objects, empty detection slots and padded
+parts are skipped with ``lax.cond`` inside ``lax.map`` loops (their outputs are zeros, ``-inf``
+log-weights and ``valid`` False). Under an outer ``vmap`` (``infer_batch``, a user's batch) both
+sides of each ``cond`` run and the same zeros are selected, so the results agree.
 
 Public API: :class:`EngineConfig`, :class:`Engine` (``infer`` → :class:`EngineResult`, a list of
 :class:`Detection`; ``infer_batch``), and the pure :func:`infer_arrays`, which a robot stack can
@@ -69,11 +77,15 @@ class EngineConfig:
     metadata_dim:    the padded task sizes (:class:`~vimex_jax.task.TaskCapacity`).
     max_k:           neighbours reported per decision; every object's K must be <= it.
     working_set:     W, store negatives per object whose spatial descriptors live on the device.
-    positive_solves, negative_solves: Sinkhorn solves per (proposal, object) among the positives
-                     and among the on-device negatives, lowest transport bound first.
+    positive_solves, negative_solves: at most this many Sinkhorn solves per (proposal, object)
+                     among the positives and among the on-device negatives, lowest bound first;
+                     a solve that cannot change the decision is skipped.
+    bound_chunk:     candidates whose transport bound is computed together; chunks whose
+                     appearance bound already rules them out are skipped.
     slack:           margin for Sinkhorn's marginal error in the pruning tests (as in topk).
     negatives_dtype: storage of the on-device negative descriptors ("float32" or "bfloat16").
-    sinkhorn:        the transport solver (ott-jax), fixed iteration count.
+    sinkhorn:        the transport solver (distance.py; kernels/sinkhorn.py by default), fixed
+                     iteration count.
     voxels:          the object grid (shape, tolerance, margins).
     memory_chunk, surface_block: the metadata softmax streaming (FieldConfig).
     grasp:           particles per (detection, part) and the grasp loss (GraspConfig).
@@ -102,6 +114,7 @@ class EngineConfig:
     working_set: int = 32
     positive_solves: int = 4
     negative_solves: int = 4
+    bound_chunk: int = 8
     slack: float = 1e-3
     negatives_dtype: str = "float32"
     sinkhorn: SinkhornConfig = SinkhornConfig(iterations=50, momentum=1.5)
@@ -121,7 +134,7 @@ class EngineConfig:
         object.__setattr__(self, "image_size", tuple(int(n) for n in self.image_size))
         positive = ("crop_size", "patch_size", "stride", "max_proposals", "max_objects", "max_positives",
                     "max_user_negatives", "max_excluded", "max_parts", "max_memory", "metadata_dim",
-                    "max_k", "working_set", "positive_solves", "negative_solves", "memory_chunk",
+                    "max_k", "working_set", "positive_solves", "negative_solves", "bound_chunk", "memory_chunk",
                     "surface_block", "collision_points", "collision_stride")
         for name in positive:
             value = getattr(self, name)
@@ -197,8 +210,11 @@ class Recognition(NamedTuple):
     best_positive:  d to the nearest positive (+inf when the object has none).
     exact:          no negative whose bound could beat ``best_positive`` was left unsolved
                     (neither off the device nor beyond the solve budget).
-    num_uncertain:  how many such negatives there were (grow ``working_set`` when > 0).
+    num_uncertain:  how many such negatives there were (grow ``working_set`` when > 0); 0 when
+                    the decision is settled anyway (K solved negatives beat every positive).
     marginal_error: the largest Sinkhorn marginal error of the pair's solves.
+    solves:         Sinkhorn solves run for the pair (0 for padding; at most positive_solves +
+                    negative_solves; those that could not change the decision are skipped).
     nn_distance:    (Q, O, Kmax) the nearest solved candidates' d, ascending (+inf padding).
     nn_kind:        (Q, O, Kmax) POSITIVE / USER_NEGATIVE / STORE_NEGATIVE.
     nn_index:       (Q, O, Kmax) index in its set (positive, user negative, or row of neg_glb).
@@ -211,6 +227,7 @@ class Recognition(NamedTuple):
     exact: Bool[Array, "Q O"]
     num_uncertain: Int[Array, "Q O"]
     marginal_error: Float[Array, "Q O"]
+    solves: Int[Array, "Q O"]
     nn_distance: Float[Array, "Q O K"]
     nn_kind: Int[Array, "Q O K"]
     nn_index: Int[Array, "Q O K"]
@@ -247,46 +264,100 @@ class EngineOutput(NamedTuple):
 # ---------------------------------------------------------------------------- the pure path
 
 
+def _tighten(config: EngineConfig, qz, s, z, ok, threshold):
+    """Bounds of candidates (s (C,), z (C, P, D), ok (C,)) against one crop, tightened lazily.
+
+    Every candidate starts at its appearance bound ``-max(0, s)``; chunks of ``bound_chunk``
+    candidates, taken in order of that bound, get the row/column transport bound
+    ``max(0, s) * transport_bound`` only while their lowest bound - slack is below
+    ``threshold`` (a chunk beyond it cannot change the decision, and the transport bound, one
+    P x P x D matmul, costs about half a Sinkhorn solve). Invalid rows are +inf.
+    """
+    n = s.shape[0]
+    c = min(config.bound_chunk, n)
+    chunks = -(-n // c)
+    app = jnp.where(ok, -jnp.maximum(s, 0.0), jnp.inf)
+    order = jnp.argsort(app)
+    # Pad the order to whole chunks by repeating the last (highest-bound) candidate.
+    order = jnp.concatenate([order, jnp.full((chunks * c - n,), order[-1])])
+
+    def chunk(i, bound):
+        idx = jax.lax.dynamic_slice_in_dim(order, i * c, c)
+
+        def tight(b):
+            tb = jax.vmap(lambda zc: transport_bound(qz, zc.astype(jnp.float32)))(z[idx])
+            return b.at[idx].set(jnp.where(ok[idx], jnp.maximum(s[idx], 0.0) * tb, jnp.inf))
+
+        return jax.lax.cond(app[idx[0]] - config.slack < threshold, tight, lambda b: b, bound)
+
+    return jax.lax.fori_loop(0, chunks, chunk, app)
+
+
+def _solve_in_order(config: EngineConfig, qz, s, z, bound, n, best, k):
+    """Sinkhorn solves of the n lowest-bound candidates, skipping those that cannot matter.
+
+    With ``k`` None (positives) a candidate is solved while its bound - slack is below the best
+    distance so far (it could lower it); otherwise (negatives, ``best`` fixed) while it could
+    beat ``best`` and fewer than ``k`` solved negatives already do (then the label is settled).
+    Returns index (n,), d (n,) (+inf unsolved), solved (C,), the best found, the largest
+    marginal error and the number of solves run. A skip is a real branch (``lax.cond``) unless
+    an outer ``vmap`` batches it (then every budgeted solve runs and the skipped are masked).
+    """
+    neg_bound, idx = jax.lax.top_k(-bound, n)
+    inf = jnp.float32(jnp.inf)
+
+    def step(j, state):
+        d, err, best_now, near, runs = state
+        i = idx[j]
+        need = jnp.isfinite(neg_bound[j]) & (-neg_bound[j] - config.slack < best_now)
+        if k is not None:
+            need &= near < k
+
+        def solve(_):
+            ot = d_ot(qz, z[i].astype(jnp.float32), config=config.sinkhorn)
+            return jnp.maximum(s[i], 0.0) * ot.cost, ot.marginal_error
+
+        dj, ej = jax.lax.cond(need, solve, lambda _: (inf, jnp.float32(0.0)), None)
+        near = near + (dj < best).astype(jnp.int32)
+        best_now = best_now if k is not None else jnp.minimum(best_now, dj)
+        return d.at[j].set(dj), jnp.maximum(err, ej), best_now, near, runs + need.astype(jnp.int32)
+
+    init = (jnp.full((n,), inf), jnp.float32(0.0), best, jnp.int32(0), jnp.int32(0))
+    d, err, best_now, _, runs = jax.lax.fori_loop(0, n, step, init)
+    solved = jnp.zeros(bound.shape, bool).at[idx].set(jnp.isfinite(d))
+    return idx, d, solved, best_now, err, runs
+
+
 def _recognise_pair(config: EngineConfig, qg, qz, s_store, obj) -> tuple:
     """Any-top-K decision of one crop against one object, on the device (section 5.1).
 
     qg (D,), qz (P, D): the crop; s_store (S,): its inner products with every store negative;
     obj: that object's slices of :class:`EngineArrays` (positives, user negatives, working set,
-    the off-device mask, K).
+    the off-device mask, K). Positives are solved first (lowest bound first, only while one could
+    lower the best positive distance), then negatives only while they could change the decision
+    (DESIGN.md: positive iff fewer than K negatives are nearer than the nearest positive).
     """
     (pos_glb, pos_z, pos_ok, un_glb, un_z, un_ok, ws_glb, ws_z, ws_ok, ws_index, off_device, k,
      valid_obj) = obj
     slack = config.slack
     inf = jnp.float32(jnp.inf)
 
-    def bounds(glb, z, ok):
-        s = glb.astype(jnp.float32) @ qg
-        tb = jax.vmap(lambda zc: transport_bound(qz, zc.astype(jnp.float32)))(z)
-        return s, jnp.where(ok, jnp.maximum(s, 0.0) * tb, inf)
+    s_pos = pos_glb.astype(jnp.float32) @ qg
+    b_pos = _tighten(config, qz, s_pos, pos_z, pos_ok, inf)
+    n_pos = min(config.positive_solves, b_pos.shape[0])
+    p_idx, d_pos, p_solved, best, err_p, runs_p = _solve_in_order(config, qz, s_pos, pos_z, b_pos, n_pos, inf, None)
+    has_pos = jnp.isfinite(best) & valid_obj
 
-    def solve(z, s, bound, n):
-        """The n lowest-bound candidates: their index, d, whether solved, marginal errors."""
-        neg_bound, idx = jax.lax.top_k(-bound, n)
-        picked = jnp.isfinite(neg_bound)
-        ot = jax.vmap(lambda zc: d_ot(qz, zc.astype(jnp.float32), config=config.sinkhorn))(z[idx])
-        d = jnp.where(picked, jnp.maximum(s[idx], 0.0) * ot.cost, inf)
-        err = jnp.max(jnp.where(picked, ot.marginal_error, 0.0), initial=0.0)
-        solved = jnp.zeros(bound.shape, bool).at[idx].set(picked)
-        return idx, d, solved, err
-
-    s_pos, b_pos = bounds(pos_glb, pos_z, pos_ok)
     neg_glb = jnp.concatenate([un_glb, ws_glb])
     neg_z = jnp.concatenate([un_z, ws_z])
     neg_ok = jnp.concatenate([un_ok, ws_ok])
-    s_neg, b_neg = bounds(neg_glb, neg_z, neg_ok)
-
-    n_pos = min(config.positive_solves, b_pos.shape[0])
+    s_neg = neg_glb.astype(jnp.float32) @ qg
+    # Without a positive the label is negative whatever the negatives: nothing to tighten or solve.
+    threshold = jnp.where(has_pos, best, -inf)
+    b_neg = _tighten(config, qz, s_neg, neg_z, neg_ok, threshold)
     n_neg = min(config.negative_solves, b_neg.shape[0])
-    p_idx, d_pos, p_solved, err_p = solve(pos_z, s_pos, b_pos, n_pos)
-    n_idx, d_neg, n_solved, err_n = solve(neg_z, s_neg, b_neg, n_neg)
+    n_idx, d_neg, n_solved, _, err_n, runs_n = _solve_in_order(config, qz, s_neg, neg_z, b_neg, n_neg, threshold, k)
 
-    best = jnp.min(d_pos)  # +inf when the object has no positive
-    has_pos = jnp.isfinite(best) & valid_obj
     # A candidate "could beat" the threshold when bound - slack < best (topk's pruning rule).
     pos_unsure = jnp.sum(~p_solved & pos_ok & (b_pos - slack < best))
     near = jnp.sum(d_neg < best)
@@ -297,8 +368,10 @@ def _recognise_pair(config: EngineConfig, qg, qz, s_store, obj) -> tuple:
     label = has_pos & (near < k)
     # K solved negatives nearer than the best positive settle the label whatever is unsolved
     # (unsolved positives could only lower `best`, i.e. make those negatives not nearer: the
-    # positives count then matters too).
-    exact = ((near >= k) & (pos_unsure == 0)) | (uncertain == 0) | ~valid_obj
+    # positives count then matters too); so does having no positive at all.
+    settled = ((near >= k) & (pos_unsure == 0)) | ~has_pos
+    exact = settled | (uncertain == 0)
+    uncertain = jnp.where(settled, 0, uncertain)
 
     kmax = config.max_k
     n_un = un_glb.shape[0]
@@ -314,35 +387,38 @@ def _recognise_pair(config: EngineConfig, qg, qz, s_store, obj) -> tuple:
     # Order by distance; ties: positives first, then by index (topk's fixed candidate order).
     order = jnp.lexsort((cand_index, cand_kind, cand_d))[:kmax]
     nn_d = cand_d[order]
-    nn_valid = jnp.isfinite(nn_d) & (jnp.arange(kmax) < k) & valid_obj
+    nn_valid = jnp.isfinite(nn_d) & (jnp.arange(kmax) < k)
     nn_kind = jnp.where(nn_valid, cand_kind[order], -1)
     nn_index = jnp.where(nn_valid, cand_index[order], -1)
     nn_d = jnp.where(nn_valid, nn_d, inf)
     rank = jnp.minimum(near, k).astype(jnp.int32)
-    return (label, rank, jnp.where(valid_obj, best, inf), exact, uncertain,
-            jnp.maximum(err_p, err_n), nn_d, nn_kind, nn_index, nn_valid)
+    return (label, rank, best, exact, uncertain, jnp.maximum(err_p, err_n), runs_p + runs_n, nn_d, nn_kind,
+            nn_index, nn_valid)
 
 
 def _recognise(config: EngineConfig, arrays: EngineArrays, glb, spatial, valid) -> Recognition:
     """All (Q, O) decisions; glb (Q, D), spatial (Q, P, D), valid (Q,)."""
     t = arrays.task
+    q_n, o_n = glb.shape[0], t.object_valid.shape[0]
     s_store = glb @ arrays.neg_glb.astype(jnp.float32).T  # (Q, S): the whole store in one matmul
     obj = (t.pos_glb, t.pos_spatial, t.pos_valid, t.neg_glb, t.neg_spatial, t.neg_valid,
            arrays.ws_glb, arrays.ws_spatial, arrays.ws_valid, arrays.ws_index, arrays.neg_candidate,
            t.k, t.object_valid)
-    per_object = jax.vmap(functools.partial(_recognise_pair, config), in_axes=(None, None, None, 0))
+    kmax = config.max_k
+    # What a padding slot or padding object reports: no crop, nothing to explain.
+    empty = (False, jnp.int32(0), jnp.float32(jnp.inf), True, jnp.int32(0), jnp.float32(0.0), jnp.int32(0),
+             jnp.full((kmax,), jnp.inf, jnp.float32), jnp.full((kmax,), -1, jnp.int32),
+             jnp.full((kmax,), -1, jnp.int32), jnp.zeros((kmax,), bool))
 
-    def one_query(args):
-        qg, qz, s, ok = args
-        label, rank, best, exact, unsure, err, nn_d, nn_kind, nn_index, nn_valid = per_object(qg, qz, s, obj)
-        # A padding slot is no crop at all: nothing to explain.
-        return (label & ok, jnp.where(ok, rank, 0), jnp.where(ok, best, jnp.inf), exact | ~ok,
-                jnp.where(ok, unsure, 0), jnp.where(ok, err, 0.0), jnp.where(ok, nn_d, jnp.inf),
-                jnp.where(ok, nn_kind, -1), jnp.where(ok, nn_index, -1), nn_valid & ok)
+    def one_pair(i):
+        q, o = i // o_n, i % o_n
+        pair = functools.partial(_recognise_pair, config, glb[q], spatial[q], s_store[q], _slice(obj, o))
+        return jax.lax.cond(valid[q] & t.object_valid[o], pair, lambda: jax.tree.map(jnp.asarray, empty))
 
-    # lax.map: one proposal at a time keeps the (O, candidates, P, P) cost tensors small.
-    out = jax.lax.map(one_query, (glb, spatial, s_store, valid))
-    return Recognition(*out)
+    # lax.map, not vmap, over the (proposal, object) pairs: each pair's skips stay real branches
+    # (padding slots, settled decisions) and only one pair's cost tensors are alive at a time.
+    out = jax.lax.map(one_pair, jnp.arange(q_n * o_n))
+    return Recognition(*jax.tree.map(lambda x: x.reshape(q_n, o_n, *x.shape[1:]), out))
 
 
 def _collision_points(config: EngineConfig, points: camera.PointImage, mask, grid: voxels.VoxelGrid):
@@ -370,10 +446,19 @@ def stage_proposals(config: EngineConfig, rgb, depth, intr, key) -> tuple[camera
 
 def stage_describe(config: EngineConfig, params, rgb, proposals: Proposals):
     """Section 4 crops of every proposal slot and their descriptors: glb (Q, D), spatial
-    (Q, h, w, D) float32, the crop transforms and the slot validity (Q,)."""
-    crops, crop_t = jax.vmap(lambda m: preprocess.crop_square(rgb, m, config.crop_size))(proposals.masks)
-    desc = config.featurizer.apply(params, crops)
-    return desc.glb.astype(jnp.float32), desc.spatial.astype(jnp.float32), crop_t, proposals.valid & crop_t.valid
+    (Q, h, w, D) float32, the crop transforms and the slot validity (Q,). Padding slots are
+    skipped (zero descriptors and transforms)."""
+
+    def describe(i):
+        crop, crop_t = preprocess.crop_square(rgb, proposals.masks[i], config.crop_size)
+        desc = config.featurizer.apply(params, crop[None])
+        return desc.glb[0].astype(jnp.float32), desc.spatial[0].astype(jnp.float32), crop_t
+
+    # One crop at a time (lax.map): a scene fills a few of the slots, and the featurizer's cost
+    # per crop is the same batched or not on a CPU.
+    glb, spatial, crop_t = jax.lax.map(lambda i: _only_where(proposals.valid[i], describe, i),
+                                       jnp.arange(proposals.valid.shape[0]))
+    return glb, spatial, crop_t, proposals.valid & crop_t.valid
 
 
 def stage_recognise(config: EngineConfig, arrays: EngineArrays, glb, spatial, valid):
@@ -401,47 +486,68 @@ def detection_slots(config: EngineConfig, assigned) -> Slots:
     return Slots(proposal, obj, obj >= 0)
 
 
+def _only_where(pred, fn, *args):
+    """``fn(*args)`` where ``pred``, else zeros of its output's shapes (a ``lax.cond``).
+
+    Under ``lax.map`` the skipped side costs nothing; under an outer ``vmap`` both sides run and
+    the zeros are selected, so batched and single-scene results agree.
+    """
+    shapes = jax.eval_shape(fn, *args)
+    zeros = lambda *_: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)  # noqa: E731
+    return jax.lax.cond(pred, fn, zeros, *args)
+
+
 def stage_fields(config: EngineConfig, arrays: EngineArrays, depth, intr, masks, spatial, crop_t,
                  slots: Slots) -> ObjectField:
-    """Part and metadata fields of every detection slot with its object's parts and memory."""
+    """Part and metadata fields of every detection slot with its object's parts and memory.
+
+    Empty slots are skipped (all-zero fields, ``valid`` False).
+    """
     t = arrays.task
-    obj = jnp.maximum(slots.object, 0)
-    parts = jax.tree.map(lambda x: x[obj], t.parts)
-    memory = jax.tree.map(lambda x: x[obj], t.memory)
     depth = depth.astype(jnp.float32)
 
-    def field_of(mask, sp, tr, pt, mem, ok):
-        f = object_field(depth, mask, intr, sp, tr, pt, mem, t.c_mean, config.field_config)
-        return f._replace(valid=f.valid & ok)
+    def field_of(slot):
+        q, o = slots.proposal[slot], jnp.maximum(slots.object[slot], 0)
+        f = object_field(depth, masks[q], intr, spatial[q], _slice(crop_t, q), _slice(t.parts, o),
+                         _slice(t.memory, o), t.c_mean, config.field_config)
+        return f._replace(valid=f.valid & slots.valid[slot])
 
-    return jax.vmap(field_of)(masks[slots.proposal], spatial[slots.proposal],
-                              jax.tree.map(lambda x: x[slots.proposal], crop_t), parts, memory, slots.valid)
+    # lax.map over slots: a scene shows a few objects, and an empty slot's field is never built.
+    return jax.lax.map(lambda i: _only_where(slots.valid[i], field_of, i), jnp.arange(config.detections))
 
 
 def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.PointImage, masks, fields: ObjectField,
                  slots: Slots, key) -> tuple[GraspParticles, Bool[Array, "Dn N"]]:
-    """Grasp particles of every (detection slot, part); padded parts and empty slots get -inf."""
+    """Grasp particles of every (detection slot, part); padded parts and empty slots get -inf
+    log-weights (and zeros elsewhere: they are never sampled)."""
     part_valid = arrays.task.parts.valid[jnp.maximum(slots.object, 0)] & slots.valid[:, None]
     dn, n_parts = part_valid.shape
     keys = jax.random.split(key, dn * n_parts).reshape(dn, n_parts, *key.shape)
 
-    def grasps_of(field, mask, part_ok, slot_keys):
-        scene_pts, scene_ok = _collision_points(config, points, mask, field.grid)
+    def grasps_of(slot):
+        field = _slice(fields, slot)
+        scene_pts, scene_ok = _collision_points(config, points, masks[slots.proposal[slot]], field.grid)
 
-        def one_part(part, k, ok):
-            g = infer_grasps(field, scene_pts, scene_ok, part, k, config.grasp)
-            return g._replace(log_weight=jnp.where(ok, g.log_weight, -jnp.inf))
+        def one_part(n):
+            g = _only_where(part_valid[slot, n], lambda: infer_grasps(field, scene_pts, scene_ok, n,
+                                                                      keys[slot, n], config.grasp))
+            return g._replace(log_weight=jnp.where(part_valid[slot, n], g.log_weight, -jnp.inf))
 
-        return jax.vmap(one_part)(jnp.arange(n_parts, dtype=jnp.int32), slot_keys, part_ok)
+        return jax.lax.map(one_part, jnp.arange(n_parts, dtype=jnp.int32))
 
-    return jax.vmap(grasps_of)(fields, masks[slots.proposal], part_valid, keys), part_valid
+    return jax.lax.map(grasps_of, jnp.arange(dn)), part_valid
+
+
+def _proposal_key(key):
+    """The RANSAC key of a scene key (the grasp key is the other half of the split)."""
+    return jax.random.split(key)[0]
 
 
 def _infer_scene(config: EngineConfig, arrays: EngineArrays, params, rgb, depth, intr, key, proposals):
     """One scene → :class:`EngineOutput` (pure; ``proposals`` None → DepthProposer)."""
-    k_prop, k_grasp = jax.random.split(key)
+    k_grasp = jax.random.split(key)[1]
     if proposals is None:
-        points, proposals = stage_proposals(config, rgb, depth, intr, k_prop)
+        points, proposals = stage_proposals(config, rgb, depth, intr, _proposal_key(key))
     else:
         points = camera.backproject(depth.astype(jnp.float32), intr)
     glb, spatial, crop_t, valid = stage_describe(config, params, rgb, proposals)
@@ -754,6 +860,13 @@ class Engine:
             self.traces += 1  # runs only while tracing: counts compilations
             return _infer_scene(self.config, arrays, params, rgb, depth, intr, key, proposals)
 
+        def propose(rgb, depth, intr, key):
+            return stage_proposals(self.config, rgb, depth, intr, _proposal_key(key))[1]
+
+        # The built-in proposer is compiled apart, so scenes with and without given masks share
+        # the one compiled recognition-to-grasps function (same keys as infer_arrays).
+        self._propose = jax.jit(propose)
+        self._propose_batch = jax.jit(jax.vmap(propose))
         self._infer = jax.jit(traced)
         self._infer_batch = jax.jit(jax.vmap(traced, in_axes=(None, None, 0, 0, 0, 0, 0)))
 
@@ -818,8 +931,9 @@ class Engine:
     def infer_output(self, rgb, depth, intrinsics, masks=None, key=None) -> EngineOutput:
         """The padded :class:`EngineOutput` of one scene (validated input, compiled once)."""
         rgb, depth, intr = self._check_scene(rgb, depth, intrinsics)
-        return self._infer(self.arrays, self.featurizer.params, rgb, depth, intr, self._key(key),
-                           self._proposals(masks))
+        key = self._key(key)
+        props = self._propose(rgb, depth, intr, key) if masks is None else self._proposals(masks)
+        return self._infer(self.arrays, self.featurizer.params, rgb, depth, intr, key, props)
 
     def infer(self, rgb, depth, intrinsics, masks=None, key=None) -> EngineResult:
         """Detections of the task's objects in one RGB-D scene, with fields and grasps.
@@ -852,12 +966,14 @@ class Engine:
         checked = [self._check_scene(r, d, i) for r, d, i in zip(rgbs, depths, intrs)]
         if masks is not None and len(masks) != b:
             raise InputError(f"infer_batch got {b} scenes but {len(masks)} mask sets")
-        props = None if masks is None else [self._proposals(m) for m in masks]
         stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
         keys = jax.random.split(self._key(key), b)
-        out = self._infer_batch(self.arrays, self.featurizer.params, stack([c[0] for c in checked]),
-                                stack([c[1] for c in checked]), stack([c[2] for c in checked]), keys,
-                                None if props is None else stack(props))
+        rgb, depth, intr = (stack([c[i] for c in checked]) for i in range(3))
+        if masks is None:
+            props = self._propose_batch(rgb, depth, intr, keys)
+        else:
+            props = stack([self._proposals(m) for m in masks])
+        out = self._infer_batch(self.arrays, self.featurizer.params, rgb, depth, intr, keys, props)
         return [_build_result(self, _slice(out, i)) for i in range(b)]
 
     def cache_size(self) -> int:

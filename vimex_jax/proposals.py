@@ -84,8 +84,11 @@ class Plane(NamedTuple):
 def fit_plane(points: Float[Array, "N 3"], valid: Bool[Array, "N"], key: Array,
               hypotheses: int, tolerance: float) -> Plane:
     """RANSAC plane with a fixed hypothesis count, refined by least squares on the inliers."""
-    logits = jnp.where(valid, 0.0, -jnp.inf)
-    idx = jax.random.categorical(key, logits, shape=(hypotheses, 3))
+    # Uniform over the valid points: the r-th valid point for r uniform in [0, count).
+    # (jax.random.categorical draws a Gumbel variate per point and sample: 0.3 s at 640x480.)
+    count = jnp.cumsum(valid.astype(jnp.int32))
+    r = jax.random.randint(key, (hypotheses, 3), 0, jnp.maximum(count[-1], 1))
+    idx = jnp.minimum(jnp.searchsorted(count, r, side="right"), points.shape[0] - 1)
     p = points[idx]  # (R, 3, 3)
     n = jnp.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     norm = jnp.linalg.norm(n, axis=-1, keepdims=True)
