@@ -9,6 +9,14 @@ scene, the detection that covers the object (IoU >= 0.5) with the right category
 its best grasp of the asked part is judged by the referee (``sim.GraspEvaluator``):
 antipodal, collision-free, on the part; success = all three. The paper reports 12/12.
 
+Objects are defined as in the paper's real-world protocol ("All objects are defined using 10
+RGBD images ... annotations solely come from the images of one instance"): by default the
+exemplar views of BOTH instances of a category are the object's positives (recognition), while
+the part scribbles and the memory come from the first instance only, so grasping the second
+instance still generalises the annotations. ``--single-instance-positives`` defines each object
+by its first instance's views alone (the stricter variant; the classical featurizer is colour-
+driven, so it rarely recognises a differently coloured second instance then).
+
 Failures are attributed to the first stage that failed: recognition (no correct detection),
 no grasp (no particle with finite weight), then antipodal / collision / off-part.
 
@@ -65,6 +73,9 @@ def scene_picture(case, det, intrinsics, top: int = 3):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--single-instance-positives", action="store_true",
+                    help="define each object by its annotated instance's views only (default: the "
+                         "exemplar views of both instances of the category are positives)")
     ap.add_argument("--quick", action="store_true", help="first instances only, 2 poses (12 cases)")
     ap.add_argument("--poses", type=int, default=None, help="poses per instance (default 4, quick 2)")
     ap.add_argument("--no-second-instance", action="store_true", help="skip the second instances")
@@ -87,7 +98,8 @@ def main(argv=None) -> int:
     second = not (args.quick or args.no_second_instance)
     instances = tuple(names[0] for names in CATALOG.values())
     config = demo.DemoConfig(instances=instances, negative_instances=(), backgrounds=24,
-                             particles=args.particles, max_proposals=4, seed=args.seed)
+                             particles=args.particles, max_proposals=4, seed=args.seed,
+                             category_positives=not args.single_instance_positives)
     intrinsics = config.intrinsics.to_camera()
     featurizer = make_featurizer("classical")
     t0 = time.perf_counter()
@@ -174,7 +186,7 @@ def main(argv=None) -> int:
     with open(md_path, "w") as f:
         f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n" + table + "\n")
     path = write_json(args.name, {
-        "config": {"grasp_overrides": args.grasp, "poses": poses, "second_instance": second, "particles": args.particles, "seed": args.seed,
+        "config": {"grasp_overrides": args.grasp, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "seed": args.seed,
                    "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
         "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
         "failures": causes,

@@ -13,7 +13,8 @@ from vimex_jax.grasp import GraspConfig, GraspContext, GraspSample, GripperConfi
 from vimex_jax.grasp.affordance import draw, normalize_log_weights, weigh
 from vimex_jax.grasp.gripper import gripper_points
 from vimex_jax.grasp.occluded import OCCLUDED_GRASP, distance_at, occluded_distance, weigh_occluded
-from vimex_jax.grasp.visible import VISIBLE_GRASP, frame_pose, weigh_visible
+from vimex_jax.grasp.particles import refine
+from vimex_jax.grasp.visible import VISIBLE_GRASP, frame_pose, part_term, surface_sums, weigh_visible
 
 VOXEL = 0.004
 ORIGIN = np.array([-0.064, -0.064, 0.46], np.float32)
@@ -76,7 +77,8 @@ def table_points(size=1024):
 # One compiled config per size keeps the suite fast: a 2048-particle run for the "best grasp"
 # checks (1024 per routine) and a 64-particle one for the rest.
 CFG_BIG = GraspConfig(num_particles=2048, visible_fraction=0.5, top_k=16)
-CFG_SMALL = GraspConfig(num_particles=64, top_k=4)
+# Without refinement, so the mixing checks can rebuild the particles from the draws alone.
+CFG_SMALL = GraspConfig(num_particles=64, top_k=4, refine_rounds=0)
 _draw = jax.jit(draw, static_argnums=(0, 4))
 _weigh = jax.jit(weigh, static_argnums=0)
 _ONE_VIS = jax.jit(weigh_visible)
@@ -170,6 +172,55 @@ def test_surface_penetration_and_table_collision_are_neg_inf(field, table):
     assert _ONE_VIS(field, ctx, narrow) == -np.inf
 
 
+def test_refine_moves_particles_towards_the_weight_and_keeps_weights_consistent():
+    """A toy weight (a Gaussian well at ``target``): refining keeps Pr particles, returns each
+    with its own weight, never loses the best one and moves the best towards the well; a set
+    with no admissible particle stays inadmissible."""
+    target = jnp.array([0.01, -0.02, 0.5])
+
+    def reweigh(s):
+        return -jnp.sum((s.pose[:, :3, 3] - target) ** 2, axis=-1) / (2 * 0.005**2)
+
+    n = 64
+    key = jax.random.key(3)
+    origins = target + 0.03 * jax.random.normal(key, (n, 3))
+    pose = jnp.tile(jnp.eye(4), (n, 1, 1)).at[:, :3, 3].set(origins)
+    samples = GraspSample(pose, jnp.full((n,), 0.03), origins)
+    logw = reweigh(samples)
+    cfg = GraspConfig(refine_rounds=4)
+    out, out_w = jax.jit(lambda k, s, w: refine(k, s, w, reweigh, cfg))(jax.random.key(1), samples, logw)
+    assert out_w.shape == (n,) and out.pose.shape == (n, 4, 4)
+    np.testing.assert_allclose(out_w, reweigh(out), rtol=1e-5)
+    assert float(out_w.max()) >= float(logw.max())
+    assert float(jnp.sort(out_w)[n // 2]) > float(jnp.sort(logw)[n // 2])
+    # Rotations stay rotations.
+    rot = np.asarray(out.pose[:, :3, :3])
+    np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rot.shape), atol=1e-5)
+    dead, dead_w = refine(jax.random.key(1), samples, jnp.full((n,), -jnp.inf), lambda s: jnp.full((n,), -jnp.inf), cfg)
+    assert np.all(np.isneginf(np.asarray(dead_w)))
+
+
+def test_part_term_is_the_normalised_surface_share(field):
+    """Brute force over voxel centres: mean p over the surface voxels in the cube, its log
+    against the surface's largest and smallest log p, clipped to [-weight, 0]."""
+    sums = surface_sums(field)
+    state, prob = np.asarray(field.state), np.asarray(field.part_prob[0])
+    centres = np.asarray(voxels.voxel_centers(field.grid, state.shape))
+    surface = state == voxels.SURFACE
+    hi, lo = np.log(prob[surface].max()), np.log(prob[surface].min())
+    half = 0.01
+    for center in ([-0.006, 0.001, FRONT_Z], [0.005, 0.011, FRONT_Z], [-0.025, 0.001, FRONT_Z], [0.015, 0.001, FRONT_Z]):
+        center = np.asarray(center, np.float32)
+        inside = np.all(np.abs(centres - center) <= half, axis=-1) & surface
+        share = prob[inside].mean()
+        expected = 4.0 * np.clip((np.log(share) - hi) / (hi - lo), -1.0, 0.0)
+        got = part_term(field, sums, jnp.int32(0), jnp.asarray(center), half, 4.0)
+        assert np.isclose(float(got), expected, atol=1e-4), (center, float(got), expected)
+    # A field whose surface carries no part contrast gives no part evidence: 0, not NaN.
+    flat = field._replace(part_prob=jnp.where(field.state == voxels.SURFACE, 0.5, field.part_prob))
+    assert float(part_term(flat, surface_sums(flat), jnp.int32(0), jnp.asarray([0.0, 0.0, FRONT_Z]), half, 4.0)) == 0.0
+
+
 def test_visible_weight_terms_hand_computed(field, table):
     cfg = GraspConfig()
     ctx = _context(table, cfg)
@@ -184,10 +235,12 @@ def test_visible_weight_terms_hand_computed(field, table):
     # in z): x -0.022..-0.006 of which 4 lie on the box (all on the handle strip), y
     # -0.006..0.010 (5), z 0.494..0.510 of which only the surface layer counts; every one of
     # those 20 voxels has p = 0.95 (the occluded layers' 0.3 and the empty layers do not count).
+    # The part term normalises log(share) by the surface spread, log 0.95 - log 0.05.
     share = 0.95
+    scaled = np.clip((np.log(share) - np.log(0.95)) / (np.log(0.95) - np.log(0.05)), -1, 0)
     expected = (
         np.log(0.95)
-        + cfg.mass_weight * np.log(share)
+        + cfg.mass_weight * scaled
         + (np.cos(tilt) - 1) / cfg.align_temperature
         - np.sum((contact + [0, 0, DEPTH / 2] - (contact + offset)) ** 2) / (2 * cfg.center_sigma**2)
     )
@@ -322,7 +375,10 @@ def test_new_scene_of_the_same_shape_does_not_recompile(field, table):
     before = grasp._infer_grasps._cache_size()
     moved = field._replace(grid=field.grid._replace(origin=field.grid.origin + 0.01))
     infer_grasps(moved, table[0] + 0.01, table[1], 0, jax.random.key(7), CFG_SMALL)
-    retuned = GraspConfig(num_particles=64, top_k=4, center_sigma=0.01, gripper=GripperConfig(max_opening=0.1))
+    retuned = GraspConfig(
+        num_particles=64, top_k=4, refine_rounds=0, center_sigma=0.01, refine_rotation_sigma=0.2,
+        gripper=GripperConfig(max_opening=0.1),
+    )
     infer_grasps(field, *table, 0, jax.random.key(8), retuned)
     assert grasp._infer_grasps._cache_size() == before
 

@@ -48,6 +48,12 @@ class DemoConfig:
     max_proposals:  mask slots per scene.
     k:              K of the any-top-K rule.
     seed:           exemplar views, scribbles and negatives.
+    category_positives: also add the exemplar views of every other catalog instance of each
+                    annotated instance's category as positives of its object; scribbles and
+                    the memory still come from the annotated instance only (the paper's
+                    real-world protocol, section 7: objects are defined by images, "annotations
+                    solely come from the images of one instance"). The engine then holds
+                    ``views × instances per category`` positives.
     """
 
     instances: tuple[str, ...] = ("mug_red", "drill_red")
@@ -60,6 +66,7 @@ class DemoConfig:
     max_proposals: int = 6
     k: int = 3
     seed: int = 0
+    category_positives: bool = False
 
     def __post_init__(self):
         from vimex_jax.sim import CATALOG
@@ -244,6 +251,10 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
         image_names = [f"{instance}_view{k}" for k in range(len(views))]
         task.add_object(name, k=config.k)
         task.add_positive(name, glb, spatial, image_names)
+        for other in _category_peers(instance) if config.category_positives else ():
+            peer_views = exemplar_views(other, config.views, seed=config.seed, intrinsics=config.intrinsics)
+            peer_glb, peer_spatial, _ = _describe(featurizer, [v.rgb for v in peer_views], [v.mask(0) for v in peer_views])
+            task.add_positive(name, peer_glb, peer_spatial, [f"{other}_view{k}" for k in range(len(peer_views))])
         for part in benchmark_parts(instance):
             descs = []
             for k, v in enumerate(views):
@@ -265,6 +276,20 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
         if progress:
             progress(1)
     return DemoTask(task, source, neg_names, views_of, thumbs)
+
+
+def _category_peers(instance: str) -> tuple[str, ...]:
+    """The other catalog instances of ``instance``'s category."""
+    from vimex_jax.sim import CATALOG
+
+    return tuple(n for n in CATALOG[category_of(instance)] if n != instance)
+
+
+def positives_per_object(config: DemoConfig) -> int:
+    """How many positive exemplars the largest object of ``build_task(config)`` holds."""
+    if not config.category_positives:
+        return config.views
+    return config.views * max(1 + len(_category_peers(n)) for n in config.instances)
 
 
 def _c_mean(stats) -> float:
@@ -290,7 +315,7 @@ def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: i
 
     kw = dict(image_size=config.image_size, max_proposals=config.max_proposals, max_objects=num_objects,
               proposer=DepthProposerConfig(max_proposals=config.max_proposals, **SIM_PROPOSER_SETTINGS),
-              max_positives=config.views, max_user_negatives=1, max_excluded=1, max_parts=max_parts,
+              max_positives=positives_per_object(config), max_user_negatives=1, max_excluded=1, max_parts=max_parts,
               max_memory=max_memory, max_k=max(config.k, 4), voxels=VoxelConfig(shape=config.voxels),
               grasp=GraspConfig(num_particles=config.particles, top_k=min(16, config.particles)))
     kw.update(overrides)

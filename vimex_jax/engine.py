@@ -85,7 +85,9 @@ class EngineConfig:
     slack:           margin for Sinkhorn's marginal error in the pruning tests (as in topk).
     negatives_dtype: storage of the on-device negative descriptors ("float32" or "bfloat16").
     sinkhorn:        the transport solver (distance.py; kernels/sinkhorn.py by default), fixed
-                     iteration count.
+                     iteration count: 150 at momentum 1.7 converges to ≤ 1e-5 marginal error on
+                     clustered 256- and 961-patch sets (SinkhornConfig's measurements); the
+                     decision shortcut keeps the number of solves small.
     voxels:          the object grid (shape, tolerance, margins).
     memory_chunk, surface_block: the metadata softmax streaming (FieldConfig).
     grasp:           particles per (detection, part) and the grasp loss (GraspConfig).
@@ -117,7 +119,7 @@ class EngineConfig:
     bound_chunk: int = 8
     slack: float = 1e-3
     negatives_dtype: str = "float32"
-    sinkhorn: SinkhornConfig = SinkhornConfig(iterations=50, momentum=1.5)
+    sinkhorn: SinkhornConfig = SinkhornConfig(iterations=150, momentum=1.7)
     voxels: voxels.VoxelConfig = voxels.VoxelConfig()
     memory_chunk: int = 1024
     surface_block: int = 1024

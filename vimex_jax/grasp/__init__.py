@@ -30,6 +30,7 @@ from vimex_jax.grasp.particles import (
     GraspSample,
     SceneCollision,
     mix,
+    refine,
 )
 from vimex_jax.grasp.visible import VISIBLE_GRASP
 
@@ -71,7 +72,8 @@ def infer_grasps(
                   index is not, and JAX clamps it).
     key:          a ``jax.random`` key; the same key gives the same particles.
 
-    Returns ``config.num_visible`` visible then ``config.num_occluded`` occluded particles. A
+    Returns ``config.num_visible`` visible then ``config.num_occluded`` occluded particles, each
+    routine's refined ``config.refine_rounds`` times (:func:`~vimex_jax.grasp.particles.refine`). A
     field with no surface voxels, ``valid=False`` or no admissible grasp gives all ``-inf``
     log-weights (never NaN). Compiled once per config and array shapes. Raises InputError for
     inconsistent shapes, a part index out of range or metadata without the antipodal channel.
@@ -103,6 +105,13 @@ def _infer_grasps(field, scene, part, key, config):
         (OCCLUDED, OCCLUDED_GRASP, k_occ, config.num_occluded),
     ):
         if n:
+            # The refinement's key is folded off the draw's, so the first draw does not depend
+            # on whether refinement runs.
             samples = draw(aff, field, context, k, n)
-            sets[routine] = (samples, weigh(aff, field, context, samples))
+            logw = weigh(aff, field, context, samples)
+            if config.refine_rounds:
+                samples, logw = refine(
+                    jax.random.fold_in(k, 1), samples, logw, lambda s, aff=aff: weigh(aff, field, context, s), config
+                )
+            sets[routine] = (samples, logw)
     return mix(sets, part, config.top_k)

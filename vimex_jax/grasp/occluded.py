@@ -17,13 +17,13 @@ an angle α"):
 
 Log-weight (every term ≤ 0 at its best)::
 
-    mass_weight · log( mean p[A(x) = A_part] over SURFACE voxels in V )
-                                                                part mass in a cube around x_mid
+    mass_weight · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
+                                                                x_mid (visible.part_term)
   + (min(d_occ, cap) - cap) / occ_temperature                   clearance from the occluded body
   -inf unless: x_s is a surface voxel, ŵ · n > 0, width ≤ max_opening, every gripper point lies
   in a NULL voxel (or outside the grid), and no valid scene point is within collision_radius.
 
-The part mass is the visible routine's (:func:`~vimex_jax.grasp.visible.surface_part_share`):
+The part mass is the visible routine's (:func:`~vimex_jax.grasp.visible.part_term`):
 occluded voxels all carry ``c_A``, so only the seen surface near ``x_mid`` says which part the
 fingers close on.
 
@@ -46,8 +46,8 @@ from vimex_jax.grasp.particles import GraspContext, GraspSample
 from vimex_jax.grasp.visible import (
     frame_pose,
     perpendicular,
+    part_term,
     stored_normal,
-    surface_part_share,
     surface_sums,
     unit,
 )
@@ -132,8 +132,7 @@ def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSam
     dist = occluded_distance(field)
     d_occ = jnp.min(jax.vmap(distance_at, in_axes=(None, None, 0))(field, dist, points))
     clearance = (jnp.minimum(d_occ, cfg.occ_distance_cap) - cfg.occ_distance_cap) / cfg.occ_temperature
-    share = surface_part_share(field, surface_sums(field), context.part, x_mid, cfg.mass_half_extent)
-    log_mass = cfg.mass_weight * jnp.log(share)
+    log_mass = part_term(field, surface_sums(field), context.part, x_mid, cfg.mass_half_extent, cfg.mass_weight)
 
     ok = (
         (state_at(field, x_s) == voxels.SURFACE)

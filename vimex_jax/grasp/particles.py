@@ -7,13 +7,14 @@ log-weight, the routine that proposed it and the part it targets.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from vimex_jax.errors import InputError
+from vimex_jax.geometry import se3
 from vimex_jax.grasp.affordance import best_indices, normalize_log_weights
 from vimex_jax.grasp.gripper import GripperConfig
 
@@ -34,8 +35,10 @@ _TRACED = (
     "insert_depth_max",
     "occ_distance_cap",
     "occ_temperature",
+    "refine_translation_sigma",
+    "refine_rotation_sigma",
 )
-_STATIC = ("num_particles", "visible_fraction", "top_k")
+_STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,9 +49,19 @@ class GraspConfig:
       num_particles:     total particles P over both routines (default 1024).
       visible_fraction:  share of P drawn by the visible routine, the rest occluded (0.5).
       top_k:             how many best particles to index (16).
+      refine_rounds:     resample-and-perturb passes after the first draw (0 = plain importance
+                         sampling). Each round draws, per routine, as many particles again by
+                         weight, moves each by ``refine_translation_sigma`` /
+                         ``refine_rotation_sigma`` (about its fingertip centre), re-weighs them
+                         and keeps the routine's best half of old ∪ new, so shapes stay fixed.
+                         Off by default: on the sim it fills 5-10x more particles with finite
+                         weight, but the moves drift occluded grasps off straddling the body
+                         (tests/test_grasp.py), which the weights do not forbid.
     Traced (a change reuses the compilation):
       gripper:           the :class:`GripperConfig`.
-      clearance:         visible: opening = antipodal distance + clearance (1 cm, 5 mm a side).
+      clearance:         visible: opening = antipodal distance + clearance (2 cm, 1 cm a side:
+                         the memory's antipodal distance is blurred by about a centimetre, and
+                         a far finger that starts inside the object cannot close on its back).
       mid_sigma:         visible: std of the fingertip-centre proposal around
                          ``x_c - R/2 n_c`` (3 mm).
       tilt_sigma:        visible: std of the closing-axis perturbation away from the normal
@@ -57,40 +70,44 @@ class GraspConfig:
                          ``‖x_c - R/2 n_c - x_mid‖`` (5 mm).
       align_temperature: visible weight: ``(|ŵ·n_c| - 1) / align_temperature`` (0.05).
       mass_half_extent:  half edge of the cube V of the part-mass term (1 cm).
-      mass_weight:       multiplies ``log(mean part probability over the seen surface in V)``
-                         (1). On the sim with the classical featurizer the part softmax is 0.38
-                         on the asked part against 0.33 off it (voxel spread 0.01), a log-ratio
-                         of ~0.1, so this weight needs to be ~10-30 there to pick the part; on
-                         high-contrast fields such weights override the collision clearance
-                         (tests/test_grasp.py), hence the neutral default.
+      mass_weight:       scale of the part term, which is contrast-normalised and bounded to
+                         [-mass_weight, 0] (:func:`~vimex_jax.grasp.visible.part_term`), so the
+                         same weight picks the part on the sim's compressed classical field
+                         (0.38 against 0.33) and stays below the collision terms on a crisp one
+                         (3).
       collision_radius:  scene points nearer than this to the gripper solid collide (5 mm).
       axis_sigma:        occluded: std of the rotation axis ŵ around the surface normal (0.3).
       insert_depth_min/max: occluded: how far past the sampled surface point the fingertip
                          centre goes along the approach, uniform (0 to 2 cm).
       occ_distance_cap:  occluded weight: the min gripper-to-occluded distance is rewarded up to
-                         this distance (1 cm; half the opening, 4 cm, centres the fingers on
-                         the unseen body instead) ...
+                         this distance (1 cm; a cap near half the opening rewards grippers that
+                         keep away from the body altogether instead of straddling it) ...
       occ_temperature:   ... as ``(min(d, cap) - cap) / occ_temperature`` (5 mm), so the term is
                          0 at best, like every other term.
+      refine_translation_sigma: std of a refinement step's fingertip-centre move (2 mm).
+      refine_rotation_sigma:    std of a refinement step's rotation angle, radians (0.1).
     """
 
     num_particles: int = 1024
     visible_fraction: float = 0.5
     top_k: int = 16
     gripper: GripperConfig = GripperConfig()
-    clearance: float = 0.01
+    clearance: float = 0.02
     mid_sigma: float = 0.003
     tilt_sigma: float = 0.05
     center_sigma: float = 0.005
     align_temperature: float = 0.05
     mass_half_extent: float = 0.01
-    mass_weight: float = 1.0
+    mass_weight: float = 3.0
     collision_radius: float = 0.005
     axis_sigma: float = 0.3
     insert_depth_min: float = 0.0
     insert_depth_max: float = 0.02
     occ_distance_cap: float = 0.01
     occ_temperature: float = 0.005
+    refine_rounds: int = 0
+    refine_translation_sigma: float = 0.002
+    refine_rotation_sigma: float = 0.1
 
     def __post_init__(self):
         if int(self.num_particles) != self.num_particles or self.num_particles < 1:
@@ -99,6 +116,8 @@ class GraspConfig:
             raise InputError(f"GraspConfig.visible_fraction must be in [0, 1], got {self.visible_fraction}")
         if not 1 <= self.top_k <= self.num_particles:
             raise InputError(f"GraspConfig.top_k must be in [1, num_particles={self.num_particles}], got {self.top_k}")
+        if int(self.refine_rounds) != self.refine_rounds or self.refine_rounds < 0:
+            raise InputError(f"GraspConfig.refine_rounds must be an integer >= 0, got {self.refine_rounds}")
         for name in _TRACED:
             value = getattr(self, name)
             # Traced or placeholder leaves appear when JAX rebuilds the config; only check numbers.
@@ -181,6 +200,45 @@ class GraspParticles(NamedTuple):
     def any_feasible(self) -> Bool[Array, ""]:
         """Whether at least one particle has non-zero weight."""
         return jnp.any(jnp.isfinite(self.log_weight))
+
+
+def perturb(key: PRNGKeyArray, sample: GraspSample, config: GraspConfig) -> GraspSample:
+    """One refinement move of a grasp: rotate about a random axis through the fingertip centre
+    by ``N(0, refine_rotation_sigma²)`` and shift that centre by ``N(0, refine_translation_sigma²)``
+    per axis; width and contact stay (the weights judge the moved pose against them)."""
+    k_axis, k_angle, k_shift = jax.random.split(key, 3)
+    axis = jax.random.normal(k_axis, (3,))
+    axis = axis / jnp.maximum(jnp.linalg.norm(axis), 1e-12)
+    angle = config.refine_rotation_sigma * jax.random.normal(k_angle, ())
+    rot = se3.rotation_about_axis(axis, angle) @ sample.pose[:3, :3]
+    origin = sample.pose[:3, 3] + config.refine_translation_sigma * jax.random.normal(k_shift, (3,))
+    return GraspSample(se3.pose(rot, origin), sample.width, sample.contact)
+
+
+def refine(
+    key: PRNGKeyArray,
+    samples: GraspSample,
+    log_weight: Float[Array, "Pr"],
+    reweigh: Callable[[GraspSample], Float[Array, "Pr"]],
+    config: GraspConfig,
+) -> tuple[GraspSample, Float[Array, "Pr"]]:
+    """``config.refine_rounds`` resample–perturb–re-weigh passes over one routine's Pr particles
+    (see :class:`GraspConfig`); returns Pr particles, the best of every round's old ∪ new.
+
+    With no finite weight the resampling is uniform and the set stays all ``-inf``."""
+    n = log_weight.shape[0]
+    for k in jax.random.split(key, config.refine_rounds):
+        k_pick, k_move = jax.random.split(k)
+        logits = jnp.where(jnp.any(jnp.isfinite(log_weight)), log_weight, 0.0)
+        pick = jax.random.categorical(k_pick, logits, shape=(n,))
+        moved = jax.vmap(perturb, in_axes=(0, 0, None))(
+            jax.random.split(k_move, n), jax.tree.map(lambda a: a[pick], samples), config
+        )
+        pooled = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), samples, moved)
+        pooled_w = jnp.concatenate([log_weight, reweigh(moved)])
+        keep = jnp.argsort(-jnp.where(jnp.isfinite(pooled_w), pooled_w, -jnp.inf), stable=True)[:n]
+        samples, log_weight = jax.tree.map(lambda a: a[keep], pooled), pooled_w[keep]
+    return samples, log_weight
 
 
 def mix(

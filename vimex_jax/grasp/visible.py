@@ -10,13 +10,14 @@ slightly perturbed (``tilt_sigma``); the approach direction perpendicular to it 
 Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 0 at its best)::
 
     log p[A(x_c) = A_part]                                     part probability at the contact
-  + mass_weight · log( mean of p[A(x) = A_part] over the SURFACE voxels in V )
-                                                               part mass in a cube around x_c
+  + mass_weight · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
+                                                               x_c (:func:`part_term`)
   + (|ŵ · n_c| - 1) / align_temperature                         closing axis along the normal
   - ‖x_c - R/2 · n_c - x_mid‖² / (2 center_sigma²)              midpoint half R inside
   -inf unless: x_c is a surface voxel; R > 0 (metadata present), R < width ≤ max_opening and
-  R + clearance ≤ max_opening; no gripper point in a SURFACE voxel; no valid scene point
-  within collision_radius of the gripper.
+  R + clearance ≤ max_opening; no gripper point in a SURFACE voxel, no point of the near
+  finger or the palm in an OCCLUDED one; no valid scene point within collision_radius of the
+  gripper.
 
 The part mass is averaged over the *seen surface* in V, not over V's volume: a cube centred on
 the surface is half empty space (p = 0) and its occluded voxels all carry the same ``c_A``
@@ -28,7 +29,8 @@ back to the volume mean.
 ``ObjectField`` stores the *expected* metadata, not ``p[R(x) = R_i]`` per record, so the
 metadata-probability factor is the presence test ``R > 0`` (zero off the surface, as 5.3 says).
 The far finger may pass through OCCLUDED voxels: section 6 forbids only the visible surface,
-and the object's unseen back is exactly where that finger has to go.
+and the object's unseen back is exactly where that finger has to go; the near finger and the
+palm may not (they are on the seen side, where hidden means inside the object).
 """
 
 from __future__ import annotations
@@ -56,6 +58,8 @@ from vimex_jax.grasp.particles import GraspContext, GraspSample
 NEG_INF = -jnp.inf
 # Towards the camera: the normal assumed where none is stored, so the draw stays defined.
 _DEFAULT_NORMAL = jnp.array([0.0, 0.0, -1.0])
+# Part probabilities below this count as this, so logs stay finite.
+_PROB_FLOOR = 1e-6
 
 
 def unit(v: Float[Array, "3"]) -> Float[Array, "3"]:
@@ -118,6 +122,29 @@ def surface_part_share(
     return jnp.where(count > 0.5, total / jnp.maximum(count, 1.0), volume_mean)
 
 
+def part_term(
+    field: ObjectField, sums: SurfaceSums, part: Int[Array, ""], center: Float[Array, "3"], half_extent, weight
+) -> Float[Array, ""]:
+    """``weight · clip((log s - log p_hi) / (log p_hi - log p_lo), -1, 0)``: the part mass term
+    of both routines, with ``s`` the :func:`surface_part_share` at ``center`` and ``p_hi`` /
+    ``p_lo`` the largest / smallest ``p[A(x) = A_part]`` over the object's SURFACE voxels.
+
+    Normalising by the field's own spread makes ``weight`` mean the same on a compressed field
+    (classical descriptors: 0.38 against 0.33) as on a crisp one, and bounding it by ``weight``
+    keeps a heavy weight from outbidding the collision clearance on a crisp field; 0 on the
+    best surface patch, ``-weight`` on the worst. A field whose surface voxels all agree has no
+    part evidence and the term is 0 everywhere.
+    """
+    surface = field.state == voxels.SURFACE
+    log_p = jnp.log(jnp.maximum(field.part_prob[part], _PROB_FLOOR))
+    hi = jnp.max(jnp.where(surface, log_p, jnp.log(_PROB_FLOOR)))
+    lo = jnp.min(jnp.where(surface, log_p, 0.0))
+    spread = hi - lo
+    share = surface_part_share(field, sums, part, center, half_extent)
+    scaled = (jnp.log(jnp.maximum(share, _PROB_FLOOR)) - hi) / jnp.maximum(spread, 1e-6)
+    return weight * jnp.where(spread > 1e-6, jnp.clip(scaled, -1.0, 0.0), 0.0)
+
+
 def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
     """One visible-grasp proposal (section 6). See the module docstring for the distribution."""
     cfg = context.config
@@ -144,14 +171,20 @@ def weigh_visible(field: ObjectField, context: GraspContext, particle: GraspSamp
     x_mid, closing = pose[:3, 3], pose[:3, 0]
 
     log_part = jnp.log(part_prob_at(field, context.part, x_c))
-    share = surface_part_share(field, surface_sums(field), context.part, x_c, cfg.mass_half_extent)
-    log_mass = cfg.mass_weight * jnp.log(share)
+    log_mass = part_term(field, surface_sums(field), context.part, x_c, cfg.mass_half_extent, cfg.mass_weight)
     align = (jnp.abs(jnp.dot(closing, n)) - 1.0) / cfg.align_temperature
     err = x_c - 0.5 * r * n - x_mid
     center = -jnp.dot(err, err) / (2.0 * cfg.center_sigma**2)
 
-    points = se3.transform_points(pose, gripper_points(grip, width))
-    hits_surface = jnp.any(jax.vmap(state_at, in_axes=(None, 0))(field, points) == voxels.SURFACE)
+    local = gripper_points(grip, width)
+    points = se3.transform_points(pose, local)
+    states = jax.vmap(state_at, in_axes=(None, 0))(field, points)
+    hits_surface = jnp.any(states == voxels.SURFACE)
+    # The closing axis is -n, so the -x finger is the near one, outside the seen surface: it and
+    # the palm must stay out of hidden voxels too (they would sit inside the object); only the
+    # far finger has to go behind the surface.
+    near_or_palm = (local[:, 0] <= -0.5 * width + 1e-6) | (local[:, 2] <= grip.tip_extent - grip.finger_length + 1e-6)
+    hits_hidden = jnp.any(near_or_palm & (states == voxels.OCCLUDED))
     hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision_radius)
     ok = (
         (state_at(field, x_c) == voxels.SURFACE)
@@ -160,6 +193,7 @@ def weigh_visible(field: ObjectField, context: GraspContext, particle: GraspSamp
         & (width <= grip.max_opening)
         & (r + cfg.clearance <= grip.max_opening)
         & ~hits_surface
+        & ~hits_hidden
         & ~hits_scene
     )
     total = log_part + log_mass + align + center
