@@ -230,7 +230,11 @@ def refine(
     for k in jax.random.split(key, config.refine_rounds):
         k_pick, k_move = jax.random.split(k)
         logits = jnp.where(jnp.any(jnp.isfinite(log_weight)), log_weight, 0.0)
-        pick = jax.random.categorical(k_pick, logits, shape=(n,))
+        # Systematic resampling: one uniform draw and a binary search per particle (a
+        # categorical draw would cost n Gumbel numbers per particle), lower variance too.
+        cdf = jnp.cumsum(jax.nn.softmax(logits))
+        u = (jnp.arange(n) + jax.random.uniform(k_pick, ())) / n * cdf[-1]
+        pick = jnp.minimum(jnp.searchsorted(cdf, u, side="right"), n - 1)
         moved = jax.vmap(perturb, in_axes=(0, 0, None))(
             jax.random.split(k_move, n), jax.tree.map(lambda a: a[pick], samples), config
         )
