@@ -46,6 +46,31 @@ def voxel_index(field: ObjectField, x: Float[Array, "3"]) -> tuple[Int[Array, "3
     return jnp.clip(idx, 0, shape - 1), inside
 
 
+def flat_voxel_index(field: ObjectField, points: Float[Array, "3 P"]) -> tuple[Int[Array, "P"], Bool[Array, "P"]]:
+    """Row-major flat index of the voxel containing each of the axis-major ``points`` (3, P),
+    clipped into the grid (the clipped index of :func:`voxel_index`), and whether the point
+    lies inside the grid.
+
+    One index per point lets a caller read several per-voxel tables with one ``take`` each
+    instead of three-coordinate gathers per point (the grasp weights read 654 points each);
+    the axis-major layout keeps the arithmetic on (P,) rows.
+    """
+    dims = field.state.shape
+    idx, inside = [], True
+    for a in range(3):
+        i = jnp.floor((points[a] - field.grid.origin[a]) / field.grid.voxel_size[a]).astype(jnp.int32)
+        inside = inside & (i >= 0) & (i < dims[a])
+        idx.append(jnp.clip(i, 0, dims[a] - 1))
+    return (idx[0] * dims[1] + idx[1]) * dims[2] + idx[2], inside
+
+
+def states_at(field: ObjectField, points: Float[Array, "3 P"]) -> Int[Array, "P"]:
+    """:func:`state_at` for axis-major ``points`` (3, P), one flat gather; NULL outside."""
+    flat, inside = flat_voxel_index(field, points)
+    states = jnp.take(field.state.reshape(-1), flat, mode="clip").astype(jnp.int32)
+    return jnp.where(inside, states, voxels.NULL)
+
+
 def state_at(field: ObjectField, x: Float[Array, "3"]) -> Int[Array, ""]:
     """Voxel state (``voxels.NULL`` / ``SURFACE`` / ``OCCLUDED``) at ``x``; NULL outside the grid."""
     idx, inside = voxel_index(field, x)

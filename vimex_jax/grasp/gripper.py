@@ -145,17 +145,29 @@ def _box_lattice(counts: tuple[int, int, int]) -> np.ndarray:
     return grid[on_face].astype(np.float32)
 
 
+def gripper_points_by_axis(config: GripperConfig, width: Float[Array, ""] | float) -> Float[Array, "3 P"]:
+    """:func:`gripper_points` laid out axis-major, (3, P): the grasp weights transform and
+    index these per axis, as (P,) rows that vectorise on CPU where (P, 3) rows do not."""
+    boxes = gripper_boxes(config, width)
+    pieces = []
+    for b, counts in enumerate((config.finger_samples, config.finger_samples, config.palm_samples)):
+        unit = jnp.asarray(_box_lattice(counts).T)
+        pieces.append(boxes.lo[b][:, None] + unit * (boxes.hi[b] - boxes.lo[b])[:, None])
+    return jnp.concatenate(pieces, axis=1)
+
+
 def gripper_points(config: GripperConfig, width: Float[Array, ""] | float) -> Float[Array, "P 3"]:
     """Collision sample points on the faces of fingers and palm, gripper frame, metres.
 
     P = ``config.num_points`` is fixed by the static sample counts; ``width`` only moves them.
     """
-    boxes = gripper_boxes(config, width)
-    pieces = []
-    for b, counts in enumerate((config.finger_samples, config.finger_samples, config.palm_samples)):
-        unit = jnp.asarray(_box_lattice(counts))
-        pieces.append(boxes.lo[b] + unit * (boxes.hi[b] - boxes.lo[b]))
-    return jnp.concatenate(pieces, axis=0)
+    return gripper_points_by_axis(config, width).T
+
+
+def transform_by_axis(pose: Float[Array, "4 4"], local: Float[Array, "3 P"]) -> Float[Array, "3 P"]:
+    """``R p + t`` for axis-major points (see :func:`gripper_points_by_axis`)."""
+    rot, t = pose[:3, :3], pose[:3, 3]
+    return jnp.stack([rot[k, 0] * local[0] + rot[k, 1] * local[1] + rot[k, 2] * local[2] + t[k] for k in range(3)])
 
 
 def box_distance(boxes: Boxes, points: Float[Array, "S 3"]) -> Float[Array, "S"]:
@@ -174,10 +186,28 @@ def collides_with_points(
 ) -> Bool[Array, ""]:
     """Whether any valid camera-frame point lies within ``radius`` metres of the gripper solid.
 
-    Exact against the three boxes (not their sample points), O(S) per pose.
+    Exact against the three boxes (not their sample points), O(S) per pose. This is the hot
+    loop of the grasp weights (S scene points for every particle), so it compares squared gaps
+    with ``radius²`` (no square root), rotates the points with the transposed rotation instead
+    of inverting the pose, and works on per-axis (S,) rows, which vectorise on CPU where
+    (S, 3) rows do not; the result is :func:`box_distance` ``<= radius``.
     """
-    local = se3.transform_points(se3.inverse(pose), points)
-    near = box_distance(gripper_boxes(config, width), local) <= radius
+    rot, origin = pose[:3, :3], pose[:3, 3]
+    # Under vmap over poses ``points`` is shared, so the transpose is done once.
+    rel = points.T - origin[:, None]
+    lx, ly, lz = (rot[0, a] * rel[0] + rot[1, a] * rel[1] + rot[2, a] * rel[2] for a in range(3))
+    boxes = gripper_boxes(config, width)
+    radius = jnp.asarray(radius, jnp.float32)
+    # A negative radius reaches nothing, not even points inside a box (as ``distance <= r``).
+    r2 = jnp.where(radius >= 0, radius * radius, -1.0)
+
+    def gap2(b):
+        gx = jnp.maximum(boxes.lo[b, 0] - lx, 0.0) + jnp.maximum(lx - boxes.hi[b, 0], 0.0)
+        gy = jnp.maximum(boxes.lo[b, 1] - ly, 0.0) + jnp.maximum(ly - boxes.hi[b, 1], 0.0)
+        gz = jnp.maximum(boxes.lo[b, 2] - lz, 0.0) + jnp.maximum(lz - boxes.hi[b, 2], 0.0)
+        return gx * gx + gy * gy + gz * gz
+
+    near = (gap2(0) <= r2) | (gap2(1) <= r2) | (gap2(2) <= r2)
     return jnp.any(near & valid)
 
 

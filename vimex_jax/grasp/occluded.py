@@ -36,12 +36,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from vimex_jax.fields import ObjectField
 from vimex_jax.geometry import se3, voxels
-from vimex_jax.grasp.affordance import Affordance, sample_state_point, state_at, voxel_index
-from vimex_jax.grasp.gripper import collides_with_points, gripper_points
+from vimex_jax.grasp.affordance import Affordance, flat_voxel_index, sample_state_point, state_at
+from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
 from vimex_jax.grasp.particles import GraspContext, GraspSample
 from vimex_jax.grasp.visible import (
     frame_pose,
@@ -89,12 +89,20 @@ def distance_at(field: ObjectField, dist: Float[Array, "X Y Z"], x: Float[Array,
     the angle at ``q`` is obtuse and this does not overestimate, and it tends to the truth far
     from the grid.
     """
-    lo = field.grid.origin
-    hi = lo + jnp.asarray(field.state.shape, jnp.float32) * field.grid.voxel_size
-    q = jnp.clip(x, lo, hi)
-    idx, _ = voxel_index(field, q)
-    d_q = dist[idx[0], idx[1], idx[2]]
-    return jnp.sqrt(d_q**2 + jnp.sum((x - q) ** 2))
+    points = x[:, None]
+    return _min_distance(field, dist, points, flat_voxel_index(field, points)[0])
+
+
+def _min_distance(
+    field: ObjectField, dist: Float[Array, "X Y Z"], points: Float[Array, "3 P"], flat: Int[Array, "P"]
+) -> Float[Array, ""]:
+    """``min`` of :func:`distance_at` over the axis-major ``points`` whose clipped flat voxel
+    indices are ``flat``: squared distances are compared and one square root taken at the end."""
+    lo = field.grid.origin[:, None]
+    hi = lo + (jnp.asarray(field.state.shape, jnp.float32) * field.grid.voxel_size)[:, None]
+    outside2 = jnp.sum(jnp.square(points - jnp.clip(points, lo, hi)), axis=0)
+    d_q = jnp.take(dist.reshape(-1), flat, mode="clip")
+    return jnp.sqrt(jnp.min(d_q * d_q + outside2))
 
 
 def sample_occluded(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
@@ -125,12 +133,15 @@ def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSam
     x_mid, approach = pose[:3, 3], pose[:3, 2]
     n = stored_normal(field, x_s)
 
-    points = se3.transform_points(pose, gripper_points(grip, width))
-    all_empty = jnp.all(jax.vmap(state_at, in_axes=(None, 0))(field, points) == voxels.NULL)
+    points = transform_by_axis(pose, gripper_points_by_axis(grip, width))
+    # One flat index per point serves both tables: the clipped voxel of a point is the voxel
+    # of its projection on the grid box, which is where distance_at reads.
+    flat, inside = flat_voxel_index(field, points)
+    states = jnp.take(field.state.reshape(-1), flat, mode="clip")
+    all_empty = jnp.all(~inside | (states == voxels.NULL))
     hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision_radius)
 
-    dist = occluded_distance(field)
-    d_occ = jnp.min(jax.vmap(distance_at, in_axes=(None, None, 0))(field, dist, points))
+    d_occ = _min_distance(field, occluded_distance(field), points, flat)
     clearance = (jnp.minimum(d_occ, cfg.occ_distance_cap) - cfg.occ_distance_cap) / cfg.occ_temperature
     log_mass = part_term(field, surface_sums(field), context.part, x_mid, cfg.mass_half_extent, cfg.mass_weight)
 

@@ -51,8 +51,9 @@ from vimex_jax.grasp.affordance import (
     part_prob_at,
     sample_state_point,
     state_at,
+    states_at,
 )
-from vimex_jax.grasp.gripper import collides_with_points, gripper_points
+from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
 from vimex_jax.grasp.particles import GraspContext, GraspSample
 
 NEG_INF = -jnp.inf
@@ -176,14 +177,13 @@ def weigh_visible(field: ObjectField, context: GraspContext, particle: GraspSamp
     err = x_c - 0.5 * r * n - x_mid
     center = -jnp.dot(err, err) / (2.0 * cfg.center_sigma**2)
 
-    local = gripper_points(grip, width)
-    points = se3.transform_points(pose, local)
-    states = jax.vmap(state_at, in_axes=(None, 0))(field, points)
+    local = gripper_points_by_axis(grip, width)
+    states = states_at(field, transform_by_axis(pose, local))
     hits_surface = jnp.any(states == voxels.SURFACE)
     # The closing axis is -n, so the -x finger is the near one, outside the seen surface: it and
     # the palm must stay out of hidden voxels too (they would sit inside the object); only the
     # far finger has to go behind the surface.
-    near_or_palm = (local[:, 0] <= -0.5 * width + 1e-6) | (local[:, 2] <= grip.tip_extent - grip.finger_length + 1e-6)
+    near_or_palm = (local[0] <= -0.5 * width + 1e-6) | (local[2] <= grip.tip_extent - grip.finger_length + 1e-6)
     hits_hidden = jnp.any(near_or_palm & (states == voxels.OCCLUDED))
     hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision_radius)
     ok = (
