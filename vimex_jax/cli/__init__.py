@@ -37,6 +37,23 @@ Start with `vimex demo` (no weights, no downloads). Every subcommand has its own
 """
 
 
+def add_featurizer_options(p: argparse.ArgumentParser, default: str | None = "classical", grid: bool = True) -> None:
+    """``--featurizer`` and ``--weights`` (and ``--stride``, ``--image-size``) for every command
+    that featurizes, spelled and defaulted the same way; ``default=None`` means "the store's own"."""
+    p.add_argument(
+        "--featurizer",
+        default=default,
+        metavar="NAME",
+        help="'classical' (weight-free) or a DINOv2 variant such as dinov2_vitb14"
+        + (" (default: %(default)s)" if default else " (default: the store's own)"),
+    )
+    p.add_argument("--weights", metavar="DIR",
+                   help="converted DINOv2 weights (directory, or a raw .pth/.safetensors; default: the cache)")
+    if grid:
+        p.add_argument("--stride", type=int, default=14, help="patch stride in crop pixels (default: %(default)s)")
+        p.add_argument("--image-size", type=int, default=224, help="crop side in pixels (default: %(default)s)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vimex",

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from vimex_jax.cli import add_featurizer_options
+
 # Kept equal to vimex_jax.task.DEFAULT_K (a test checks) so --help need not import JAX.
 DEFAULT_K = 5
 # Ks tried by --cross-validate (roughly geometric: accuracy changes slowly at large K).
@@ -60,10 +62,7 @@ def register(subparsers) -> None:
     p.add_argument("--negatives", metavar="STORE", help="negative store (from `vimex negatives build`)")
     p.add_argument("--memory", metavar="MESH", help="scanned mesh of the object (.ply/.obj) for memory records")
     p.add_argument("--views", metavar="DIR", help="posed photos of the scanned object (with cameras.json)")
-    p.add_argument("--featurizer", default="classical", help="'classical' (default, no weights) or a DINOv2 variant")
-    p.add_argument("--weights", metavar="DIR", help="DINOv2 weights (from `vimex weights convert`)")
-    p.add_argument("--stride", type=int, default=14, help="patch stride in crop pixels (default 14)")
-    p.add_argument("--image-size", type=int, default=224, help="crop size in pixels (default 224)")
+    add_featurizer_options(p)
     p.add_argument("--object", metavar="NAME", help="object name (default: the --images folder's name)")
     p.add_argument("--k", type=int, help=f"K of the any-top-K rule (default {DEFAULT_K})")
     p.add_argument("--cross-validate", action="store_true", help="choose K by cross-validation (needs --negatives)")

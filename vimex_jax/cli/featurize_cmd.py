@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from vimex_jax.cli import add_featurizer_options
+
 HELP = "featurize a folder of images (optionally masked) into global and spatial descriptors"
 
 EPILOG = """\
@@ -35,15 +37,7 @@ def register(subparsers) -> None:
     p.add_argument("images", metavar="IMAGES_DIR", help="folder of images (.png, .jpg, ...)")
     p.add_argument("--out", required=True, metavar="FILE.npz", help="where to save the descriptors")
     p.add_argument("--masks", metavar="DIR", help="folder of masks with the images' stems (default: whole image)")
-    p.add_argument(
-        "--featurizer",
-        default="classical",
-        metavar="NAME",
-        help="'classical' (weight-free, default) or a DINOv2 variant, e.g. dinov2_vitb14",
-    )
-    p.add_argument("--weights", metavar="DIR", help="converted DINOv2 weights dir or raw .pth (default: the cache)")
-    p.add_argument("--stride", type=int, default=14, help="patch stride in pixels (default 14)")
-    p.add_argument("--image-size", type=int, default=224, help="crop side in pixels (default 224)")
+    add_featurizer_options(p)
     p.add_argument("--batch", type=int, default=8, help="images per compiled batch (default 8)")
     p.add_argument(
         "--synthetic",

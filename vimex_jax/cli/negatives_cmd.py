@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from vimex_jax.cli import add_featurizer_options
+
 HELP = "build, inspect, verify and extend negative stores"
 
 DESCRIPTION = """\
@@ -41,17 +43,6 @@ examples:
 """
 
 
-def _add_featurizer_args(p: argparse.ArgumentParser, default: str | None) -> None:
-    p.add_argument(
-        "--featurizer",
-        default=default,
-        metavar="NAME",
-        help="'classical' (weight-free) or a DINOv2 variant such as dinov2_vitb14"
-        + (" (default: %(default)s)" if default else " (default: the store's own)"),
-    )
-    p.add_argument("--weights", metavar="DIR", help="converted DINOv2 weights (directory or .pth/.safetensors)")
-
-
 def _add_batching_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=32, help="images per featurizer call (default: %(default)s)")
     p.add_argument("--workers", type=int, default=4, help="image-decoding threads (default: %(default)s)")
@@ -73,9 +64,7 @@ def register(subparsers) -> None:
     b.add_argument("--out", required=True, metavar="STORE", help="store directory to create or resume")
     b.add_argument("--coco", metavar="ANNOTATIONS.json", help="COCO-style annotation file: one crop per instance mask")
     b.add_argument("--images", metavar="DIR", help="image folder of --coco (default: SOURCE)")
-    _add_featurizer_args(b, "classical")
-    b.add_argument("--stride", type=int, default=14, help="patch stride in pixels (default: %(default)s)")
-    b.add_argument("--image-size", type=int, default=224, help="crop side in pixels (default: %(default)s)")
+    add_featurizer_options(b)
     _add_batching_args(b)
     b.add_argument("--chunk", type=int, default=1024, help="images per chunk file (default: %(default)s)")
     b.add_argument("--dtype", default="float16", choices=("float16", "float32"), help="global descriptor dtype")
@@ -107,7 +96,7 @@ def register(subparsers) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     a.add_argument("store", metavar="STORE")
     a.add_argument("source", metavar="IMAGES", help="folder of images to add")
-    _add_featurizer_args(a, None)
+    add_featurizer_options(a, None, grid=False)
     _add_batching_args(a)
     a.set_defaults(func=_add)
 
