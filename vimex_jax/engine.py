@@ -51,7 +51,7 @@ from vimex_jax.features.base import Featurizer
 from vimex_jax.fields import FieldConfig, ObjectField, object_field
 from vimex_jax.geometry import camera, voxels
 from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps
-from vimex_jax.proposals import DepthProposerConfig, Proposals, propose_masks, from_sam
+from vimex_jax.proposals import DepthProposerConfig, Proposals, fit_plane, from_sam, propose_masks
 from vimex_jax.recognition.distance import SinkhornConfig, d_ot, transport_bound
 
 # Kinds of neighbour in a decision's explanation.
@@ -437,6 +437,21 @@ def _collision_points(config: EngineConfig, points: camera.PointImage, mask, gri
     return pts[idx], (-neg_gap) <= config.collision_reach
 
 
+def _support_plane(config: EngineConfig, points: camera.PointImage, masks, key) -> Float[Array, "4"]:
+    """The plane the objects stand on, as ``(n, offset)`` (``grasp.SceneCollision.support``):
+    RANSAC (``proposals.fit_plane``) on the scene points outside every proposal mask, on the
+    proposer's coarse grid. A plane holding under a fifth of those points is no support (zero
+    normal, offset 1: nothing is below it)."""
+    f = 2 * config.proposer.downsample
+    pts = points.points[::f, ::f].reshape(-1, 3)
+    ok = (points.valid & ~jnp.any(masks, axis=0))[::f, ::f].reshape(-1) & jnp.all(jnp.isfinite(pts), axis=-1)
+    pts = jnp.where(ok[:, None], pts, 0.0)
+    plane = fit_plane(pts, ok, key, config.proposer.ransac_hypotheses, config.proposer.plane_tolerance)
+    inliers = jnp.sum(ok & (jnp.abs(pts @ plane.normal + plane.offset) < config.proposer.plane_tolerance))
+    real = inliers >= 0.2 * jnp.sum(ok)
+    return jnp.where(real, jnp.concatenate([plane.normal, plane.offset[None]]), jnp.array([0.0, 0.0, 0.0, 1.0]))
+
+
 # The stages below are the fused path's pieces, separate so the benchmark can time each.
 
 
@@ -524,6 +539,8 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
     log-weights (and zeros elsewhere: they are never sampled)."""
     part_valid = arrays.task.parts.valid[jnp.maximum(slots.object, 0)] & slots.valid[:, None]
     dn, n_parts = part_valid.shape
+    k_plane, key = jax.random.split(key)
+    support = _support_plane(config, points, masks, k_plane)
     keys = jax.random.split(key, dn * n_parts).reshape(dn, n_parts, *key.shape)
 
     def grasps_of(slot):
@@ -532,7 +549,7 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
 
         def one_part(n):
             g = _only_where(part_valid[slot, n], lambda: infer_grasps(field, scene_pts, scene_ok, n,
-                                                                      keys[slot, n], config.grasp))
+                                                                      keys[slot, n], config.grasp, support))
             return g._replace(log_weight=jnp.where(part_valid[slot, n], g.log_weight, -jnp.inf))
 
         return jax.lax.map(one_part, jnp.arange(n_parts, dtype=jnp.int32))

@@ -61,6 +61,7 @@ def infer_grasps(
     part: Int[Array, ""] | int,
     key: PRNGKeyArray,
     config: GraspConfig = GraspConfig(),
+    support_plane: Float[Array, "4"] | None = None,
 ) -> GraspParticles:
     """Visible and occluded grasp particles on ``part`` of one object, mixed and normalised.
 
@@ -71,6 +72,10 @@ def infer_grasps(
     part:         index into ``field.part_prob`` (a Python int is range-checked; a traced
                   index is not, and JAX clamps it).
     key:          a ``jax.random`` key; the same key gives the same particles.
+    support_plane: optional (4,) plane ``(n, offset)`` the object stands on (camera on the
+                  positive side, e.g. ``proposals.fit_plane``); no gripper point may come
+                  within ``config.support_clearance`` of it or below, also where the object
+                  hides it.
 
     Returns ``config.num_visible`` visible then ``config.num_occluded`` occluded particles, each
     routine's refined ``config.refine_rounds`` times (:func:`~vimex_jax.grasp.particles.refine`). A
@@ -92,7 +97,12 @@ def infer_grasps(
         raise InputError(f"scene_valid must be a bool array of shape ({points.shape[0]},), got {valid.dtype}{valid.shape}")
     if not isinstance(config, GraspConfig):
         raise InputError(f"config must be a GraspConfig, got {type(config).__name__}")
-    return _infer_grasps(field, SceneCollision(points, valid), jnp.asarray(part, jnp.int32), key, config)
+    if support_plane is not None:
+        support_plane = jnp.asarray(support_plane, jnp.float32)
+        if support_plane.shape != (4,):
+            raise InputError(f"support_plane must be (4,): normal and offset, got shape {support_plane.shape}")
+    scene = SceneCollision(points, valid, support_plane)
+    return _infer_grasps(field, scene, jnp.asarray(part, jnp.int32), key, config)
 
 
 @jax.jit

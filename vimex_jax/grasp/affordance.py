@@ -71,6 +71,20 @@ def states_at(field: ObjectField, points: Float[Array, "3 P"]) -> Int[Array, "P"
     return jnp.where(inside, states, voxels.NULL)
 
 
+def blur(f: Float[Array, "X Y Z"]) -> Float[Array, "X Y Z"]:
+    """Separable [1, 2, 1] / 4 smoothing along each axis, edges replicated."""
+    for axis in range(3):
+        pad = [(0, 0)] * 3
+        pad[axis] = (1, 1)
+        g = jnp.pad(f, pad, mode="edge")
+        n = f.shape[axis]
+        lo = jax.lax.slice_in_dim(g, 0, n, axis=axis)
+        mid = jax.lax.slice_in_dim(g, 1, n + 1, axis=axis)
+        hi = jax.lax.slice_in_dim(g, 2, n + 2, axis=axis)
+        f = 0.25 * lo + 0.5 * mid + 0.25 * hi
+    return f
+
+
 def state_at(field: ObjectField, x: Float[Array, "3"]) -> Int[Array, ""]:
     """Voxel state (``voxels.NULL`` / ``SURFACE`` / ``OCCLUDED``) at ``x``; NULL outside the grid."""
     idx, inside = voxel_index(field, x)

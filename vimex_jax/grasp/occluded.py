@@ -40,9 +40,9 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from vimex_jax.fields import ObjectField
 from vimex_jax.geometry import se3, voxels
-from vimex_jax.grasp.affordance import Affordance, flat_voxel_index, sample_state_point, state_at
+from vimex_jax.grasp.affordance import Affordance, blur, flat_voxel_index, sample_state_point, state_at
 from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
-from vimex_jax.grasp.particles import GraspContext, GraspSample
+from vimex_jax.grasp.particles import GraspContext, GraspSample, below_support
 from vimex_jax.grasp.visible import (
     frame_pose,
     perpendicular,
@@ -55,6 +55,9 @@ from vimex_jax.grasp.visible import (
 NEG_INF = -jnp.inf
 # Squared distance standing for "no occluded voxel": 100 m, far beyond any cap, still finite.
 _FAR2 = 1e4
+# Points along the closing axis where the fingers' contacts are predicted (about one per voxel
+# across the full opening of a 32-voxel grid over a 10-15 cm box).
+_CLOSING_SAMPLES = 24
 
 
 def _min_plus_along(f: Float[Array, "X Y Z"], axis: int, spacing: Float[Array, ""]) -> Float[Array, "X Y Z"]:
@@ -98,11 +101,55 @@ def _min_distance(
 ) -> Float[Array, ""]:
     """``min`` of :func:`distance_at` over the axis-major ``points`` whose clipped flat voxel
     indices are ``flat``: squared distances are compared and one square root taken at the end."""
-    lo = field.grid.origin[:, None]
-    hi = lo + (jnp.asarray(field.state.shape, jnp.float32) * field.grid.voxel_size)[:, None]
-    outside2 = jnp.sum(jnp.square(points - jnp.clip(points, lo, hi)), axis=0)
+    lo = field.grid.origin
+    hi = lo + jnp.asarray(field.state.shape, jnp.float32) * field.grid.voxel_size
+    # Per-axis (P,) rows summed explicitly: a reduction over the length-3 leading axis of a
+    # vmapped (particles, 3, P) array compiles to a slow strided loop on CPU (5x this one).
+    outside2 = sum(jnp.square(points[a] - jnp.clip(points[a], lo[a], hi[a])) for a in range(3))
     d_q = jnp.take(dist.reshape(-1), flat, mode="clip")
     return jnp.sqrt(jnp.min(d_q * d_q + outside2))
+
+
+def occupancy_normals(field: ObjectField) -> Float[Array, "X Y Z 3"]:
+    """Outward unit normals of the object's occupied region (SURFACE or OCCLUDED voxels): minus
+    the gradient of the smoothed occupancy, 0 where it is flat.
+
+    Unlike the stored normals, which exist only on the seen surface, these also exist on the
+    hidden sides where occluded voxels border space the camera saw empty (beside the
+    silhouette), which is where an occluded grasp's fingers touch. Computed once per field.
+    """
+    occ = ((field.state == voxels.SURFACE) | (field.state == voxels.OCCLUDED)).astype(jnp.float32)
+    smooth = blur(occ)
+    grad = jnp.stack([jnp.gradient(smooth, axis=a) / field.grid.voxel_size[a] for a in range(3)], axis=-1)
+    norm = jnp.linalg.norm(grad, axis=-1, keepdims=True)
+    return jnp.where(norm > 1e-6, -grad / jnp.maximum(norm, 1e-6), 0.0)
+
+
+def contact_cosines(
+    field: ObjectField, normals: Float[Array, "X Y Z 3"], pose: Float[Array, "4 4"], width: Float[Array, ""], samples: int
+) -> tuple[Float[Array, "2"], Bool[Array, ""]]:
+    """Where the fingers of ``pose`` would first touch the occupied region, and how well.
+
+    ``samples`` points along the closing axis through the fingertip centre, from the -x
+    finger's pad to the +x finger's: each finger's predicted contact is the first occupied
+    point from its side. Returns, per finger, the cosine between its closing direction and
+    the inward occupancy normal there (1 = squarely antipodal), and whether any point between
+    the fingers is occupied (an empty closing line holds nothing).
+    """
+    closing, origin = pose[:3, 0], pose[:3, 3]
+    t = jnp.linspace(-0.5, 0.5, samples) * width
+    line = origin[:, None] + closing[:, None] * t[None, :]
+    flat, inside = flat_voxel_index(field, line)
+    state = jnp.take(field.state.reshape(-1), flat, mode="clip")
+    occupied = inside & ((state == voxels.SURFACE) | (state == voxels.OCCLUDED))
+    first = jnp.argmax(occupied)
+    last = samples - 1 - jnp.argmax(occupied[::-1])
+    table = normals.reshape(-1, 3)
+    n_first = jnp.take(table, flat[first], axis=0, mode="clip")
+    n_last = jnp.take(table, flat[last], axis=0, mode="clip")
+    # The -x finger closes along +x: squarely antipodal where the outward normal is -x.
+    cos = jnp.stack([-jnp.dot(n_first, closing), jnp.dot(n_last, closing)])
+    return cos, jnp.any(occupied)
 
 
 def sample_occluded(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
@@ -145,14 +192,19 @@ def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSam
     clearance = (jnp.minimum(d_occ, cfg.occ_distance_cap) - cfg.occ_distance_cap) / cfg.occ_temperature
     log_mass = part_term(field, surface_sums(field), context.part, x_mid, cfg.mass_half_extent, cfg.mass_weight)
 
+    cos, holds = contact_cosines(field, occupancy_normals(field), pose, width, _CLOSING_SAMPLES)
+    antipodal = jnp.sum(jnp.minimum(cos, 1.0) - 1.0) / cfg.align_temperature
+
     ok = (
         (state_at(field, x_s) == voxels.SURFACE)
+        & holds
         & (jnp.dot(-approach, n) > 0)
         & (width <= grip.max_opening)
         & all_empty
         & ~hits_scene
+        & ~below_support(context.scene, points, cfg.support_clearance)
     )
-    return jnp.where(ok, log_mass + clearance, NEG_INF)
+    return jnp.where(ok, log_mass + clearance + antipodal, NEG_INF)
 
 
 OCCLUDED_GRASP = Affordance(sample_occluded, weigh_occluded, "occluded grasp")

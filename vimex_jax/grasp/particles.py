@@ -37,6 +37,8 @@ _TRACED = (
     "occ_temperature",
     "refine_translation_sigma",
     "refine_rotation_sigma",
+    "support_clearance",
+    "slope_weight",
 )
 _STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds")
 
@@ -86,6 +88,12 @@ class GraspConfig:
                          0 at best, like every other term.
       refine_translation_sigma: std of a refinement step's fingertip-centre move (2 mm).
       refine_rotation_sigma:    std of a refinement step's rotation angle, radians (0.1).
+      support_clearance: every gripper point must stay this far above the support plane of
+                         the scene, when it has one (:class:`SceneCollision`; 3 mm).
+      slope_weight:      visible weight: scale of the far-contact term ``(cos φ - 1) /
+                         align_temperature``, with ``tan φ = |∇R|`` the slope of the antipodal
+                         distance along the surface (:func:`~vimex_jax.grasp.visible.far_tilt`;
+                         1; 0 turns it off).
     """
 
     num_particles: int = 1024
@@ -108,6 +116,8 @@ class GraspConfig:
     refine_rounds: int = 0
     refine_translation_sigma: float = 0.002
     refine_rotation_sigma: float = 0.1
+    support_clearance: float = 0.003
+    slope_weight: float = 1.0
 
     def __post_init__(self):
         if int(self.num_particles) != self.num_particles or self.num_particles < 1:
@@ -143,13 +153,30 @@ jax.tree_util.register_dataclass(GraspConfig, data_fields=["gripper", *_TRACED],
 
 
 class SceneCollision(NamedTuple):
-    """Observed scene points outside the object the gripper must not touch (e.g. the table).
+    """What of the scene outside the object the gripper must not touch.
 
-    points: (S, 3) metres, camera frame, padded; valid: (S,) which rows are real points.
+    points:  (S, 3) observed points (e.g. the table around the object), metres, camera frame,
+             padded; valid: (S,) which rows are real points.
+    support: optional (4,) plane ``(n, offset)`` the object stands on, ``n · x + offset`` the
+             height above it with the camera on the positive side (``proposals.Plane``). Every
+             gripper point must stay ``GraspConfig.support_clearance`` above it, including under
+             the object, where the camera sees no table points. None: no plane test; a zero
+             normal with a positive offset is a plane nothing is below.
     """
 
     points: Float[Array, "S 3"]
     valid: Bool[Array, "S"]
+    support: Float[Array, "4"] | None = None
+
+
+def below_support(scene: SceneCollision, points: Float[Array, "3 P"], clearance) -> Bool[Array, ""]:
+    """Whether any of the axis-major camera-frame ``points`` lies less than ``clearance`` above
+    ``scene.support`` (False without a plane)."""
+    if scene.support is None:
+        return jnp.bool_(False)
+    n, offset = scene.support[:3], scene.support[3]
+    height = n[0] * points[0] + n[1] * points[1] + n[2] * points[2] + offset
+    return jnp.any(height < clearance)
 
 
 class GraspContext(NamedTuple):

@@ -45,6 +45,7 @@ from vimex_jax.fields import ObjectField
 from vimex_jax.geometry import se3, voxels
 from vimex_jax.grasp.affordance import (
     Affordance,
+    blur,
     metadata_at,
     normal_at,
     part_mass,
@@ -52,9 +53,10 @@ from vimex_jax.grasp.affordance import (
     sample_state_point,
     state_at,
     states_at,
+    voxel_index,
 )
 from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
-from vimex_jax.grasp.particles import GraspContext, GraspSample
+from vimex_jax.grasp.particles import GraspContext, GraspSample, below_support
 
 NEG_INF = -jnp.inf
 # Towards the camera: the normal assumed where none is stored, so the draw stays defined.
@@ -146,6 +148,44 @@ def part_term(
     return weight * jnp.where(spread > 1e-6, jnp.clip(scaled, -1.0, 0.0), 0.0)
 
 
+def far_tilt(field: ObjectField) -> Float[Array, "X Y Z"]:
+    """``tan φ`` per SURFACE voxel: how far the far side at the antipodal distance tilts away
+    from squarely opposite the near contact, 0 elsewhere.
+
+    Moving the near contact by ``δ`` along the surface changes the antipodal distance ``R`` by
+    about ``δ tan φ``, where ``φ`` is the angle between the near surface and the far one the
+    inward normal meets (a box face or any point of a cylinder: ``R`` constant, ``φ = 0``; off
+    the axis of an elliptical handle: ``R`` changes and the far normal tilts). So the slope of
+    ``R`` along the seen surface predicts the far finger's friction-cone angle though the
+    camera never sees the far side. ``R`` is smoothed over the surface voxels first (the
+    memory's distances are blurred by neighbouring records), the gradient taken by central
+    differences between surface neighbours and its component along the normal removed.
+    """
+    has_r = (field.state == voxels.SURFACE) & (field.metadata[..., 0] > 0)
+    w = has_r.astype(jnp.float32)
+    r = field.metadata[..., 0] * w
+    w_s = blur(w)
+    r_s = jnp.where(has_r, blur(r) / jnp.maximum(w_s, 1e-6), 0.0)
+    grads = []
+    for a in range(3):
+        fwd_ok = jnp.roll(has_r, -1, axis=a)
+        bwd_ok = jnp.roll(has_r, 1, axis=a)
+        # roll wraps around the grid edge; the wrapped neighbour is not a neighbour.
+        edge = jnp.arange(has_r.shape[a])
+        shape = [1, 1, 1]
+        shape[a] = -1
+        fwd_ok = fwd_ok & (edge < has_r.shape[a] - 1).reshape(shape)
+        bwd_ok = bwd_ok & (edge > 0).reshape(shape)
+        fwd = jnp.where(fwd_ok, jnp.roll(r_s, -1, axis=a), r_s)
+        bwd = jnp.where(bwd_ok, jnp.roll(r_s, 1, axis=a), r_s)
+        steps = fwd_ok.astype(jnp.float32) + bwd_ok.astype(jnp.float32)
+        grads.append(jnp.where(steps > 0, (fwd - bwd) / (jnp.maximum(steps, 1.0) * field.grid.voxel_size[a]), 0.0))
+    g = jnp.stack(grads, axis=-1)
+    n = field.normals
+    tangential = g - jnp.sum(g * n, axis=-1, keepdims=True) * n
+    return jnp.where(has_r, jnp.linalg.norm(tangential, axis=-1), 0.0)
+
+
 def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
     """One visible-grasp proposal (section 6). See the module docstring for the distribution."""
     cfg = context.config
@@ -177,8 +217,13 @@ def weigh_visible(field: ObjectField, context: GraspContext, particle: GraspSamp
     err = x_c - 0.5 * r * n - x_mid
     center = -jnp.dot(err, err) / (2.0 * cfg.center_sigma**2)
 
+    idx, inside = voxel_index(field, x_c)
+    tilt = jnp.where(inside, far_tilt(field)[idx[0], idx[1], idx[2]], 0.0)
+    far = cfg.slope_weight * (jax.lax.rsqrt(1.0 + tilt * tilt) - 1.0) / cfg.align_temperature
+
     local = gripper_points_by_axis(grip, width)
-    states = states_at(field, transform_by_axis(pose, local))
+    points = transform_by_axis(pose, local)
+    states = states_at(field, points)
     hits_surface = jnp.any(states == voxels.SURFACE)
     # The closing axis is -n, so the -x finger is the near one, outside the seen surface: it and
     # the palm must stay out of hidden voxels too (they would sit inside the object); only the
@@ -195,8 +240,9 @@ def weigh_visible(field: ObjectField, context: GraspContext, particle: GraspSamp
         & ~hits_surface
         & ~hits_hidden
         & ~hits_scene
+        & ~below_support(context.scene, points, cfg.support_clearance)
     )
-    total = log_part + log_mass + align + center
+    total = log_part + log_mass + align + center + far
     return jnp.where(ok, total, NEG_INF)
 
 
