@@ -90,6 +90,12 @@ class EngineConfig:
                      decision shortcut keeps the number of solves small.
     voxels:          the object grid (shape, tolerance, margins).
     memory_chunk, surface_block: the metadata softmax streaming (FieldConfig).
+    metadata_scale:  β in the metadata softmax ``softmax_i(β z_i·f(x))`` (FieldConfig). 100,
+                     not the section's literal 1: on unit descriptors β = 1 gives every surface
+                     voxel about the memory's mean antipodal distance (a drill's barrel and its
+                     handle the same 4.5 cm), while β = 100 retrieves the nearest records'
+                     distances; on the grasp benchmark it turned far-finger collisions on the
+                     drill barrel into successes (benchmarks/grasp_sim.py).
     grasp:           particles per (detection, part) and the grasp loss (GraspConfig).
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
     collision_stride: pixel stride of the point image they are drawn from;
@@ -123,6 +129,7 @@ class EngineConfig:
     voxels: voxels.VoxelConfig = voxels.VoxelConfig()
     memory_chunk: int = 1024
     surface_block: int = 1024
+    metadata_scale: float = 100.0
     grasp: GraspConfig = GraspConfig()
     collision_points: int = 256
     collision_stride: int = 4
@@ -168,7 +175,8 @@ class EngineConfig:
 
     @property
     def field_config(self) -> FieldConfig:
-        return FieldConfig(self.voxels, self.patch_size, self.stride, self.memory_chunk, self.surface_block)
+        return FieldConfig(self.voxels, self.patch_size, self.stride, self.memory_chunk, self.surface_block,
+                           self.metadata_scale)
 
     def capacity(self):
         """The :class:`~vimex_jax.task.TaskCapacity` the engine pads a task to."""

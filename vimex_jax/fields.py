@@ -75,6 +75,12 @@ class FieldConfig:
                   voxels, ``surface_block`` at a time, so memory use is (surface_block,
                   memory_chunk) floats whatever the grid and memory sizes, and the work scales
                   with the number of surface voxels (a few percent of the grid), not X·Y·Z.
+    metadata_scale: β in ``p[R(x) = R_i] = softmax_i(β z_i · f(x))``. Section 5.3 writes
+                  β = 1; with unit-length descriptors the logits then lie in [-1, 1] and over
+                  hundreds of records the softmax is nearly uniform, so the expected metadata is
+                  about the memory's mean whatever the query. A larger β makes it the
+                  nearest records' metadata, which is what the section's "increasing function
+                  of the nearest-neighbor descriptor similarity" needs to mean something.
     """
 
     voxels: voxels.VoxelConfig = voxels.VoxelConfig()
@@ -82,6 +88,7 @@ class FieldConfig:
     stride: int = 14
     memory_chunk: int = 1024
     surface_block: int = 1024
+    metadata_scale: float = 1.0
 
     def __post_init__(self):
         sizes = (self.patch_size, self.stride, self.memory_chunk, self.surface_block)
@@ -89,6 +96,8 @@ class FieldConfig:
             raise InputError(
                 f"FieldConfig patch_size, stride, memory_chunk and surface_block must be positive, got {sizes}"
             )
+        if not self.metadata_scale > 0:
+            raise InputError(f"FieldConfig.metadata_scale must be > 0, got {self.metadata_scale}")
 
 
 def part_softmax(
@@ -180,7 +189,7 @@ def _surface_metadata(
         ids = jax.lax.dynamic_slice(order, (b * block,), (block,))
         xy = grid_xy[ids]
         meta = _streamed_expectation(
-            lambda z: camera.sample_grid(spatial @ z.T, xy), memory, config.memory_chunk, block
+            lambda z: config.metadata_scale * camera.sample_grid(spatial @ z.T, xy), memory, config.memory_chunk, block
         )
         slot_ok = b * block + jnp.arange(block) < count
         # Each surface voxel sits in exactly one valid slot; the other slots add 0.
