@@ -156,6 +156,8 @@ class EngineConfig:
         if self.negatives_dtype not in ("float32", "bfloat16", "float16"):
             raise InputError(f"EngineConfig.negatives_dtype must be float32, bfloat16 or float16, got "
                              f"{self.negatives_dtype!r}")
+        if not self.metadata_scale > 0:
+            raise InputError(f"EngineConfig.metadata_scale must be > 0, got {self.metadata_scale}")
         if not self.slack >= 0:
             raise InputError(f"EngineConfig.slack must be >= 0, got {self.slack}")
         if self.proposer.max_proposals != self.max_proposals:
@@ -456,7 +458,8 @@ def _support_plane(config: EngineConfig, points: camera.PointImage, masks, key) 
     pts = jnp.where(ok[:, None], pts, 0.0)
     plane = fit_plane(pts, ok, key, config.proposer.ransac_hypotheses, config.proposer.plane_tolerance)
     inliers = jnp.sum(ok & (jnp.abs(pts @ plane.normal + plane.offset) < config.proposer.plane_tolerance))
-    real = inliers >= 0.2 * jnp.sum(ok)
+    # Fewer than three inliers is no plane (with no point outside the masks the fit is degenerate).
+    real = (inliers >= 0.2 * jnp.sum(ok)) & (inliers >= 3)
     return jnp.where(real, jnp.concatenate([plane.normal, plane.offset[None]]), jnp.array([0.0, 0.0, 0.0, 1.0]))
 
 

@@ -202,16 +202,16 @@ def _surface_metadata(
 
 @functools.partial(jax.jit, static_argnames=("chunk",))
 def expected_metadata(
-    queries: Float[Array, "Q D"], memory: Memory, chunk: int = 1024
+    queries: Float[Array, "Q D"], memory: Memory, chunk: int = 1024, scale: float | Array = 1.0
 ) -> Float[Array, "Q R"]:
-    """Expected metadata under ``p[R = R_i] = softmax_i(z_i · q)`` for each query descriptor
-    (section 5.3), streamed over ``chunk`` records at a time. Raises ``InputError`` when the
-    descriptor sizes differ."""
+    """Expected metadata under ``p[R = R_i] = softmax_i(scale · z_i · q)`` for each query
+    descriptor (section 5.3; ``scale`` is :attr:`FieldConfig.metadata_scale`, traced), streamed
+    over ``chunk`` records at a time. Raises ``InputError`` when the descriptor sizes differ."""
     if queries.ndim != 2 or queries.shape[1] != memory.descriptors.shape[1]:
         raise InputError(
             f"queries must have shape (Q, {memory.descriptors.shape[1]}) to match the memory, got {queries.shape}"
         )
-    return _streamed_expectation(lambda z: queries @ z.T, memory, chunk, queries.shape[0])
+    return _streamed_expectation(lambda z: scale * (queries @ z.T), memory, chunk, queries.shape[0])
 
 
 @functools.partial(jax.jit, static_argnames=("config",))

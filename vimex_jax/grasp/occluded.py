@@ -107,7 +107,16 @@ def _min_distance(
     # vmapped (particles, 3, P) array compiles to a slow strided loop on CPU (5x this one).
     outside2 = sum(jnp.square(points[a] - jnp.clip(points[a], lo[a], hi[a])) for a in range(3))
     d_q = jnp.take(dist.reshape(-1), flat, mode="clip")
-    return jnp.sqrt(jnp.min(d_q * d_q + outside2))
+    return jnp.sqrt(min_nonnegative(d_q * d_q + outside2))
+
+
+def min_nonnegative(v: Float[Array, "P"]) -> Float[Array, ""]:
+    """``jnp.min`` of non-negative floats, taken on their int32 bit patterns (which order
+    non-negative IEEE floats the same way). Same result; under ``vmap`` over particles XLA's CPU
+    backend hands a float min-reduction of this shape to a YNNPACK fusion that runs 2-3x slower
+    than its own integer loop (jax 0.10: 22 ms against 9.7 ms for 2048 particles × 654 points)."""
+    bits = jnp.min(jax.lax.bitcast_convert_type(v, jnp.int32))
+    return jax.lax.bitcast_convert_type(bits, jnp.float32)
 
 
 def occupancy_normals(field: ObjectField) -> Float[Array, "X Y Z 3"]:

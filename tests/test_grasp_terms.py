@@ -1,0 +1,390 @@
+"""The newer grasp terms against hand-computed answers: occupancy normals and the occluded
+grasp's contact cosines, the visible far-contact tilt, the support plane, the metadata softmax
+scale β and the engine's support-plane fit."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from test_fields import CFG as FIELD_CFG
+from test_fields import INTR as FIELD_INTR
+from test_fields import reference as field_reference
+from test_fields import scene as field_scene
+from test_grasp import CFG_SMALL, DEPTH, FRONT_Z, TABLE_Y, _camera_points, _hand_grasp, _states, box_field, make_field, table_points
+from vimex_jax import engine, fields
+from vimex_jax.errors import InputError
+from vimex_jax.geometry import camera, voxels
+from vimex_jax.grasp import GraspConfig, GraspContext, GraspSample, SceneCollision, infer_grasps
+from vimex_jax.grasp.occluded import contact_cosines, occupancy_normals, weigh_occluded
+from vimex_jax.grasp.visible import far_tilt, frame_pose, weigh_visible
+
+# The box of test_grasp.box_field in voxel indices (4 mm voxels, centres -0.062 + 0.004 i in x
+# and y, 0.462 + 0.004 k in z): x 11..20, y 9..22, z 10 (the seen front layer) ..17.
+BOX_LO, BOX_HI = np.array([11, 9, 10]), np.array([20, 22, 17])
+BOX_CENTRE = np.array([0.0, 0.0, 0.518])  # mid-depth of the box, on a voxel boundary in x, y
+EMPTY_SCENE = (jnp.zeros((8, 3), jnp.float32), jnp.zeros((8,), bool))
+SAMPLES = 24  # occluded.py's _CLOSING_SAMPLES: 3.5 mm steps over the 8 cm opening
+
+_vis = jax.jit(weigh_visible)
+_occ = jax.jit(weigh_occluded)
+_cosines = jax.jit(contact_cosines, static_argnums=4)
+
+
+@pytest.fixture(scope="module")
+def field():
+    return box_field()
+
+
+@pytest.fixture(scope="module")
+def table():
+    return table_points()
+
+
+def _context(scene, config=GraspConfig(), support=None):
+    return GraspContext(SceneCollision(*scene, support), jnp.int32(0), config)
+
+
+def _straddle(angle, origin=BOX_CENTRE):
+    """An occluded grasp approaching along +z (from the camera, into the box) with the closing
+    axis turned ``angle`` about the approach from +x; contact: the front face's middle."""
+    closing = jnp.asarray([np.cos(angle), np.sin(angle), 0.0], jnp.float32)
+    pose = frame_pose(closing, jnp.asarray([0.0, 0.0, 1.0]), jnp.asarray(origin, jnp.float32))
+    return GraspSample(pose, jnp.float32(0.08), jnp.asarray([0.001, 0.001, FRONT_Z], jnp.float32))
+
+
+# --------------------------------------------------------------------------- occupancy normals
+
+
+def test_occupancy_normals_are_the_box_faces_outward_axes(field):
+    nrm = np.asarray(occupancy_normals(field))
+    occupied = np.asarray(field.state) != voxels.NULL
+    # Away from edges (two voxels: one for the [1, 2, 1] blur, one for the central difference)
+    # the smoothed occupancy varies only across the face, on the face's outer layer and the
+    # empty layer just outside it.
+    mid = (BOX_LO + BOX_HI) // 2
+    for axis in range(3):
+        others = [a for a in range(3) if a != axis]
+        for side, layer in ((-1, BOX_LO[axis]), (1, BOX_HI[axis])):
+            expected = np.zeros(3)
+            expected[axis] = side
+            for depth in (0, 1):  # the face layer and the empty one outside
+                idx = np.array(mid)
+                idx[axis] = layer + side * depth
+                assert occupied[tuple(idx)] == (depth == 0)
+                for o in others:
+                    for shift in (-2, 0, 2):
+                        j = idx.copy()
+                        j[o] = np.clip(mid[o] + shift * (BOX_HI[o] - BOX_LO[o]) // 6, BOX_LO[o] + 2, BOX_HI[o] - 2)
+                        n = nrm[tuple(j)]
+                        angle = np.degrees(np.arccos(np.clip(n @ expected, -1, 1)))
+                        assert angle < 2.0, (axis, side, depth, j, n)
+    norm = np.linalg.norm(nrm, axis=-1)
+    # Zero where the blurred occupancy is flat: 3+ voxels from the box (Chebyshev) outside,
+    # and 3+ voxels inside it; unit length wherever it is not zero.
+    idx = np.stack(np.meshgrid(*[np.arange(32)] * 3, indexing="ij"), -1)
+    outside_by = np.max(np.maximum(BOX_LO - idx, idx - BOX_HI), axis=-1)  # <= 0 inside
+    assert np.all(norm[outside_by >= 3] == 0.0)
+    inside_by = np.min(np.minimum(idx - BOX_LO, BOX_HI - idx), axis=-1)
+    assert np.all(norm[inside_by >= 2] == 0.0)
+    nonzero = norm > 0
+    np.testing.assert_allclose(norm[nonzero], 1.0, atol=1e-5)
+    assert nonzero[(outside_by <= 2) & (outside_by >= 1)].any()
+
+
+def test_occupancy_normals_of_a_tilted_half_space_on_anisotropic_voxels():
+    """Occupied where n · x < 0, n at 45° in x-y, voxels twice as long in x as in y: the
+    normals must be metric (the gradient divided by each axis's voxel size), not 27° off as
+    index-space gradients would be (atan(2 mm / 4 mm))."""
+    shape = (20, 40, 6)
+    voxel = np.array([0.004, 0.002, 0.004], np.float32)
+    origin = -0.5 * np.asarray(shape) * voxel
+    c = np.asarray(voxels.voxel_centers(voxels.VoxelGrid(jnp.asarray(origin), jnp.asarray(voxel)), shape))
+    n_true = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
+    height = c @ n_true
+    state = np.where(height < 0, voxels.OCCLUDED, voxels.NULL)
+    f = make_field(state, np.zeros((*shape, 3)), np.zeros((1, *shape)), np.zeros((*shape, 1)), origin, voxel)
+    nrm = np.asarray(occupancy_normals(f))
+    near = (np.abs(height) < 0.004) & (np.abs(c[..., 0]) < 0.02) & (np.abs(c[..., 1]) < 0.02)
+    cos = nrm[near] @ n_true
+    assert near.sum() > 20
+    # A 45° staircase of 4 x 2 mm steps: each normal within 10°, their mean within 2°.
+    assert np.all(cos > np.cos(np.radians(10.0))), cos.min()
+    mean = nrm[near].mean(0)
+    assert np.degrees(np.arccos(mean @ n_true / np.linalg.norm(mean))) < 2.0
+
+
+# --------------------------------------------------------------------------- contact cosines
+
+
+@pytest.mark.parametrize("degrees", [0.0, 30.0, 45.0])
+def test_contact_cosines_are_the_angle_to_the_face_normal(field, degrees):
+    """Closing through the box's centre in the x-y plane at ``degrees`` from its x faces: both
+    fingers meet an x face (at 45° the line leaves the 4 cm x extent before the 5.6 cm y one), so
+    each cosine is cos(angle). The line's 3.5 mm samples (under one 4 mm voxel) put each contact
+    in the face's outer voxel layer, at |y| <= 2 cm, 2+ voxels from the y faces where the
+    normals are exact (the test above); 0.01 (0.8° at 45°) covers float error and a contact one
+    layer deeper."""
+    a = np.radians(degrees)
+    cos, holds = _cosines(field, occupancy_normals(field), _straddle(a).pose, jnp.float32(0.08), SAMPLES)
+    assert bool(holds)
+    np.testing.assert_allclose(cos, [np.cos(a), np.cos(a)], atol=0.01)
+
+
+def test_occluded_weight_carries_the_contact_cosines_and_needs_something_to_hold(field):
+    """With the clearance term off (cap 0) and the same fingertip centre, the occluded weight
+    differs between closing angles only by Σ(cos - 1) / align_temperature; a closing line that
+    misses the box (moved 3.5 cm in -y, all gripper points still in empty voxels) holds nothing
+    and is -inf."""
+    cfg = GraspConfig(occ_distance_cap=0.0)
+    ctx = _context(EMPTY_SCENE, cfg)
+    normals = occupancy_normals(field)
+    square = float(_occ(field, ctx, _straddle(0.0)))
+    assert np.isfinite(square)
+    for degrees in (30.0, 45.0):
+        a = np.radians(degrees)
+        turned = _straddle(a)
+        cos, _ = _cosines(field, normals, turned.pose, turned.width, SAMPLES)
+        got = float(_occ(field, ctx, turned)) - square
+        np.testing.assert_allclose(got, float(jnp.sum(cos) - 2.0) / cfg.align_temperature, rtol=1e-4)
+        np.testing.assert_allclose(got, 2.0 * (np.cos(a) - 1.0) / cfg.align_temperature, atol=0.02 / cfg.align_temperature)
+    missing = _straddle(0.0, BOX_CENTRE + [0.0, -0.035, 0.0])
+    _, holds = _cosines(field, normals, missing.pose, missing.width, SAMPLES)
+    assert not bool(holds)
+    pts = _camera_points(missing.pose, 0.08)
+    assert np.all(_states(field, pts) == voxels.NULL)
+    assert float(_occ(field, ctx, missing)) == -np.inf
+
+
+# --------------------------------------------------------------------------- far tilt
+
+
+def _with_r(field, r_of_centre, normals=None):
+    """``field`` with R = r_of_centre(voxel centres) on its SURFACE voxels and 7 cm on the
+    occluded ones (which must be ignored)."""
+    state = np.asarray(field.state)
+    c = np.asarray(voxels.voxel_centers(field.grid, state.shape))
+    meta = np.zeros(state.shape + (1,), np.float32)
+    surface = state == voxels.SURFACE
+    meta[surface, 0] = r_of_centre(c[surface])
+    meta[state == voxels.OCCLUDED, 0] = 0.07
+    out = field._replace(metadata=jnp.asarray(meta))
+    if normals is not None:
+        n = np.zeros(state.shape + (3,), np.float32)
+        n[surface] = normals
+        out = out._replace(normals=jnp.asarray(n))
+    return out
+
+
+# Surface voxels at least two voxels from the front face's edge: their smoothed R and both
+# central-difference neighbours see only surface voxels.
+INTERIOR = (slice(BOX_LO[0] + 2, BOX_HI[0] - 1), slice(BOX_LO[1] + 2, BOX_HI[1] - 1), BOX_LO[2])
+
+
+def test_far_tilt_is_the_tangential_slope_of_r(field):
+    surface = np.asarray(field.state) == voxels.SURFACE
+    flat = np.asarray(far_tilt(_with_r(field, lambda c: np.full(len(c), 0.03))))
+    np.testing.assert_allclose(flat, 0.0, atol=1e-4)
+    s = 0.5
+    sloped = np.asarray(far_tilt(_with_r(field, lambda c: 0.02 + s * c[:, 0])))
+    assert sloped[INTERIOR].size == 60
+    np.testing.assert_allclose(sloped[INTERIOR], s, rtol=1e-4)
+    # Only surface voxels carry a tilt (the occluded ones have R too, and must be ignored).
+    assert np.all(sloped[~surface] == 0.0)
+    # Along y with the sign flipped: the tilt is the slope's magnitude.
+    along_y = np.asarray(far_tilt(_with_r(field, lambda c: 0.04 - 0.3 * c[:, 1])))
+    np.testing.assert_allclose(along_y[INTERIOR], 0.3, rtol=1e-4)
+    # Stored normals tilted 30° towards x: only the slope's component in the tangent plane
+    # counts, |s x̂ - (s x̂ · n) n| = s cos 30°.
+    a = np.radians(30.0)
+    tilted = np.asarray(far_tilt(_with_r(field, lambda c: 0.02 + s * c[:, 0], (np.sin(a), 0.0, -np.cos(a)))))
+    np.testing.assert_allclose(tilted[INTERIOR], s * np.cos(a), rtol=1e-4)
+
+
+def test_far_tilt_ignores_a_slope_along_the_normal(field):
+    """A two-layer front (z layers 10 and 11 both SURFACE, normals -z) with R rising along z
+    (the normal) has a z gradient but no tangential one; adding an x slope s gives s."""
+    state = np.asarray(field.state).copy()
+    state[:, :, BOX_LO[2] + 1][state[:, :, BOX_LO[2] + 1] == voxels.OCCLUDED] = voxels.SURFACE
+    normals = np.asarray(field.normals).copy()
+    normals[state == voxels.SURFACE] = (0.0, 0.0, -1.0)
+    thick = field._replace(state=jnp.asarray(state, jnp.int8), normals=jnp.asarray(normals))
+    layer_sl = (INTERIOR[0], INTERIOR[1], slice(BOX_LO[2], BOX_LO[2] + 2))
+    along_n = np.asarray(far_tilt(_with_r(thick, lambda c: 0.02 + 0.8 * (c[:, 2] - 0.5))))
+    assert along_n[layer_sl].size == 120
+    np.testing.assert_allclose(along_n[layer_sl], 0.0, atol=1e-4)
+    both = np.asarray(far_tilt(_with_r(thick, lambda c: 0.02 + 0.8 * (c[:, 2] - 0.5) + 0.4 * c[:, 0])))
+    np.testing.assert_allclose(both[layer_sl], 0.4, rtol=1e-4)
+
+
+def test_visible_weight_drops_by_the_far_contact_term(field, table):
+    """R = 3.2 cm + s x on the front face: a grasp at an interior contact loses
+    slope_weight · (1/sqrt(1 + s²) - 1) / align_temperature against slope_weight = 0."""
+    s = 0.5
+    sloped = _with_r(field, lambda c: DEPTH + s * c[:, 0])
+    good = _hand_grasp([-0.0099, 0.001, FRONT_Z], [0, 0, 1], [1, 0, 0], [0.0, 0.0, DEPTH / 2])
+    base_cfg = GraspConfig()
+    off = float(_vis(sloped, _context(table, dataclasses.replace(base_cfg, slope_weight=0.0)), good))
+    assert np.isfinite(off)
+    expected = (1.0 / np.sqrt(1.0 + s * s) - 1.0) / base_cfg.align_temperature  # -2.11
+    for weight in (1.0, 2.5):
+        on = float(_vis(sloped, _context(table, dataclasses.replace(base_cfg, slope_weight=weight)), good))
+        np.testing.assert_allclose(on - off, weight * expected, rtol=1e-4)
+    # On the flat-R box the term is 0: the default weight equals slope_weight = 0's.
+    flat_on = float(_vis(field, _context(table, base_cfg), good))
+    flat_off = float(_vis(field, _context(table, dataclasses.replace(base_cfg, slope_weight=0.0)), good))
+    assert np.isfinite(flat_on) and flat_on == pytest.approx(flat_off, abs=1e-5)
+
+
+# --------------------------------------------------------------------------- support plane
+
+# A table tilted towards the camera, its normal pointing up (-y) and back (-z) so the camera
+# (the origin) is on its positive side.
+TILTED_N = np.array([0.1, -1.0, -0.3]) / np.linalg.norm([0.1, -1.0, -0.3])
+
+
+def _plane_at(pose, width, gap):
+    """The TILTED_N plane placed so the gripper's lowest point is ``gap`` above it."""
+    lowest = float(np.min(_camera_points(pose, width) @ TILTED_N))
+    offset = gap - lowest
+    assert offset > 0  # the camera is above the plane
+    return jnp.asarray([*TILTED_N, offset], jnp.float32)
+
+
+@pytest.mark.parametrize("routine", ["visible", "occluded"])
+def test_support_plane_rejects_grasps_that_dip_below_it(field, table, routine):
+    cfg = GraspConfig()
+    if routine == "visible":
+        weigh, grasp_ = _vis, _hand_grasp([-0.012, 0.0, FRONT_Z], [0, 0, 1], [1, 0, 0], [0.0, 0.0, DEPTH / 2])
+        scene = table
+    else:
+        weigh, grasp_ = _occ, _straddle(0.0)
+        scene = EMPTY_SCENE
+    free = float(weigh(field, _context(scene, cfg), grasp_))
+    assert np.isfinite(free)
+    width = float(grasp_.width)
+    c = cfg.support_clearance
+    below = float(weigh(field, _context(scene, cfg, _plane_at(grasp_.pose, width, c - 0.0005)), grasp_))
+    above = float(weigh(field, _context(scene, cfg, _plane_at(grasp_.pose, width, c + 0.0005)), grasp_))
+    lowered = float(weigh(field, _context(scene, cfg, _plane_at(grasp_.pose, width, 0.03)), grasp_))
+    # Under the object, where no table point is seen, the plane still cuts a dipping finger.
+    sunk = float(weigh(field, _context(scene, cfg, _plane_at(grasp_.pose, width, -0.01)), grasp_))
+    assert below == -np.inf and sunk == -np.inf
+    assert above == pytest.approx(free, abs=1e-5) and lowered == pytest.approx(free, abs=1e-5)
+    # A zero normal with a positive offset is a plane nothing is below.
+    nothing = float(weigh(field, _context(scene, cfg, jnp.asarray([0.0, 0.0, 0.0, 1.0])), grasp_))
+    assert nothing == pytest.approx(free, abs=1e-5)
+
+
+def _heights(pose, width, plane):
+    pts = _camera_points(pose, width)
+    return pts @ np.asarray(plane[:3], np.float64) + float(plane[3])
+
+
+def test_infer_grasps_with_a_support_plane(field, table):
+    key = jax.random.key(11)
+    plain = infer_grasps(field, *table, 0, key, CFG_SMALL)
+    far_below = jnp.asarray([0.0, -1.0, 0.0, TABLE_Y + 1.0])
+    far = infer_grasps(field, *table, 0, key, CFG_SMALL, far_below)
+    np.testing.assert_array_equal(np.asarray(far.log_weight), np.asarray(plain.log_weight))
+    np.testing.assert_array_equal(np.asarray(far.pose), np.asarray(plain.pose))
+    # A plane 1.5 cm below the box's centre (y = 1.5 cm): the same draws, the ones reaching
+    # below it cut, the rest renormalised by one common shift.
+    plane = jnp.asarray([0.0, -1.0, 0.0, 0.015])
+    cut = infer_grasps(field, *table, 0, key, CFG_SMALL, plane)
+    np.testing.assert_array_equal(np.asarray(cut.pose), np.asarray(plain.pose))
+    before, after = np.asarray(plain.log_weight), np.asarray(cut.log_weight)
+    keep, had = np.isfinite(after), np.isfinite(before)
+    assert np.all(had[keep]) and keep.sum() >= 2 and (had & ~keep).sum() >= 2
+    for i in range(len(after)):
+        low = _heights(np.asarray(plain.pose[i]), float(plain.width[i]), plane).min()
+        if had[i]:
+            assert keep[i] == (low >= CFG_SMALL.support_clearance), (i, low)
+    shift = after[keep] - before[keep]
+    np.testing.assert_allclose(shift, shift[0], atol=1e-4)
+    with pytest.raises(InputError, match="support_plane"):
+        infer_grasps(field, *table, 0, key, CFG_SMALL, jnp.asarray([0.0, -1.0, 0.0]))
+
+
+# --------------------------------------------------------------------------- metadata scale β
+
+
+def test_metadata_scale_is_the_softmax_temperature():
+    depth, mask, spatial, t, parts, mem = field_scene(seed=2)
+    args = (jnp.asarray(depth), jnp.asarray(mask), FIELD_INTR, jnp.asarray(spatial), t, parts, mem, 0.3)
+    metas = {}
+    for beta in (1.0, 50.0):
+        cfg = dataclasses.replace(FIELD_CFG, metadata_scale=beta)
+        f = fields.object_field(*args, cfg)
+        # softmax_i(β z_i · f) is the β = 1 reference with the records' descriptors scaled by β.
+        scaled = mem._replace(descriptors=mem.descriptors * beta)
+        *_, state, prob, meta, _ = field_reference(depth, mask, spatial, t, parts, scaled, 0.3, cfg)
+        np.testing.assert_array_equal(f.state, state)
+        np.testing.assert_allclose(f.metadata, meta, atol=2e-5)
+        np.testing.assert_allclose(f.part_prob, prob, atol=1e-5)  # β only touches the metadata
+        metas[beta] = np.asarray(f.metadata)
+    surface = np.asarray(f.state) == voxels.SURFACE
+    assert np.abs(metas[1.0] - metas[50.0])[surface].max() > 0.05
+    # The sharper softmax spreads the metadata over more of the records' range.
+    assert metas[50.0][surface].std() > 2 * metas[1.0][surface].std()
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(InputError, match="metadata_scale"):
+            fields.FieldConfig(metadata_scale=bad)
+    assert engine.EngineConfig().field_config.metadata_scale == 100.0
+
+
+# --------------------------------------------------------------------------- engine support plane
+
+H, W = 120, 160
+PLANE_INTR = camera.intrinsics_from(fx=150.0, fy=150.0, cx=79.5, cy=59.5, width=W, height=H)
+TABLE_N = np.array([0.1, -0.6, -0.8]) / np.linalg.norm([0.1, -0.6, -0.8])
+TABLE_D = 0.6  # the camera's height above the table
+
+
+def _plane_depth(height):
+    """Depth of the plane ``TABLE_N · x + TABLE_D = height`` along every pixel's ray."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - 79.5) / 150.0, (v - 59.5) / 150.0, np.ones_like(u)], -1)
+    return (height - TABLE_D) / (rays @ TABLE_N)
+
+
+def test_support_plane_fit_finds_the_table_outside_the_masks():
+    rng = np.random.default_rng(0)
+    depth = _plane_depth(0.0) + rng.normal(0, 0.001, (H, W))
+    # A box whose top (8 cm up) covers most of the view: more points than the table, so only
+    # the masks keep the fit on the table.
+    box = np.zeros((H, W), bool)
+    box[10:110, 20:140] = True
+    depth[box] = _plane_depth(0.08)[box]
+    depth[5, 3] = np.nan
+    depth[100, 150] = 0.0
+    masks = np.zeros((3, H, W), bool)
+    masks[1] = box
+    assert box.mean() > 0.6
+    config = engine.EngineConfig(image_size=(H, W))
+    points = camera.backproject(jnp.asarray(depth, jnp.float32), PLANE_INTR)
+    key = jax.random.key(0)
+    plane = np.asarray(engine._support_plane(config, points, jnp.asarray(masks), key))
+    assert np.degrees(np.arccos(np.clip(plane[:3] @ TABLE_N, -1, 1))) < 1.0, plane
+    assert abs(plane[3] - TABLE_D) < 0.002, plane
+    # Without the masks the box top is the larger plane: 8 cm nearer the camera.
+    top = np.asarray(engine._support_plane(config, points, jnp.zeros((3, H, W), bool), key))
+    assert np.degrees(np.arccos(np.clip(top[:3] @ TABLE_N, -1, 1))) < 1.0, top
+    assert abs(top[3] - (TABLE_D - 0.08)) < 0.002, top
+
+
+def test_support_plane_fit_without_a_plane_is_no_support():
+    config = engine.EngineConfig(image_size=(H, W))
+    key = jax.random.key(1)
+    rng = np.random.default_rng(1)
+    scattered = rng.uniform(0.3, 2.0, (H, W)).astype(np.float32)
+    points = camera.backproject(jnp.asarray(scattered), PLANE_INTR)
+    no_masks = jnp.zeros((2, H, W), bool)
+    np.testing.assert_array_equal(engine._support_plane(config, points, no_masks, key), [0.0, 0.0, 0.0, 1.0])
+    # Nothing outside the masks (an object filling the view): no table seen, so no support,
+    # not a plane fitted to zero points.
+    table = camera.backproject(jnp.asarray(_plane_depth(0.0), jnp.float32), PLANE_INTR)
+    everything = jnp.ones((2, H, W), bool)
+    np.testing.assert_array_equal(engine._support_plane(config, table, everything, key), [0.0, 0.0, 0.0, 1.0])
