@@ -17,7 +17,16 @@ from test_grasp import CFG_SMALL, DEPTH, FRONT_Z, TABLE_Y, _camera_points, _hand
 from vimex_jax import engine, fields
 from vimex_jax.errors import InputError
 from vimex_jax.geometry import camera, voxels
-from vimex_jax.grasp import GraspConfig, GraspContext, GraspSample, SceneCollision, infer_grasps
+from vimex_jax.grasp import (
+    OCCLUDED_GRASP,
+    VISIBLE_GRASP,
+    GraspConfig,
+    GraspContext,
+    GraspSample,
+    SceneCollision,
+    infer_grasps,
+)
+from vimex_jax.grasp.affordance import draw, weigh
 from vimex_jax.grasp.occluded import contact_cosines, occupancy_normals, weigh_occluded
 from vimex_jax.grasp.visible import far_tilt, frame_pose, weigh_visible
 
@@ -388,3 +397,38 @@ def test_support_plane_fit_without_a_plane_is_no_support():
     table = camera.backproject(jnp.asarray(_plane_depth(0.0), jnp.float32), PLANE_INTR)
     everything = jnp.ones((2, H, W), bool)
     np.testing.assert_array_equal(engine._support_plane(config, table, everything, key), [0.0, 0.0, 0.0, 1.0])
+
+
+def test_all_parts_weights_equal_per_part_weights_of_the_same_particles():
+    """infer_grasps_all_parts shares one particle set across parts: part n's weights must be
+    exactly what weigh() gives those particles for part n, and the particles what draw() gives."""
+    from vimex_jax.grasp import infer_grasps_all_parts
+    from vimex_jax.grasp.affordance import normalize_log_weights
+
+    one = box_field()
+    # A second part whose probability is the first's complement on the object (a mix-up of
+    # parts would show), with its summed-area table.
+    p0 = np.asarray(one.part_prob[0])
+    p1 = np.where(np.asarray(one.state) == voxels.NULL, 0.0, 1.0 - p0).astype(np.float32)
+    prob = jnp.asarray(np.stack([p0, p1]))
+    field = one._replace(part_prob=prob, part_sat=jax.vmap(voxels.summed_area_table)(prob))
+    n_parts = 2
+    pts, ok = table_points()
+    cfg = GraspConfig(num_particles=96, visible_fraction=0.5, top_k=8)
+    key = jax.random.key(3)
+    out = infer_grasps_all_parts(field, pts, ok, key, cfg)
+    assert out.log_weight.shape == (n_parts, 96)
+    k_vis, k_occ = jax.random.split(key)
+    for n in range(n_parts):
+        ctx = GraspContext(SceneCollision(pts, ok), jnp.int32(n), cfg)
+        vis = draw(VISIBLE_GRASP, field, ctx, k_vis, cfg.num_visible)
+        occ = draw(OCCLUDED_GRASP, field, ctx, k_occ, cfg.num_occluded)
+        np.testing.assert_allclose(out.pose[n], np.concatenate([vis.pose, occ.pose]), atol=1e-6)
+        want = normalize_log_weights(jnp.concatenate([weigh(VISIBLE_GRASP, field, ctx, vis),
+                                                      weigh(OCCLUDED_GRASP, field, ctx, occ)]))
+        finite = np.isfinite(np.asarray(want))
+        assert finite.sum() >= 3, "the fixture should admit some grasps"
+        np.testing.assert_array_equal(np.isfinite(out.log_weight[n]), finite)
+        np.testing.assert_allclose(np.asarray(out.log_weight[n])[finite], np.asarray(want)[finite], rtol=1e-5, atol=1e-5)
+        assert int(out.part[n][0]) == n
+    assert not np.allclose(np.asarray(out.log_weight[0]), np.asarray(out.log_weight[1]))

@@ -50,7 +50,7 @@ from vimex_jax.features import preprocess
 from vimex_jax.features.base import Featurizer
 from vimex_jax.fields import FieldConfig, ObjectField, object_field
 from vimex_jax.geometry import camera, voxels
-from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps
+from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps_all_parts
 from vimex_jax.proposals import DepthProposerConfig, Proposals, fit_plane, from_sam, propose_masks
 from vimex_jax.recognition.distance import SinkhornConfig, d_ot, transport_bound
 
@@ -549,21 +549,19 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
     """Grasp particles of every (detection slot, part); padded parts and empty slots get -inf
     log-weights (and zeros elsewhere: they are never sampled)."""
     part_valid = arrays.task.parts.valid[jnp.maximum(slots.object, 0)] & slots.valid[:, None]
-    dn, n_parts = part_valid.shape
+    dn = part_valid.shape[0]
     k_plane, key = jax.random.split(key)
     support = _support_plane(config, points, masks, k_plane)
-    keys = jax.random.split(key, dn * n_parts).reshape(dn, n_parts, *key.shape)
+    keys = jax.random.split(key, dn)
 
     def grasps_of(slot):
         field = _slice(fields, slot)
         scene_pts, scene_ok = _collision_points(config, points, masks[slots.proposal[slot]], field.grid)
-
-        def one_part(n):
-            g = _only_where(part_valid[slot, n], lambda: infer_grasps(field, scene_pts, scene_ok, n,
-                                                                      keys[slot, n], config.grasp, support))
-            return g._replace(log_weight=jnp.where(part_valid[slot, n], g.log_weight, -jnp.inf))
-
-        return jax.lax.map(one_part, jnp.arange(n_parts, dtype=jnp.int32))
+        # One particle set per detection, weighed for each of its parts (the proposals and the
+        # geometry do not depend on the part); an empty slot is skipped.
+        g = _only_where(slots.valid[slot], lambda: infer_grasps_all_parts(field, scene_pts, scene_ok, keys[slot],
+                                                                          config.grasp, support))
+        return g._replace(log_weight=jnp.where(part_valid[slot][:, None], g.log_weight, -jnp.inf))
 
     return jax.lax.map(grasps_of, jnp.arange(dn)), part_valid
 

@@ -20,7 +20,7 @@ from vimex_jax.errors import InputError
 from vimex_jax.fields import ObjectField
 from vimex_jax.grasp.affordance import Affordance, ParticleSet, check_field, draw, run_affordance, weigh
 from vimex_jax.grasp.gripper import GripperConfig, gripper_mesh, gripper_points
-from vimex_jax.grasp.occluded import OCCLUDED_GRASP
+from vimex_jax.grasp.occluded import OCCLUDED_GRASP, occluded_geometry, occluded_part_score
 from vimex_jax.grasp.particles import (
     OCCLUDED,
     VISIBLE,
@@ -32,7 +32,7 @@ from vimex_jax.grasp.particles import (
     mix,
     refine,
 )
-from vimex_jax.grasp.visible import VISIBLE_GRASP
+from vimex_jax.grasp.visible import VISIBLE_GRASP, surface_sums, visible_geometry, visible_part_score
 
 __all__ = [
     "Affordance",
@@ -50,6 +50,7 @@ __all__ = [
     "gripper_mesh",
     "gripper_points",
     "infer_grasps",
+    "infer_grasps_all_parts",
     "run_affordance",
 ]
 
@@ -83,12 +84,18 @@ def infer_grasps(
     log-weights (never NaN). Compiled once per config and array shapes. Raises InputError for
     inconsistent shapes, a part index out of range or metadata without the antipodal channel.
     """
-    check_field(field)
+    scene = _checked_scene(field, scene_points, scene_valid, config, support_plane)
     n_parts = field.part_prob.shape[0]
-    if field.metadata.shape[-1] < 1:
-        raise InputError("field.metadata has no channel; the visible grasp needs the antipodal distance in channel 0")
     if isinstance(part, (int, np.integer)) and not 0 <= int(part) < n_parts:
         raise InputError(f"part must index one of the field's {n_parts} parts, got {part}")
+    return _infer_grasps(field, scene, jnp.asarray(part, jnp.int32), key, config)
+
+
+def _checked_scene(field, scene_points, scene_valid, config, support_plane) -> SceneCollision:
+    """The :class:`SceneCollision` of ``infer_grasps``'s arguments; InputError for bad ones."""
+    check_field(field)
+    if field.metadata.shape[-1] < 1:
+        raise InputError("field.metadata has no channel; the visible grasp needs the antipodal distance in channel 0")
     points = jnp.asarray(scene_points, jnp.float32)
     valid = jnp.asarray(scene_valid)
     if points.ndim != 2 or points.shape[1] != 3:
@@ -101,8 +108,56 @@ def infer_grasps(
         support_plane = jnp.asarray(support_plane, jnp.float32)
         if support_plane.shape != (4,):
             raise InputError(f"support_plane must be (4,): normal and offset, got shape {support_plane.shape}")
-    scene = SceneCollision(points, valid, support_plane)
-    return _infer_grasps(field, scene, jnp.asarray(part, jnp.int32), key, config)
+    return SceneCollision(points, valid, support_plane)
+
+
+def infer_grasps_all_parts(
+    field: ObjectField,
+    scene_points: Float[Array, "S 3"],
+    scene_valid: Bool[Array, "S"],
+    key: PRNGKeyArray,
+    config: GraspConfig = GraspConfig(),
+    support_plane: Float[Array, "4"] | None = None,
+) -> GraspParticles:
+    """:func:`infer_grasps` for every part of ``field`` at once: a :class:`GraspParticles`
+    whose arrays have a leading part axis N (``field.part_prob.shape[0]``).
+
+    Both routines propose without looking at the part (contacts uniform over the seen surface),
+    so one particle set serves all parts: the part-independent geometry of the weights (gripper
+    against voxels, scene and support, alignment, contacts) is computed once, and only the
+    part terms once per part (:func:`~vimex_jax.grasp.visible.visible_part_score`,
+    :func:`~vimex_jax.grasp.occluded.occluded_part_score`). Part n's weights equal what
+    ``weigh`` gives those particles for part n. With ``config.refine_rounds`` the resampling
+    depends on the part, so each part runs :func:`infer_grasps` on its own key instead.
+    Arguments and errors as :func:`infer_grasps`.
+    """
+    scene = _checked_scene(field, scene_points, scene_valid, config, support_plane)
+    return _infer_all_parts(field, scene, key, config)
+
+
+@jax.jit
+def _infer_all_parts(field, scene, key, config):
+    n_parts = field.part_prob.shape[0]
+    parts = jnp.arange(n_parts, dtype=jnp.int32)
+    if config.refine_rounds:
+        keys = jax.random.split(key, n_parts)
+        return jax.lax.map(lambda a: _infer_grasps(field, scene, a[0], a[1], config), (parts, keys))
+    context = GraspContext(scene, jnp.int32(0), config)
+    sums = surface_sums(field)
+    k_vis, k_occ = jax.random.split(key)
+    sets = {}
+    for routine, aff, geometry, score, k, n in (
+        (VISIBLE, VISIBLE_GRASP, visible_geometry, visible_part_score, k_vis, config.num_visible),
+        (OCCLUDED, OCCLUDED_GRASP, occluded_geometry, occluded_part_score, k_occ, config.num_occluded),
+    ):
+        if n:
+            samples = draw(aff, field, context, k, n)
+            geo = weigh(Affordance(aff.sample, geometry, aff.name), field, context, samples)
+            per_part = jax.vmap(
+                lambda a, score=score, samples=samples: jax.vmap(lambda p: score(field, sums, a, p, config))(samples)
+            )(parts)
+            sets[routine] = (samples, geo[None] + per_part)
+    return jax.vmap(lambda a: mix({r: (smp, w[a]) for r, (smp, w) in sets.items()}, a, config.top_k))(parts)
 
 
 @jax.jit

@@ -182,11 +182,26 @@ def sample_occluded(key: PRNGKeyArray, field: ObjectField, context: GraspContext
 
 def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
     """Unnormalised log-weight of one occluded grasp (section 6); ``-inf`` when a constraint
-    fails. Pure in (field, context, particle)."""
+    fails. Pure in (field, context, particle).
+
+    = :func:`occluded_geometry` + :func:`occluded_part_score`."""
+    return occluded_geometry(field, context, particle) + occluded_part_score(
+        field, surface_sums(field), context.part, particle, context.config
+    )
+
+
+def occluded_part_score(field: ObjectField, sums, part: Int[Array, ""], particle: GraspSample, cfg) -> Float[Array, ""]:
+    """The part term of the occluded weight: the part mass around the fingertip centre."""
+    return part_term(field, sums, part, particle.pose[:3, 3], cfg.mass_half_extent, cfg.mass_weight)
+
+
+def occluded_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
+    """The part-independent terms and constraints of the occluded weight (``context.part`` is
+    not read): clearance, contact cosines, and ``-inf`` for a violated constraint."""
     cfg = context.config
     grip = cfg.gripper
     pose, width, x_s = particle.pose, particle.width, particle.contact
-    x_mid, approach = pose[:3, 3], pose[:3, 2]
+    approach = pose[:3, 2]
     n = stored_normal(field, x_s)
 
     points = transform_by_axis(pose, gripper_points_by_axis(grip, width))
@@ -199,7 +214,6 @@ def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSam
 
     d_occ = _min_distance(field, occluded_distance(field), points, flat)
     clearance = (jnp.minimum(d_occ, cfg.occ_distance_cap) - cfg.occ_distance_cap) / cfg.occ_temperature
-    log_mass = part_term(field, surface_sums(field), context.part, x_mid, cfg.mass_half_extent, cfg.mass_weight)
 
     cos, holds = contact_cosines(field, occupancy_normals(field), pose, width, _CLOSING_SAMPLES)
     antipodal = jnp.sum(jnp.minimum(cos, 1.0) - 1.0) / cfg.align_temperature
@@ -213,7 +227,7 @@ def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSam
         & ~hits_scene
         & ~below_support(context.scene, points, cfg.support_clearance)
     )
-    return jnp.where(ok, log_mass + clearance + antipodal, NEG_INF)
+    return jnp.where(ok, clearance + antipodal, NEG_INF)
 
 
 OCCLUDED_GRASP = Affordance(sample_occluded, weigh_occluded, "occluded grasp")

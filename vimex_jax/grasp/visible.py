@@ -148,6 +148,15 @@ def part_term(
     return weight * jnp.where(spread > 1e-6, jnp.clip(scaled, -1.0, 0.0), 0.0)
 
 
+def _shift(x: Array, axis: int, k: int) -> Array:
+    """``y[i] = x[i + k]`` along ``axis`` for k = ±1, zero (False) past the edge."""
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (0, 1) if k > 0 else (1, 0)
+    n = x.shape[axis]
+    start = 1 if k > 0 else 0
+    return jax.lax.slice_in_dim(jnp.pad(x, pad), start, start + n, axis=axis)
+
+
 def far_tilt(field: ObjectField) -> Float[Array, "X Y Z"]:
     """``tan φ`` per SURFACE voxel: how far the far side at the antipodal distance tilts away
     from squarely opposite the near contact, 0 elsewhere.
@@ -168,16 +177,9 @@ def far_tilt(field: ObjectField) -> Float[Array, "X Y Z"]:
     r_s = jnp.where(has_r, blur(r) / jnp.maximum(w_s, 1e-6), 0.0)
     grads = []
     for a in range(3):
-        fwd_ok = jnp.roll(has_r, -1, axis=a)
-        bwd_ok = jnp.roll(has_r, 1, axis=a)
-        # roll wraps around the grid edge; the wrapped neighbour is not a neighbour.
-        edge = jnp.arange(has_r.shape[a])
-        shape = [1, 1, 1]
-        shape[a] = -1
-        fwd_ok = fwd_ok & (edge < has_r.shape[a] - 1).reshape(shape)
-        bwd_ok = bwd_ok & (edge > 0).reshape(shape)
-        fwd = jnp.where(fwd_ok, jnp.roll(r_s, -1, axis=a), r_s)
-        bwd = jnp.where(bwd_ok, jnp.roll(r_s, 1, axis=a), r_s)
+        fwd_ok, bwd_ok = _shift(has_r, a, 1), _shift(has_r, a, -1)
+        fwd = jnp.where(fwd_ok, _shift(r_s, a, 1), r_s)
+        bwd = jnp.where(bwd_ok, _shift(r_s, a, -1), r_s)
         steps = fwd_ok.astype(jnp.float32) + bwd_ok.astype(jnp.float32)
         grads.append(jnp.where(steps > 0, (fwd - bwd) / (jnp.maximum(steps, 1.0) * field.grid.voxel_size[a]), 0.0))
     g = jnp.stack(grads, axis=-1)
@@ -203,7 +205,28 @@ def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext)
 
 def weigh_visible(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
     """Unnormalised log-weight of one visible grasp (section 6); ``-inf`` when a constraint
-    fails. Pure in (field, context, particle): a hand-made pose is weighed the same way."""
+    fails. Pure in (field, context, particle): a hand-made pose is weighed the same way.
+
+    = :func:`visible_geometry` + :func:`visible_part_score` (the split lets one particle set
+    serve every part of an object: the geometry does not depend on the part)."""
+    return visible_geometry(field, context, particle) + visible_part_score(
+        field, surface_sums(field), context.part, particle, context.config
+    )
+
+
+def visible_part_score(
+    field: ObjectField, sums: SurfaceSums, part: Int[Array, ""], particle: GraspSample, cfg
+) -> Float[Array, ""]:
+    """The part terms of the visible weight: ``log p[A(x_c) = A_part]`` plus the part mass
+    around the contact (:func:`part_term`)."""
+    x_c = particle.contact
+    log_part = jnp.log(part_prob_at(field, part, x_c))
+    return log_part + part_term(field, sums, part, x_c, cfg.mass_half_extent, cfg.mass_weight)
+
+
+def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
+    """The part-independent terms and constraints of the visible weight (``context.part`` is
+    not read): alignment, centring, far tilt, and ``-inf`` for a violated constraint."""
     cfg = context.config
     grip = cfg.gripper
     x_c, pose, width = particle.contact, particle.pose, particle.width
@@ -211,8 +234,6 @@ def weigh_visible(field: ObjectField, context: GraspContext, particle: GraspSamp
     r = metadata_at(field, x_c)[0]
     x_mid, closing = pose[:3, 3], pose[:3, 0]
 
-    log_part = jnp.log(part_prob_at(field, context.part, x_c))
-    log_mass = part_term(field, surface_sums(field), context.part, x_c, cfg.mass_half_extent, cfg.mass_weight)
     align = (jnp.abs(jnp.dot(closing, n)) - 1.0) / cfg.align_temperature
     err = x_c - 0.5 * r * n - x_mid
     center = -jnp.dot(err, err) / (2.0 * cfg.center_sigma**2)
@@ -242,7 +263,7 @@ def weigh_visible(field: ObjectField, context: GraspContext, particle: GraspSamp
         & ~hits_scene
         & ~below_support(context.scene, points, cfg.support_clearance)
     )
-    total = log_part + log_mass + align + center + far
+    total = align + center + far
     return jnp.where(ok, total, NEG_INF)
 
 
