@@ -79,7 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="first instances only, 2 poses (12 cases)")
     ap.add_argument("--poses", type=int, default=None, help="poses per instance (default 4, quick 2)")
     ap.add_argument("--no-second-instance", action="store_true", help="skip the second instances")
-    ap.add_argument("--particles", type=int, default=1024, help="grasp particles per part (default 1024)")
+    ap.add_argument("--particles", type=int, default=4096,
+                    help="grasp particles per detection, shared by its parts (default 4096)")
     ap.add_argument("--seed", type=int, default=0, help="benchmark and exemplar seed (default 0)")
     ap.add_argument("--out", default=os.path.join(RESULTS, "grasp_sim"), help="folder for the per-scene pictures")
     ap.add_argument("--grasp", action="append", default=[], metavar="FIELD=VALUE",

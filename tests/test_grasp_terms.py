@@ -432,3 +432,29 @@ def test_all_parts_weights_equal_per_part_weights_of_the_same_particles():
         np.testing.assert_allclose(np.asarray(out.log_weight[n])[finite], np.asarray(want)[finite], rtol=1e-5, atol=1e-5)
         assert int(out.part[n][0]) == n
     assert not np.allclose(np.asarray(out.log_weight[0]), np.asarray(out.log_weight[1]))
+
+
+def test_cavity_width_measures_the_empty_gap_in_front_of_a_concave_side():
+    """Two walls 5 cm apart (a cavity, like a mug's inside): from the inner face of one, along
+    its normal, the other is ~5 cm away; from the outer face of the same wall nothing comes
+    back within the reach."""
+    from test_grasp import ORIGIN, VOXEL
+    from vimex_jax.grasp.visible import cavity_width
+
+    n = 40
+    idx = np.arange(n)
+    centre_x = ORIGIN[0] + (idx + 0.5) * VOXEL
+    state = np.zeros((n, n, n), np.int8)
+    # Wall A: x voxels 4-5 (surface on its +x inner face), wall B: 19-20, a 13-voxel gap.
+    state[4:6] = voxels.OCCLUDED
+    state[5] = voxels.SURFACE
+    state[19:21] = voxels.SURFACE
+    normals = np.zeros((n, n, n, 3), np.float32)
+    normals[5, ..., 0] = 1.0
+    field = make_field(state, normals, np.ones((1, n, n, n), np.float32) * 0.5, np.full((n, n, n, 1), 0.008))
+    inner = jnp.asarray([centre_x[5], ORIGIN[1] + 20.5 * VOXEL, ORIGIN[2] + 20.5 * VOXEL], jnp.float32)
+    gap = float(cavity_width(field, inner, jnp.asarray([1.0, 0.0, 0.0])))
+    true_gap = centre_x[19] - VOXEL / 2 - centre_x[5]
+    assert abs(gap - true_gap) <= VOXEL, (gap, true_gap)
+    # The wall's outer face looks into empty space.
+    assert float(cavity_width(field, inner, jnp.asarray([-1.0, 0.0, 0.0]))) == np.inf

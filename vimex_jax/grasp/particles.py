@@ -39,6 +39,7 @@ _TRACED = (
     "refine_rotation_sigma",
     "support_clearance",
     "slope_weight",
+    "cavity_weight",
 )
 _STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds")
 
@@ -94,6 +95,10 @@ class GraspConfig:
                          align_temperature``, with ``tan φ = |∇R|`` the slope of the antipodal
                          distance along the surface (:func:`~vimex_jax.grasp.visible.far_tilt`;
                          1; 0 turns it off).
+      cavity_weight:     visible weight: scale of the concave-contact term ``(cos θ - 1) /
+                         align_temperature`` with ``sin θ = finger_width / L``, ``L`` the
+                         empty width in front of the contact
+                         (:func:`~vimex_jax.grasp.visible.cavity_width`; 3; 0 turns it off).
     """
 
     num_particles: int = 1024
@@ -118,6 +123,7 @@ class GraspConfig:
     refine_rotation_sigma: float = 0.1
     support_clearance: float = 0.003
     slope_weight: float = 1.0
+    cavity_weight: float = 3.0
 
     def __post_init__(self):
         if int(self.num_particles) != self.num_particles or self.num_particles < 1:

@@ -46,6 +46,7 @@ from vimex_jax.geometry import se3, voxels
 from vimex_jax.grasp.affordance import (
     Affordance,
     blur,
+    flat_voxel_index,
     metadata_at,
     normal_at,
     part_mass,
@@ -61,6 +62,11 @@ from vimex_jax.grasp.particles import GraspContext, GraspSample, below_support
 NEG_INF = -jnp.inf
 # Towards the camera: the normal assumed where none is stored, so the draw stays defined.
 _DEFAULT_NORMAL = jnp.array([0.0, 0.0, -1.0])
+# The march of cavity_width along the outward normal: from past the contact's own voxels to
+# 20 cm (a wider cavity bends a 2 cm pad by under 6°, and counts as none).
+_CAVITY_START = 0.008
+_CAVITY_REACH = 0.2
+_CAVITY_SAMPLES = 40
 # Part probabilities below this count as this, so logs stay finite.
 _PROB_FLOOR = 1e-6
 
@@ -188,6 +194,26 @@ def far_tilt(field: ObjectField) -> Float[Array, "X Y Z"]:
     return jnp.where(has_r, jnp.linalg.norm(tangential, axis=-1), 0.0)
 
 
+def cavity_width(field: ObjectField, x: Float[Array, "3"], n: Float[Array, "3"]) -> Float[Array, ""]:
+    """How far the seen side at ``x`` looks across empty space along its outward normal ``n``
+    before the object comes back (metres; ``inf`` when it does not within ``_CAVITY_REACH``:
+    no cavity, no bend).
+
+    In front of a convex or flat surface the camera sees empty space; in front of a concave one
+    (a mug's inner wall seen through its opening) the object's other side is a cavity's width
+    ``L`` away, and a cavity of width ``L`` bends about as a cylinder of radius ``L/2``. A flat
+    pad of half width ``a`` pressed there touches at its edges, whose normals are off the
+    closing axis by ``asin(2a/L)`` (19° for a 2 cm pad in a 6 cm mug): the visible weight
+    charges that like a misaligned closing axis (``GraspConfig.cavity_weight``).
+    """
+    t = jnp.linspace(_CAVITY_START, _CAVITY_REACH, _CAVITY_SAMPLES)
+    line = x[:, None] + n[:, None] * t[None, :]
+    flat, inside = flat_voxel_index(field, line)
+    state = jnp.take(field.state.reshape(-1), flat, mode="clip")
+    occupied = inside & ((state == voxels.SURFACE) | (state == voxels.OCCLUDED))
+    return jnp.where(jnp.any(occupied), t[jnp.argmax(occupied)], jnp.inf)
+
+
 def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
     """One visible-grasp proposal (section 6). See the module docstring for the distribution."""
     cfg = context.config
@@ -241,6 +267,8 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
     idx, inside = voxel_index(field, x_c)
     tilt = jnp.where(inside, far_tilt(field)[idx[0], idx[1], idx[2]], 0.0)
     far = cfg.slope_weight * (jax.lax.rsqrt(1.0 + tilt * tilt) - 1.0) / cfg.align_temperature
+    s_bend = jnp.minimum(grip.finger_width / cavity_width(field, x_c, n), 1.0)
+    bend = cfg.cavity_weight * (jnp.sqrt(1.0 - s_bend * s_bend) - 1.0) / cfg.align_temperature
 
     local = gripper_points_by_axis(grip, width)
     points = transform_by_axis(pose, local)
@@ -263,7 +291,7 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
         & ~hits_scene
         & ~below_support(context.scene, points, cfg.support_clearance)
     )
-    total = align + center + far
+    total = align + center + far + bend
     return jnp.where(ok, total, NEG_INF)
 
 
