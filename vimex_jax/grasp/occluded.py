@@ -20,8 +20,17 @@ Log-weight (every term ≤ 0 at its best)::
     mass_weight · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
                                                                 x_mid (visible.part_term)
   + (min(d_occ, cap) - cap) / occ_temperature                   clearance from the occluded body
+  + Σ_fingers (min(cos_f, 1) - 1) / align_temperature           contacts square to the closing
+                                                                axis (contact_cosines)
   -inf unless: x_s is a surface voxel, ŵ · n > 0, width ≤ max_opening, every gripper point lies
-  in a NULL voxel (or outside the grid), and no valid scene point is within collision_radius.
+  in a NULL voxel (or outside the grid), no valid scene point is within collision_radius, every
+  gripper point is support_clearance above the support plane (if any), and something lies
+  between the fingers on the closing line.
+
+The contact term is ours: section 6 asks the fingers to keep away from the occluded body but
+not to close on it squarely. Along the closing line each finger's first occupied voxel is where
+it will touch, and the occupancy's own gradient gives a normal there, also on the hidden sides
+where occluded voxels border space the camera saw empty (:func:`occupancy_normals`).
 
 The part mass is the visible routine's (:func:`~vimex_jax.grasp.visible.part_term`):
 occluded voxels all carry ``c_A``, so only the seen surface near ``x_mid`` says which part the

@@ -14,10 +14,22 @@ Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 
                                                                x_c (:func:`part_term`)
   + (|ŵ · n_c| - 1) / align_temperature                         closing axis along the normal
   - ‖x_c - R/2 · n_c - x_mid‖² / (2 center_sigma²)              midpoint half R inside
+  + slope_weight · (cos φ - 1) / align_temperature              far side square to the near
+                                                               one, tan φ = |∇R| (far_tilt)
+  + cavity_weight · (cos θ - 1) / align_temperature             no flat pad in a concave spot,
+                                                               sin θ = finger_width / L
+                                                               (cavity_width)
   -inf unless: x_c is a surface voxel; R > 0 (metadata present), R < width ≤ max_opening and
   R + clearance ≤ max_opening; no gripper point in a SURFACE voxel, no point of the near
   finger or the palm in an OCCLUDED one; no valid scene point within collision_radius of the
-  gripper.
+  gripper; every gripper point support_clearance above the scene's support plane, if any.
+
+The first four are section 6's. The two after them are ours. The camera does not see the far
+contact, and the referee judges both fingers' friction cones: the slope of the antipodal
+distance along the seen surface says how far the far side tilts, and the empty width in front
+of the contact says whether a flat pad lands in a hollow. The first two terms
+(:func:`visible_part_score`) depend on the part, the rest (:func:`visible_geometry`) do not,
+so one particle set serves every part of an object.
 
 The part mass is averaged over the *seen surface* in V, not over V's volume: a cube centred on
 the surface is half empty space (p = 0) and its occluded voxels all carry the same ``c_A``
