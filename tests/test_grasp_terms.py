@@ -419,13 +419,14 @@ def test_all_parts_weights_equal_per_part_weights_of_the_same_particles():
     out = infer_grasps_all_parts(field, pts, ok, key, cfg)
     assert out.log_weight.shape == (n_parts, 96)
     k_vis, k_occ = jax.random.split(key)
+    draw_jit, weigh_jit = jax.jit(draw, static_argnums=(0, 4)), jax.jit(weigh, static_argnums=0)
     for n in range(n_parts):
         ctx = GraspContext(SceneCollision(pts, ok), jnp.int32(n), cfg)
-        vis = draw(VISIBLE_GRASP, field, ctx, k_vis, cfg.num_visible)
-        occ = draw(OCCLUDED_GRASP, field, ctx, k_occ, cfg.num_occluded)
+        vis = draw_jit(VISIBLE_GRASP, field, ctx, k_vis, cfg.num_visible)
+        occ = draw_jit(OCCLUDED_GRASP, field, ctx, k_occ, cfg.num_occluded)
         np.testing.assert_allclose(out.pose[n], np.concatenate([vis.pose, occ.pose]), atol=1e-6)
-        want = normalize_log_weights(jnp.concatenate([weigh(VISIBLE_GRASP, field, ctx, vis),
-                                                      weigh(OCCLUDED_GRASP, field, ctx, occ)]))
+        want = normalize_log_weights(jnp.concatenate([weigh_jit(VISIBLE_GRASP, field, ctx, vis),
+                                                      weigh_jit(OCCLUDED_GRASP, field, ctx, occ)]))
         finite = np.isfinite(np.asarray(want))
         assert finite.sum() >= 3, "the fixture should admit some grasps"
         np.testing.assert_array_equal(np.isfinite(out.log_weight[n]), finite)
