@@ -192,7 +192,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--featurizers", nargs="+", default=["classical", "dinov2_vits14", "dinov2_vitb14"])
     ap.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"))
-    ap.add_argument("--particles", type=int, default=4096, help="grasp particles per (detection, part)")
+    ap.add_argument("--particles", type=int, default=4096, help="grasp particles per detection, shared by its parts")
     ap.add_argument("--proposals", type=int, default=8)
     ap.add_argument("--grid", type=int, default=32)
     ap.add_argument("--working-set", type=int, default=32)
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
         [[r["featurizer"], r["stage"], r["seconds"], "" if r["scenes_per_s"] is None else r["scenes_per_s"]]
          for r in rows])
     print(f"Engine, {args.size[0]}x{args.size[1]}, {args.proposals} proposal slots, {args.particles} particles "
-          f"per (detection, part), {args.grid}^3 grid, {args.negatives} negatives, working set {args.working_set}\n")
+          f"per detection (shared by its parts), {args.grid}^3 grid, {args.negatives} negatives, working set {args.working_set}\n")
     print(table)
     for name, goal in GOALS.items():
         fused = [r["seconds"] for r in rows if r["featurizer"] == name and r["stage"].startswith("fused")]

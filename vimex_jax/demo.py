@@ -43,7 +43,7 @@ class DemoConfig:
     negative_instances: instances featurized as store negatives (None: every catalog instance
                     whose category is not in the task).
     backgrounds:    background crops (table, wall) added to the store.
-    particles:      grasp particles per (detection, part).
+    particles:      grasp particles per detection (weighed once for each of its parts).
     voxels:         the object grid shape.
     max_proposals:  mask slots per scene.
     k:              K of the any-top-K rule.

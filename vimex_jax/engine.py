@@ -96,7 +96,8 @@ class EngineConfig:
                      handle the same 4.5 cm), while β = 100 retrieves the nearest records'
                      distances; on the grasp benchmark it turned far-finger collisions on the
                      drill barrel into successes (benchmarks/grasp_sim.py).
-    grasp:           particles per (detection, part) and the grasp loss (GraspConfig).
+    grasp:           particles per detection (one set weighed for each of its parts) and the
+                     grasp loss (GraspConfig).
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
     collision_stride: pixel stride of the point image they are drawn from;
     collision_reach: metres around the object's box beyond which scene points are ignored.
