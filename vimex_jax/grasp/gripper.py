@@ -35,7 +35,6 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from vimex_jax.errors import InputError
-from vimex_jax.geometry import se3
 
 _DIMENSIONS = (
     "max_opening",

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from vimex_jax.fields import ObjectField
 from vimex_jax.geometry import se3, voxels
@@ -112,8 +112,8 @@ def _min_distance(
     indices are ``flat``: squared distances are compared and one square root taken at the end."""
     lo = field.grid.origin
     hi = lo + jnp.asarray(field.state.shape, jnp.float32) * field.grid.voxel_size
-    # Per-axis (P,) rows summed explicitly: a reduction over the length-3 leading axis of a
-    # vmapped (particles, 3, P) array compiles to a slow strided loop on CPU (5x this one).
+    # Per-axis (P,) rows summed explicitly: the (3, P) form with (3, 1) bounds and a sum over the
+    # length-3 axis vectorises poorly once vmapped over particles on XLA CPU.
     outside2 = sum(jnp.square(points[a] - jnp.clip(points[a], lo[a], hi[a])) for a in range(3))
     d_q = jnp.take(dist.reshape(-1), flat, mode="clip")
     return jnp.sqrt(min_nonnegative(d_q * d_q + outside2))
