@@ -85,6 +85,15 @@ def blur(f: Float[Array, "X Y Z"]) -> Float[Array, "X Y Z"]:
     return f
 
 
+def occupied_along(field: ObjectField, points: Float[Array, "3 P"]) -> tuple[Int[Array, "P"], Bool[Array, "P"]]:
+    """The clipped flat voxel index of each axis-major point (:func:`flat_voxel_index`) and
+    whether the point lies in the object's occupied region (a SURFACE or OCCLUDED voxel;
+    never outside the grid): what the grasp weights march along lines through the object."""
+    flat, inside = flat_voxel_index(field, points)
+    state = jnp.take(field.state.reshape(-1), flat, mode="clip")
+    return flat, inside & ((state == voxels.SURFACE) | (state == voxels.OCCLUDED))
+
+
 def state_at(field: ObjectField, x: Float[Array, "3"]) -> Int[Array, ""]:
     """Voxel state (``voxels.NULL`` / ``SURFACE`` / ``OCCLUDED``) at ``x``; NULL outside the grid."""
     idx, inside = voxel_index(field, x)

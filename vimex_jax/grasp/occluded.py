@@ -49,7 +49,14 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from vimex_jax.fields import ObjectField
 from vimex_jax.geometry import se3, voxels
-from vimex_jax.grasp.affordance import Affordance, blur, flat_voxel_index, sample_state_point, state_at
+from vimex_jax.grasp.affordance import (
+    Affordance,
+    blur,
+    flat_voxel_index,
+    occupied_along,
+    sample_state_point,
+    state_at,
+)
 from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
 from vimex_jax.grasp.particles import GraspContext, GraspSample, below_support
 from vimex_jax.grasp.visible import (
@@ -157,9 +164,7 @@ def contact_cosines(
     closing, origin = pose[:3, 0], pose[:3, 3]
     t = jnp.linspace(-0.5, 0.5, samples) * width
     line = origin[:, None] + closing[:, None] * t[None, :]
-    flat, inside = flat_voxel_index(field, line)
-    state = jnp.take(field.state.reshape(-1), flat, mode="clip")
-    occupied = inside & ((state == voxels.SURFACE) | (state == voxels.OCCLUDED))
+    flat, occupied = occupied_along(field, line)
     first = jnp.argmax(occupied)
     last = samples - 1 - jnp.argmax(occupied[::-1])
     table = normals.reshape(-1, 3)

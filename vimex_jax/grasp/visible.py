@@ -58,9 +58,9 @@ from vimex_jax.geometry import se3, voxels
 from vimex_jax.grasp.affordance import (
     Affordance,
     blur,
-    flat_voxel_index,
     metadata_at,
     normal_at,
+    occupied_along,
     part_mass,
     part_prob_at,
     sample_state_point,
@@ -220,9 +220,7 @@ def cavity_width(field: ObjectField, x: Float[Array, "3"], n: Float[Array, "3"])
     """
     t = jnp.linspace(_CAVITY_START, _CAVITY_REACH, _CAVITY_SAMPLES)
     line = x[:, None] + n[:, None] * t[None, :]
-    flat, inside = flat_voxel_index(field, line)
-    state = jnp.take(field.state.reshape(-1), flat, mode="clip")
-    occupied = inside & ((state == voxels.SURFACE) | (state == voxels.OCCLUDED))
+    _, occupied = occupied_along(field, line)
     return jnp.where(jnp.any(occupied), t[jnp.argmax(occupied)], jnp.inf)
 
 
@@ -264,7 +262,7 @@ def visible_part_score(
 
 def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
     """The part-independent terms and constraints of the visible weight (``context.part`` is
-    not read): alignment, centring, far tilt, and ``-inf`` for a violated constraint."""
+    not read): alignment, centring, far tilt, cavity, and ``-inf`` for a violated constraint."""
     cfg = context.config
     grip = cfg.gripper
     x_c, pose, width = particle.contact, particle.pose, particle.width
