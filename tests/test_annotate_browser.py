@@ -2,7 +2,8 @@
 
 Needs Debian's ``chromium`` and ``chromium-driver`` (``apt-get install -y chromium
 chromium-driver``) and ``pip install selenium``; without them this test fails, it does not skip.
-Writes a screenshot of the page to the test's tmp dir and to docs/annotate.png.
+Writes a screenshot of the page to the test's tmp dir; with ``VIMEX_UPDATE_DOCS=1`` also to
+docs/annotate.png (the README's picture), so a plain test run leaves the checkout untouched.
 """
 
 import os
@@ -98,8 +99,9 @@ def test_draw_save_reload_and_move_negative(tmp_path):
         assert alpha[0] > 0 and alpha[1] == 0
         shot = tmp_path / "annotate.png"
         driver.save_screenshot(str(shot))
-        DOCS.mkdir(exist_ok=True)
-        shutil.copyfile(shot, DOCS / "annotate.png")
+        if os.environ.get("VIMEX_UPDATE_DOCS") == "1":
+            DOCS.mkdir(exist_ok=True)
+            shutil.copyfile(shot, DOCS / "annotate.png")
 
         # The check view draws a heatmap overlay of the image's size.
         driver.find_element(By.CSS_SELECTOR, ".tab[data-view=check]").click()
