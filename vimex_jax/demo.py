@@ -204,6 +204,7 @@ def _memory_records(featurizer, views, spatial, transforms, capacity: int):
     """Memory records of the instance in ``views`` (A.3.1), compacted to ``capacity``."""
     from vimex_jax import memory
     from vimex_jax.features.preprocess import CropTransform
+    from vimex_jax.grasp.gripper import GripperConfig
     from vimex_jax.sim import memory_input
 
     mi = memory_input(views)
@@ -212,7 +213,8 @@ def _memory_records(featurizer, views, spatial, transforms, capacity: int):
                          v.intrinsics.to_camera(), mi.object_to_camera[k].astype(np.float32), v.depth)
         for k, v in enumerate(views)
     ]
-    mem = memory.memory_from_mesh((mi.vertices, mi.triangles), posed, featurizer.patch_size, featurizer.stride)
+    mem = memory.memory_from_mesh((mi.vertices, mi.triangles), posed, featurizer.patch_size, featurizer.stride,
+                                  max_width=GripperConfig().max_opening, triangle_parts=mi.triangle_parts)
     valid = np.flatnonzero(np.asarray(mem.valid))
     if len(valid) > capacity:  # keep an even spread of the records
         keep = np.zeros(len(mem.valid), bool)

@@ -64,7 +64,13 @@ def _legacy_mesh(mesh: Any):
     return out
 
 
-def antipodal_distances(mesh: Any, nudge: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def antipodal_distances(
+    mesh: Any,
+    nudge: float | None = None,
+    *,
+    max_width: float | None = None,
+    triangle_parts: Any = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Antipodal distance of every vertex (section A.3.1), and which rays escaped.
 
     mesh: an ``open3d.geometry.TriangleMesh`` (legacy or tensor) or ``(vertices (V,3), faces
@@ -72,6 +78,16 @@ def antipodal_distances(mesh: Any, nudge: float | None = None) -> tuple[np.ndarr
     wound consistently with outward normals (counter-clockwise seen from outside).
     A ray starts ``nudge`` metres inside along ``-n`` (default 1e-5 x the bounding-box diagonal,
     so it does not hit the vertex's own triangles) and the first hit is the far side.
+
+    Hollow parts. For a mug's outer wall the first hit is the inner wall, 5 mm in, and a grasp
+    centred on that closes a flat finger pad on the concave inside. With ``max_width`` (the
+    gripper's opening, metres) the ray walks on through hollows: the distance is the farthest
+    point within ``max_width`` where the ray leaves the solid, so the mug's body measures its
+    diameter when that fits the gripper and its wall when it does not (a pan). The walk stops at
+    the first triangle of another part (``triangle_parts`` (F,) labels; default: one part), so a
+    handle is never measured together with the body behind it. Without ``max_width`` the first
+    hit is taken, as the section writes.
+
     Returns ``distances (V,)`` float32 metres (0 where escaped) and ``escaped (V,)`` bool — the
     ray left the mesh (open mesh, inward normals, or a vertex on a sharp edge).
     """
@@ -91,7 +107,50 @@ def antipodal_distances(mesh: Any, nudge: float | None = None) -> tuple[np.ndarr
     t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
     escaped = ~np.isfinite(t_hit)
     dist = np.where(escaped, 0.0, t_hit + nudge).astype(np.float32)
+    if max_width is None:
+        return dist, escaped
+    if not max_width > 0:
+        raise InputError(f"antipodal_distances: max_width must be > 0 metres, got {max_width}")
+    faces = np.asarray(legacy.triangles)
+    if triangle_parts is None:
+        labels = np.zeros(len(faces), np.int64)
+    else:
+        labels = np.asarray(triangle_parts).reshape(-1)
+        if labels.shape != (len(faces),):
+            raise InputError(f"triangle_parts must have one label per face ({len(faces)}), got shape {np.shape(triangle_parts)}")
+    bridged = _bridged_distances(scene, rays, v, faces, labels, float(max_width), nudge)
+    dist = np.where(escaped, 0.0, np.maximum(dist, bridged)).astype(np.float32)
     return dist, escaped
+
+
+def _bridged_distances(scene, rays, vertices, faces, labels, max_width: float, nudge: float) -> np.ndarray:
+    """Per ray: the farthest exit from the solid within ``max_width`` before another part's
+    triangle (see :func:`antipodal_distances`); 0 where there is none."""
+    import open3d as o3d
+
+    # The start vertex's part: the label of a triangle around it.
+    vertex_part = np.zeros(len(vertices), np.int64)
+    vertex_part[faces.reshape(-1)] = np.repeat(labels, 3)
+    hits = scene.list_intersections(o3d.core.Tensor(rays))
+    splits = hits["ray_splits"].numpy()
+    t = hits["t_hit"].numpy().astype(np.float64)
+    prim = hits["primitive_ids"].numpy().astype(np.int64)
+    tri = vertices[faces]
+    face_normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    leaving = np.einsum("hk,hk->h", face_normal[prim], rays[np.repeat(np.arange(len(rays)), np.diff(splits)), 3:]) > 0
+    out = np.zeros(len(rays))
+    for r in range(len(rays)):
+        lo, hi = splits[r], splits[r + 1]
+        order = lo + np.argsort(t[lo:hi], kind="stable")
+        depth = 1  # the ray starts inside the solid
+        for h in order:
+            if labels[prim[h]] != vertex_part[r] or t[h] + nudge > max_width:
+                break
+            depth += -1 if leaving[h] else 1
+            if depth <= 0:
+                out[r] = t[h] + nudge
+                depth = 0
+    return out
 
 
 # -- descriptors from posed views ---------------------------------------------------------------
@@ -195,11 +254,16 @@ def memory_from_mesh(
     patch_size: int = 14,
     stride: int = 14,
     depth_tolerance: float = 0.01,
+    *,
+    max_width: float | None = None,
+    triangle_parts: Any = None,
 ) -> Memory:
     """Records of one scanned object: one per vertex that some view sees and whose antipodal ray
-    hit the far side; metadata R = 1 (antipodal distance, metres). Others are marked invalid."""
+    hit the far side; metadata R = 1 (antipodal distance, metres). Others are marked invalid.
+    ``max_width`` and ``triangle_parts`` measure hollow parts across (see
+    :func:`antipodal_distances`)."""
     legacy = _legacy_mesh(mesh)
-    dist, escaped = antipodal_distances(legacy)
+    dist, escaped = antipodal_distances(legacy, max_width=max_width, triangle_parts=triangle_parts)
     vd = vertex_descriptors(np.asarray(legacy.vertices), views, patch_size, stride, depth_tolerance)
     return Memory(vd.descriptors, jnp.asarray(dist)[:, None], vd.visible & ~jnp.asarray(escaped))
 

@@ -78,10 +78,13 @@ class ClassicalConfig:
     weight_lab: float = 1.0
     weight_hist: float = 0.8
     background_level: float = 4.0 / 255.0
+    thickness_radii: tuple[int, ...] = (2, 4, 8, 16, 32)
+    weight_thickness: float = 1.0
 
     @property
     def dim(self) -> int:
-        return self.cells * self.cells * self.orientations + 6 + self.hist_bins**3
+        thickness = len(self.thickness_radii) + 1 if self.thickness_radii else 0
+        return self.cells * self.cells * self.orientations + 6 + self.hist_bins**3 + thickness
 
     def validate(self) -> None:
         for field in ("patch_size", "stride", "image_size", "cells", "orientations", "hist_bins"):
@@ -186,6 +189,31 @@ def _sqrt_hist(hist: Array, count: Array) -> Array:
     return jnp.sqrt(hist / jnp.maximum(count, 1e-6)[..., None]) * (count[..., None] > 0.5)
 
 
+def _box_filter(x: Float[Array, "S S"], radius: int, op) -> Float[Array, "S S"]:
+    """Separable min/max over the (2r+1)² box around each pixel; outside the crop counts as 0."""
+    k = 2 * radius + 1
+    init = -jnp.inf if op is jax.lax.max else jnp.inf
+    rows = jax.lax.reduce_window(jnp.pad(x, ((0, 0), (radius, radius))), init, op, (1, k), (1, 1), "VALID")
+    return jax.lax.reduce_window(jnp.pad(rows, ((radius, radius), (0, 0))), init, op, (k, 1), (1, 1), "VALID")
+
+
+def thickness_classes(fg: Float[Array, "S S"], radii: tuple[int, ...]) -> Float[Array, "S S K"]:
+    """One-hot local thickness of every foreground pixel: class k when the pixel survives the
+    morphological opening by the square of radius ``radii[k-1]`` but not by ``radii[k]``.
+
+    The opening (erosion then dilation) keeps the pixels covered by some (2r+1)² square that fits
+    inside the silhouette, so the class is the size of the largest such square: a granulometry
+    (Matheron 1975). It is colour-free: a handle is thin and a body thick whatever they are
+    painted. K = len(radii) + 1; background pixels are all zero.
+    """
+    survived = [fg]
+    for r in radii:
+        survived.append(_box_filter(_box_filter(fg, r, jax.lax.min), r, jax.lax.max) * fg)
+    survived.append(jnp.zeros_like(fg))
+    levels = jnp.stack(survived, axis=-1)
+    return levels[..., :-1] - levels[..., 1:]
+
+
 def describe_one(cfg: ClassicalConfig, crop: Float[Array, "S S 3"]) -> tuple[Array, Array]:
     """Descriptors of one crop in [0, 1] RGB: global (D,) and spatial (h, w, D), unit norm."""
     p, s = cfg.patch_size, cfg.stride
@@ -213,22 +241,24 @@ def describe_one(cfg: ClassicalConfig, crop: Float[Array, "S S 3"]) -> tuple[Arr
     rgb_bins = _soft_bins(crop, cfg.hist_bins)  # (S, S, 3, bins)
     hist = jnp.einsum("...i,...j,...k->...ijk", rgb_bins[..., 0, :], rgb_bins[..., 1, :], rgb_bins[..., 2, :])
     hist = hist.reshape(hist.shape[:2] + (-1,))
-    per_pixel = fg[..., None] * jnp.concatenate([lab, lab * lab, hist, jnp.ones_like(fg)[..., None]], axis=-1)
+    blocks = [lab, lab * lab, hist]
+    if cfg.thickness_radii:
+        blocks.append(thickness_classes(fg, cfg.thickness_radii))
+    per_pixel = fg[..., None] * jnp.concatenate(blocks + [jnp.ones_like(fg)[..., None]], axis=-1)
     sums = _window_sum(per_pixel, p, s)
     whole = jnp.sum(per_pixel, axis=(0, 1))
 
     def assemble(grad, colour_sums):
         count = colour_sums[..., -1]
-        return l2_normalize(
-            jnp.concatenate(
-                [
-                    cfg.weight_gradient * grad,
-                    cfg.weight_lab * _colour_stats(colour_sums[..., :6], count),
-                    cfg.weight_hist * _sqrt_hist(colour_sums[..., 6:-1], count),
-                ],
-                axis=-1,
-            )
-        )
+        n_hist = cfg.hist_bins**3
+        parts = [
+            cfg.weight_gradient * grad,
+            cfg.weight_lab * _colour_stats(colour_sums[..., :6], count),
+            cfg.weight_hist * _sqrt_hist(colour_sums[..., 6 : 6 + n_hist], count),
+        ]
+        if cfg.thickness_radii:
+            parts.append(cfg.weight_thickness * _sqrt_hist(colour_sums[..., 6 + n_hist : -1], count))
+        return l2_normalize(jnp.concatenate(parts, axis=-1))
 
     spatial = assemble(hog, sums)
     glb = assemble(l2_normalize(jnp.mean(hog, axis=(0, 1))), whole)
