@@ -82,11 +82,16 @@ def main(argv=None) -> int:
     ap.add_argument("--particles", type=int, default=4096,
                     help="grasp particles per detection, shared by its parts (default 4096)")
     ap.add_argument("--seed", type=int, default=0, help="benchmark and exemplar seed (default 0)")
+    ap.add_argument("--keys", type=int, default=1,
+                    help="run the engine on every scene with this many PRNG keys and also report the "
+                         "mean success over them (the best particle varies with the key; default 1)")
     ap.add_argument("--out", default=os.path.join(RESULTS, "grasp_sim"), help="folder for the per-scene pictures")
     ap.add_argument("--grasp", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a GraspConfig number, e.g. --grasp mass_weight=4 (repeatable)")
     ap.add_argument("--name", default="grasp_sim", help="results file stem (default grasp_sim)")
     args = ap.parse_args(argv)
+    if args.keys < 1:
+        ap.error("--keys must be at least 1")
 
     from tqdm import tqdm
 
@@ -124,20 +129,30 @@ def main(argv=None) -> int:
     for case in tqdm(cases, desc="cases", unit="case", file=sys.stderr, disable=None):
         key = id(case.scene)
         if key not in cache:
-            t1 = time.perf_counter()
-            result = engine.infer(case.scene.rgb, case.scene.depth, intrinsics, key=args.seed)
-            infer_times.append(time.perf_counter() - t1)
+            runs = []
+            for k in range(args.keys):
+                t1 = time.perf_counter()
+                result = engine.infer(case.scene.rgb, case.scene.depth, intrinsics, key=args.seed + 1000 * k)
+                infer_times.append(time.perf_counter() - t1)
+                runs.append((result, demo.match_detections(case.scene, result)))
             cache.clear()
-            cache[key] = (result, demo.match_detections(case.scene, result), GraspEvaluator(case.scene))
-        result, matches, referee = cache[key]
-        det = next((d for d, gt in zip(result, matches) if gt == case.target_object and d.object == case.category), None)
-        best = det.best_grasps.get(case.part_name, []) if det is not None else []
-        verdict = dict(antipodal=False, collision_free=False, on_part=False, success=False)
-        if best:
-            g = best[0]
-            e = referee.evaluate(np.asarray(g.pose)[None], np.asarray([np.clip(g.width, 1e-4, referee.gripper.max_opening)]),
-                                 case.target_object, case.part_name)
-            verdict = {k: bool(getattr(e, k)[0]) for k in verdict}
+            cache[key] = (runs, GraspEvaluator(case.scene))
+        runs, referee = cache[key]
+
+        def judge(result, matches):
+            det = next((d for d, gt in zip(result, matches) if gt == case.target_object and d.object == case.category), None)
+            best = det.best_grasps.get(case.part_name, []) if det is not None else []
+            verdict = dict(antipodal=False, collision_free=False, on_part=False, success=False)
+            if best:
+                g = best[0]
+                e = referee.evaluate(np.asarray(g.pose)[None], np.asarray([np.clip(g.width, 1e-4, referee.gripper.max_opening)]),
+                                     case.target_object, case.part_name)
+                verdict = {k: bool(getattr(e, k)[0]) for k in verdict}
+            return det, best, verdict
+
+        det, best, verdict = judge(*runs[0])
+        over_keys = float(np.mean([judge(*run)[2]["success"] for run in runs]))
+        result = runs[0][0]
         labels = [d.object for d in result]
         failure = first_failure(det is not None, bool(best), verdict["antipodal"], verdict["collision_free"], verdict["on_part"])
         second_inst = case.instance != case.annotated_instance
@@ -145,35 +160,42 @@ def main(argv=None) -> int:
         visualize.write_png(os.path.join(args.out, f"{stem}.png"), scene_picture(case, det, intrinsics))
         rows.append([case.category, case.instance, case.pose_index, case.part_name, "yes" if det is not None else "no",
                      *("yes" if verdict[k] else "no" for k in ("antipodal", "collision_free", "on_part", "success")),
-                     failure or "-"])
+                     failure or "-", *([f"{over_keys:.2f}"] if args.keys > 1 else [])])
         cases_doc.append({"category": case.category, "instance": case.instance, "second_instance": second_inst,
                           "pose": case.pose_index, "part": case.part_name, "recognised": det is not None,
                           "detections": labels, "exact": bool(det.exact) if det is not None else None,
-                          **verdict, "failure": failure or None,
+                          **verdict, "failure": failure or None, "success_over_keys": over_keys,
                           "best_grasp": None if not best else {"pose": np.asarray(best[0].pose).tolist(),
                                                                "width": float(best[0].width),
                                                                "routine": best[0].routine,
                                                                "log_weight": float(best[0].log_weight)},
                           "picture": f"{stem}.png"})
 
-    def rate(sel):
+    def rate(sel, field="success"):
         n = len(sel)
-        return (sum(c["success"] for c in sel) / n if n else float("nan")), n
+        return (sum(c[field] for c in sel) / n if n else float("nan")), n
 
     first_rate, n1 = rate([c for c in cases_doc if not c["second_instance"]])
     second_rate, n2 = rate([c for c in cases_doc if c["second_instance"]])
     all_rate, n = rate(cases_doc)
+    mean_rates = [rate([c for c in cases_doc if c["second_instance"] == s], "success_over_keys")[0] for s in (False, True)]
+    mean_all = rate(cases_doc, "success_over_keys")[0]
     causes = {}
     for c in cases_doc:
         if c["failure"]:
             causes[c["failure"]] = causes.get(c["failure"], 0) + 1
     headers = ["category", "instance", "pose", "part", "recognised", "antipodal", "collision-free", "on-part",
-               "success", "first failure"]
+               "success", "first failure"] + ([f"success over {args.keys} keys"] if args.keys > 1 else [])
     table = markdown_table(headers, rows)
-    summary = markdown_table(["set", "cases", "success rate"], [
-        ["first instance (annotated)", n1, f"{100 * first_rate:.1f} %"],
-        ["second instance", n2, f"{100 * second_rate:.1f} %" if n2 else "-"],
-        ["all", n, f"{100 * all_rate:.1f} %"],
+
+    def pct(x, present=True):
+        return f"{100 * x:.1f} %" if present else "-"
+
+    summary_headers = ["set", "cases", "success rate"] + ([f"mean over {args.keys} keys"] if args.keys > 1 else [])
+    summary = markdown_table(summary_headers, [
+        ["first instance (annotated)", n1, pct(first_rate)] + ([pct(mean_rates[0])] if args.keys > 1 else []),
+        ["second instance", n2, pct(second_rate, n2)] + ([pct(mean_rates[1], n2)] if args.keys > 1 else []),
+        ["all", n, pct(all_rate)] + ([pct(mean_all)] if args.keys > 1 else []),
     ])
     med = float(np.median(infer_times[1:])) if len(infer_times) > 1 else float("nan")
     print(table)
@@ -187,9 +209,11 @@ def main(argv=None) -> int:
     with open(md_path, "w") as f:
         f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n" + table + "\n")
     path = write_json(args.name, {
-        "config": {"grasp_overrides": args.grasp, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "seed": args.seed,
+        "config": {"grasp_overrides": args.grasp, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "seed": args.seed, "keys": args.keys,
                    "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
         "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
+        "mean_rates_over_keys": {"first_instance": mean_rates[0], "second_instance": mean_rates[1] if n2 else None,
+                                 "all": mean_all},
         "failures": causes,
         "seconds": {"describe": t_describe, "first_scene": infer_times[0], "median_scene": med},
         "cases": cases_doc,

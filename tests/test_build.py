@@ -294,7 +294,7 @@ def test_cli_build_info_verify_add(folder, clean_store, tmp_path, capsys):
     assert_same_store(out, clean_store)
     assert cli.main(["negatives", "info", out]) == 0
     text = capsys.readouterr().out
-    assert "images:      11" in text and "classical-v1" in text and "D=102" in text
+    assert "images:      11" in text and "classical-v2" in text and "D=108" in text
     assert f"{NegativeStore.open(out).c_mean:.6f}" in text
     assert cli.main(["negatives", "verify", out]) == 0
     assert "all checksums match" in capsys.readouterr().out

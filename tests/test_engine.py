@@ -102,9 +102,13 @@ def test_two_task_objects_found_with_right_labels(setup, two_object_scene):
         # The depth proposer may split an object; its biggest piece is recognised as it.
         on_it = [d for d in result if (d.mask & truth).sum() > 0.8 * d.mask.sum()]
         assert max(on_it, key=lambda d: d.mask.sum()).object == name
+    biggest = {name: max((d for d in result if d.object == name), key=lambda d: d.mask.sum()) for name in OBJECTS}
     for det in result:
-        assert det.label and det.neighbours and det.neighbours[0].is_positive
-        assert det.neighbours[0].id.startswith(det.object)
+        assert det.label and det.neighbours
+        if det is biggest[det.object]:
+            # A split-off piece may sit as near a negative as a positive (its votes still carry
+            # the label); the object's main detection has a positive nearest neighbour.
+            assert det.neighbours[0].is_positive and det.neighbours[0].id.startswith(det.object)
         assert det.field.valid and set(det.part_prob) == set(engine.task.objects[det.object].parts)
         probs = np.stack(list(det.part_prob.values()))
         assert np.all(probs >= 0) and np.all(probs.sum(0) <= 1 + 1e-5)

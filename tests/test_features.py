@@ -7,6 +7,7 @@ import math
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -130,6 +131,18 @@ def test_edge_orientation_lands_in_the_right_bin(feat):
     assert h1[:, 2].sum() > 0 and np.allclose(np.delete(h1, 2, axis=1), 0, atol=1e-6)
 
 
+def thickness_reference(cfg: ClassicalConfig, crop: np.ndarray) -> np.ndarray:
+    """(S, S, K) one-hot thickness classes by scipy's binary opening (outside the crop is 0)."""
+    from scipy import ndimage
+
+    fg = crop.max(-1) >= cfg.background_level
+    levels = [fg] + [ndimage.binary_opening(fg, np.ones((2 * r + 1, 2 * r + 1), bool), border_value=0) & fg
+                     for r in cfg.thickness_radii]
+    levels.append(np.zeros_like(fg))
+    levels = np.stack(levels, -1).astype(np.float64)
+    return levels[..., :-1] - levels[..., 1:]
+
+
 def reference_patch(cfg: ClassicalConfig, crop: np.ndarray, r: int, c: int) -> np.ndarray:
     """One patch descriptor by explicit loops over its pixels (the definition, in numpy)."""
     p, s, n_c, n_o, nb = cfg.patch_size, cfg.stride, cfg.cells, cfg.orientations, cfg.hist_bins
@@ -174,6 +187,9 @@ def reference_patch(cfg: ClassicalConfig, crop: np.ndarray, r: int, c: int) -> n
     std = np.sqrt(np.maximum(lab_sq / count - mean**2, 0))
     stats = np.r_[mean / 100, std / 50]
     vec = np.r_[cfg.weight_gradient * hog, cfg.weight_lab * stats, cfg.weight_hist * np.sqrt(hist.ravel() / count)]
+    if cfg.thickness_radii:
+        thick = thickness_reference(cfg, crop)[r * s : r * s + p, c * s : c * s + p].sum((0, 1))
+        vec = np.r_[vec, cfg.weight_thickness * np.sqrt(thick / count)]
     return vec / np.linalg.norm(vec)
 
 
@@ -230,7 +246,7 @@ def test_grid_size_formula(stride, image_size):
     g = 1 + (image_size - 14) // stride
     d = f(np.zeros((1, image_size, image_size, 3), np.float32))
     assert f.grid == (g, g) and d.spatial.shape == (1, g, g, f.dim)
-    assert f.identity()["grid"] == [g, g] and f.name == "classical-v1"
+    assert f.identity()["grid"] == [g, g] and f.name == "classical-v2"
 
 
 def test_second_batch_does_not_retrace():
@@ -345,7 +361,7 @@ def test_featurize_command_equals_python_api(tmp_path, capsys):
     saved = np.load(out)
     assert list(saved["names"]) == [p.name for p in paths] + ["z_odd.png"]
     ident = json.loads(str(saved["featurizer"]))
-    assert ident["name"] == "classical-v1" and ident["stride"] == 7 and ident["grid"] == [7, 7]
+    assert ident["name"] == "classical-v2" and ident["stride"] == 7 and ident["grid"] == [7, 7]
 
     f = make_featurizer("classical", stride=7, image_size=56)
     imgs = np.stack([io.read_rgb(p) for p in paths])
@@ -451,3 +467,42 @@ def test_featurize_command_with_dinov2_weights_equals_python_api(tmp_path):
     np.testing.assert_allclose(saved["global"], d.glb, atol=1e-5)
     np.testing.assert_allclose(saved["spatial"], d.spatial, atol=1e-5)
     assert json.loads(str(saved["featurizer"]))["name"] == "dinov2_vits14"
+
+
+def test_thickness_block_separates_a_thin_bar_from_a_thick_block_whatever_their_colour():
+    # A 10 px bar and a 60 px block in the same colour, then with the colours swapped: the
+    # thickness block tells them apart by shape alone, and does not change with the paint.
+    cfg = ClassicalConfig(image_size=112)
+    f = ClassicalFeaturizer(cfg)
+    crops = np.zeros((2, 112, 112, 3), np.float32)
+    crops[0, 10:100, 10:20] = (0.8, 0.1, 0.1)
+    crops[0, 20:90, 40:100] = (0.1, 0.1, 0.8)
+    crops[1, 10:100, 10:20] = (0.1, 0.1, 0.8)
+    crops[1, 20:90, 40:100] = (0.8, 0.1, 0.1)
+    spatial = np.asarray(f.apply(None, jnp.asarray(crops)).spatial)
+    thick = slice(cfg.dim - len(cfg.thickness_radii) - 1, cfg.dim)
+    bar, block = spatial[:, 3, 1, thick], spatial[:, 4, 5, thick]  # patch centres (49, 21) and (63, 77)
+    # Compare directions: the whole descriptor's norm also carries the colour blocks.
+    bar, block = (v / np.linalg.norm(v, axis=-1, keepdims=True) for v in (bar, block))
+    # The 10 px bar survives the radius-3 opening (7 px) only: class 1; the block's centre
+    # survives radius 24 (49 px) but not 48: class 4.
+    assert np.argmax(bar[0]) == 1 and np.argmax(block[0]) == 4
+    np.testing.assert_allclose(bar[0], bar[1], atol=1e-6)
+    np.testing.assert_allclose(block[0], block[1], atol=1e-6)
+    # Colour-free: the bar's thickness block is closer to the other paint's bar than to the block.
+    assert bar[0] @ bar[1] > bar[0] @ block[1] + 0.5
+
+
+def test_classical_v1_is_the_layout_without_the_thickness_block():
+    v1 = make_featurizer("classical-v1", image_size=56)
+    v2 = make_featurizer("classical", image_size=56)
+    assert v1.name == "classical-v1" and v1.dim == 102 and v2.name == "classical-v2" and v2.dim == 108
+    crop = np.random.default_rng(0).random((1, 56, 56, 3)).astype(np.float32)
+    d1, d2 = np.asarray(v1(crop).spatial), np.asarray(v2(crop).spatial)
+    # The first 102 entries of v2 are v1's before the final normalisation: the same direction.
+    head = d2[..., :102] / np.linalg.norm(d2[..., :102], axis=-1, keepdims=True)
+    np.testing.assert_allclose(head, d1, atol=1e-5)
+    # Identities survive a JSON round trip (stores and tasks compare them after reading).
+    assert json.loads(json.dumps(v2.identity())) == v2.identity()
+    with pytest.raises(InputError, match="thickness_radii"):
+        ClassicalFeaturizer(thickness_radii=(6, 3))

@@ -459,3 +459,94 @@ def test_cavity_width_measures_the_empty_gap_in_front_of_a_concave_side():
     assert abs(gap - true_gap) <= VOXEL, (gap, true_gap)
     # The wall's outer face looks into empty space.
     assert float(cavity_width(field, inner, jnp.asarray([-1.0, 0.0, 0.0]))) == np.inf
+
+
+# --------------------------------------------------------------------------- antipodal modes
+
+P_DEEP, SHALLOW = 0.7, 0.01  # 70 % of the records say the box depth, 30 % say 1 cm
+
+
+def _modes_field(field):
+    """``field`` with metadata in the modes layout: the expectation over 70 % records of the box
+    depth and 30 % of 1 cm (memory.antipodal_metadata rows, mixed as the field mixes them)."""
+    from vimex_jax.memory import antipodal_metadata
+
+    rows = antipodal_metadata([DEPTH, SHALLOW])
+    row = P_DEEP * rows[0] + (1.0 - P_DEEP) * rows[1]
+    state = np.asarray(field.state)
+    meta = np.zeros(state.shape + (row.shape[0],), np.float32)
+    meta[state == voxels.SURFACE] = row
+    return field._replace(metadata=jnp.asarray(meta))
+
+
+def test_antipodal_modes_read_back_the_records_distribution(field):
+    from vimex_jax.grasp.affordance import antipodal_modes, metadata_at
+
+    mixed = _modes_field(field)
+    prob, mean = antipodal_modes(metadata_at(mixed, jnp.asarray([0.001, 0.001, FRONT_Z])))
+    prob, mean = np.asarray(prob), np.asarray(mean)
+    assert prob.shape == (7,) and np.isclose(prob.sum(), 1.0)
+    # 1 cm falls in the [1, 2) cm mode, 3.2 cm in [3, 4.5) cm.
+    np.testing.assert_allclose(prob[[1, 3]], [1.0 - P_DEEP, P_DEEP], atol=1e-6)
+    np.testing.assert_allclose(mean[[1, 3]], [SHALLOW, DEPTH], rtol=1e-5)
+    # Column 0 is still the plain expectation, between the two: neither mode.
+    assert np.isclose(float(metadata_at(mixed, jnp.asarray([0.001, 0.001, FRONT_Z]))[0]),
+                      P_DEEP * DEPTH + (1 - P_DEEP) * SHALLOW)
+    # Plain [R] metadata is one mode of probability 1; an empty voxel the single mode 0.
+    p1, m1 = antipodal_modes(jnp.asarray([0.05]))
+    assert np.asarray(p1).tolist() == [1.0] and np.isclose(float(m1[0]), 0.05)
+    p0, m0 = antipodal_modes(jnp.zeros(15))
+    assert np.asarray(p0)[0] == 1.0 and np.asarray(p0)[1:].sum() == 0 and float(m0[0]) == 0.0
+
+
+def test_visible_centring_is_the_mixture_likelihood_of_the_modes(field, table):
+    """A grasp centred on either mode scores log p of that mode (against 0 on a one-mode
+    field); one centred on the plain expectation scores below both."""
+    mixed = _modes_field(field)
+    ctx = _context(table)
+    contact = [-0.0099, 0.001, FRONT_Z]
+
+    def grasp_at(r):
+        g = _hand_grasp(contact, [0, 0, 1], [1, 0, 0], [0.0, 0.0, r / 2])
+        return g._replace(width=jnp.float32(r + 0.01))
+
+    deep_plain = float(_vis(field, ctx, grasp_at(DEPTH)))
+    deep = float(_vis(mixed, ctx, grasp_at(DEPTH)))
+    # log Σ p_k exp(-err_k² / 2σ²): the shallow mode's centre is (DEPTH - SHALLOW) / 2 away.
+    sigma = GraspConfig().center_sigma
+    other = (1 - P_DEEP) * np.exp(-(((DEPTH - SHALLOW) / 2) ** 2) / (2 * sigma**2))
+    np.testing.assert_allclose(deep - deep_plain, np.log(P_DEEP + other), atol=1e-3)
+    shallow = float(_vis(mixed, ctx, grasp_at(SHALLOW)))
+    assert np.isfinite(shallow) and shallow < deep
+    mean_r = P_DEEP * DEPTH + (1 - P_DEEP) * SHALLOW
+    between = float(_vis(mixed, ctx, grasp_at(mean_r)))
+    assert between < shallow - 0.2
+
+
+def test_visible_sampler_draws_each_mode_by_its_probability(field, table):
+    from vimex_jax.grasp.affordance import draw
+
+    mixed = _modes_field(field)
+    cfg = GraspConfig()
+    samples = jax.jit(lambda k: draw(VISIBLE_GRASP, mixed, _context(table, cfg), k, 2000))(jax.random.key(3))
+    width = np.asarray(samples.width)
+    deep = np.isclose(width, DEPTH + cfg.clearance, atol=1e-5)
+    shallow = np.isclose(width, SHALLOW + cfg.clearance, atol=1e-5)
+    assert deep.sum() + shallow.sum() == 2000
+    assert abs(deep.mean() - P_DEEP) < 0.04  # binomial std ≈ 0.01
+    # The fingertip centre sits half the drawn mode behind the contact.
+    depth_behind = np.asarray(samples.pose)[:, 2, 3] - np.asarray(samples.contact)[:, 2]
+    np.testing.assert_allclose(np.median(depth_behind[deep]), DEPTH / 2, atol=2e-3)
+    np.testing.assert_allclose(np.median(depth_behind[shallow]), SHALLOW / 2, atol=2e-3)
+
+
+def test_visible_weight_opens_past_the_clearance_only_to_the_gripper_limit(field, table):
+    """A 7.2 cm object in an 8 cm gripper: 8 mm of clearance (under the 2 cm default) is
+    still a grasp; 3 mm (under a quarter of it) is not."""
+    big_r = 0.072
+    wide = _with_r(field, lambda c: np.full(len(c), big_r))
+    ctx = _context(table)
+    contact = [-0.0099, 0.001, FRONT_Z]
+    g = _hand_grasp(contact, [0, 0, 1], [1, 0, 0], [0.0, 0.0, big_r / 2])
+    assert np.isfinite(float(_vis(wide, ctx, g._replace(width=jnp.float32(0.08)))))
+    assert float(_vis(wide, ctx, g._replace(width=jnp.float32(big_r + 0.003)))) == -np.inf

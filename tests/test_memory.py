@@ -185,3 +185,102 @@ def test_pool_memories():
         memory.pool_memories([a, b], capacity=3)
     with pytest.raises(MismatchError, match="descriptor size"):
         memory.pool_memories([a, Memory(jnp.zeros((1, 3)), jnp.zeros((1, 1)), jnp.ones(1, bool))])
+
+
+# -- hollow parts, surface samples, mode metadata -----------------------------------------------
+
+
+def _cup(radius=0.036, height=0.09, wall=0.005, bottom=0.008):
+    """A lathed open cup (outer radius, wall and floor thickness known), closed as a solid."""
+    from vimex_jax.sim.objects import lathe
+
+    return lathe([(0, 0), (radius, 0), (radius, height), (radius - wall, height), (radius - wall, bottom), (0, bottom)])
+
+
+def test_bridged_distance_measures_a_hollow_across_when_it_fits_the_gripper():
+    cup = _cup()
+    samples = memory.sample_surface(cup, 3000, seed=1)
+    n, p = samples.normals, samples.points
+    r = np.linalg.norm(p[:, :2], axis=1)
+    # Points on the outer wall's middle band, with horizontal outward normals.
+    outer = (np.abs(n[:, 2]) < 1e-6) & (np.abs(r - 0.036) < 2e-3) & (p[:, 2] > 0.02) & (p[:, 2] < 0.08)
+    outer &= np.einsum("ij,ij->i", n[:, :2], p[:, :2]) > 0
+    assert outer.sum() > 50
+    plain, esc = memory.antipodal_distances(cup, samples=samples)
+    assert not esc[outer].any()
+    np.testing.assert_allclose(plain[outer], 0.005, atol=6e-4)  # the wall (facets: a hair off)
+    wide, _ = memory.antipodal_distances(cup, samples=samples, max_width=0.08)
+    np.testing.assert_allclose(wide[outer], 0.072, atol=1.5e-3)  # the diameter
+    narrow, _ = memory.antipodal_distances(cup, samples=samples, max_width=0.05)
+    np.testing.assert_allclose(narrow[outer], plain[outer])  # does not fit: the wall again
+    with pytest.raises(InputError, match="max_width"):
+        memory.antipodal_distances(cup, max_width=0.0)
+
+
+def test_bridging_stops_at_another_part():
+    """Two 2 cm cubes 1 cm apart on the x axis: from the first's -x face the ray crosses it,
+    the gap and the second. One part: bridged to 5 cm; two parts: 2 cm, the first cube only."""
+    a = o3d.geometry.TriangleMesh.create_box(0.02, 0.02, 0.02).subdivide_midpoint(1)
+    b = o3d.geometry.TriangleMesh.create_box(0.02, 0.02, 0.02).subdivide_midpoint(1).translate((0.03, 0, 0))
+    v = np.concatenate([np.asarray(a.vertices), np.asarray(b.vertices)])
+    f = np.concatenate([np.asarray(a.triangles), np.asarray(b.triangles) + len(a.vertices)])
+    parts = np.r_[np.zeros(len(a.triangles), int), np.ones(len(b.triangles), int)]
+    # The centre vertex of the first cube's -x face (subdivided, so its normal is exactly -x).
+    start = np.flatnonzero((np.abs(v[:, 0]) < 1e-9) & (np.abs(v[:, 1] - 0.01) < 1e-9) & (np.abs(v[:, 2] - 0.01) < 1e-9))
+    assert len(start) == 1
+    one, _ = memory.antipodal_distances((v, f), max_width=0.08)
+    two, _ = memory.antipodal_distances((v, f), max_width=0.08, triangle_parts=parts)
+    np.testing.assert_allclose(one[start], 0.05, rtol=1e-4)
+    np.testing.assert_allclose(two[start], 0.02, rtol=1e-4)
+    with pytest.raises(InputError, match="triangle_parts"):
+        memory.antipodal_distances((v, f), max_width=0.08, triangle_parts=parts[:-1])
+
+
+def test_sample_surface_spreads_points_by_area_on_the_faces():
+    sides = (0.1, 0.2, 0.4)
+    box = o3d.geometry.TriangleMesh.create_box(*sides)
+    s = memory.sample_surface(box, 7000, seed=0)
+    pts, nrm = s.points, s.normals
+    np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0, rtol=1e-6)
+    # Every point lies on the face its normal names, inside the box's extent.
+    for axis, size in enumerate(sides):
+        on = np.abs(nrm[:, axis]) > 0.999
+        target = np.where(nrm[on, axis] > 0, size, 0.0)
+        np.testing.assert_allclose(pts[on, axis], target, atol=1e-9)
+        # Share of samples on this pair of faces = its share of the area (stratified: tight).
+        area = 2 * np.prod([sides[a] for a in range(3) if a != axis])
+        total = 2 * (0.1 * 0.2 + 0.1 * 0.4 + 0.2 * 0.4)
+        assert abs(on.mean() - area / total) < 0.01
+    assert np.all(pts >= -1e-9) and np.all(pts <= np.asarray(sides) + 1e-9)
+    again = memory.sample_surface(box, 7000, seed=0)
+    np.testing.assert_array_equal(again.points, pts)
+    with pytest.raises(InputError, match="count"):
+        memory.sample_surface(box, 0)
+
+
+def test_antipodal_metadata_rows_and_memory_from_mesh_with_samples_and_modes():
+    rows = memory.antipodal_metadata([0.004, 0.025, 0.2])
+    k = len(memory.ANTIPODAL_EDGES)
+    assert rows.shape == (3, 1 + 2 * k)
+    np.testing.assert_allclose(rows[:, 0], [0.004, 0.025, 0.2])
+    np.testing.assert_array_equal(rows[:, 1 : 1 + k].argmax(1), [0, 2, k - 1])  # last mode open above
+    np.testing.assert_allclose(rows[:, 1 : 1 + k].sum(1), 1.0)
+    np.testing.assert_allclose(rows[:, 1 + k :], rows[:, :1] * rows[:, 1 : 1 + k])
+    with pytest.raises(InputError, match="edges"):
+        memory.antipodal_metadata([0.01], edges=(0.02, 0.01))
+    # memory_from_mesh with surface samples and mode rows: the sphere seen from z = -0.5.
+    r = 0.05
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=12)
+    v, u = np.mgrid[0:H, 0:W]
+    d = np.stack([(u - 19.5) / F, (v - 14.5) / F, np.ones_like(u, float)], -1)
+    b = d @ np.array([0, 0, 0.5])
+    a = (d * d).sum(-1)
+    disc = b * b - a * (0.25 - r * r)
+    depth = np.where(disc > 0, (b - np.sqrt(np.maximum(disc, 0))) / a, np.nan).astype(np.float32)
+    mem = memory.memory_from_mesh(mesh, [_view(-0.5, (12.0, 2.0), 2.0, depth)], depth_tolerance=0.003,
+                                  samples=500, modes=memory.ANTIPODAL_EDGES)
+    valid = np.asarray(mem.valid)
+    meta = np.asarray(mem.metadata)
+    assert len(valid) == 500 and valid.sum() > 50 and meta.shape == (500, 1 + 2 * k)
+    np.testing.assert_allclose(meta[valid, 0], 2 * r, rtol=0.03)
+    assert np.all(meta[valid, k] == 1.0)  # 10 cm: the last mode (8 cm and above)

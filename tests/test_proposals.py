@@ -117,3 +117,20 @@ def test_fit_plane_samples_only_valid_points():
     np.testing.assert_allclose(np.abs(np.asarray(plane.normal)), [0.0, 0.0, 1.0], atol=1e-4)
     # Oriented towards the camera at the origin: height of the camera = offset = 0.8.
     np.testing.assert_allclose(float(plane.offset), 0.8, atol=1e-4)
+
+
+@pytest.mark.parametrize("merge_distance, expected", [(0.0, 2), (0.01, 2), (0.06, 1)])
+def test_merging_joins_components_only_within_the_merge_distance(merge_distance, expected):
+    """The touching boxes (8 and 5 cm tall) step 3 cm in 3D where they meet, so the depth jump
+    cuts them apart. Step 5 joins them only when its distance exceeds that step; the apart
+    boxes (16 cm) stay two at any of these distances."""
+    rgb, points, valid, labels = _scene(touching=True)
+    cfg = DepthProposerConfig(max_proposals=4, downsample=2, min_area=50, merge_distance=merge_distance)
+    props = DepthProposer(cfg)(rgb, points, valid, jax.random.key(0))
+    masks = np.asarray(props.masks)[np.asarray(props.valid)]
+    assert len(masks) == expected
+    if expected == 1:
+        both = labels > 0
+        assert (masks[0] & both).sum() / (masks[0] | both).sum() > 0.8
+    apart = DepthProposer(cfg)(*_scene(touching=False)[:3], jax.random.key(0))
+    assert int(np.asarray(apart.valid).sum()) == 2

@@ -214,7 +214,8 @@ def _memory_records(featurizer, views, spatial, transforms, capacity: int):
         for k, v in enumerate(views)
     ]
     mem = memory.memory_from_mesh((mi.vertices, mi.triangles), posed, featurizer.patch_size, featurizer.stride,
-                                  max_width=GripperConfig().max_opening, triangle_parts=mi.triangle_parts)
+                                  max_width=GripperConfig().max_opening, triangle_parts=mi.triangle_parts,
+                                  samples=4 * capacity, modes=memory.ANTIPODAL_EDGES)
     valid = np.flatnonzero(np.asarray(mem.valid))
     if len(valid) > capacity:  # keep an even spread of the records
         keep = np.zeros(len(mem.valid), bool)
@@ -304,7 +305,10 @@ def _c_mean(stats) -> float:
 #: pan's inner floor, which lies a few mm above the table, and its colour-edge cuts split the
 #: two-coloured drills into pieces; sim objects stand at least 2 cm apart, so depth alone
 #: separates them.
-SIM_PROPOSER_SETTINGS = dict(min_height=0.003, colour_edge=2.0, depth_jump=0.05)
+#: Metadata columns of the demo's memory records: ``memory.antipodal_metadata`` with its default modes.
+MEMORY_METADATA_DIM = 1 + 2 * 7
+
+SIM_PROPOSER_SETTINGS = dict(min_height=0.003, colour_edge=2.0, depth_jump=0.05, merge_distance=0.01)
 
 
 def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: int = 2, max_memory: int = 512,
@@ -318,7 +322,8 @@ def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: i
     kw = dict(image_size=config.image_size, max_proposals=config.max_proposals, max_objects=num_objects,
               proposer=DepthProposerConfig(max_proposals=config.max_proposals, **SIM_PROPOSER_SETTINGS),
               max_positives=positives_per_object(config), max_user_negatives=1, max_excluded=1, max_parts=max_parts,
-              max_memory=max_memory, max_k=max(config.k, 4), voxels=VoxelConfig(shape=config.voxels),
+              max_memory=max_memory, metadata_dim=MEMORY_METADATA_DIM, max_k=max(config.k, 4),
+              voxels=VoxelConfig(shape=config.voxels),
               grasp=GraspConfig(num_particles=config.particles, top_k=min(16, config.particles)))
     kw.update(overrides)
     return EngineConfig.for_featurizer(featurizer, **kw)

@@ -70,6 +70,7 @@ def antipodal_distances(
     *,
     max_width: float | None = None,
     triangle_parts: Any = None,
+    samples: "SurfaceSamples | None" = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Antipodal distance of every vertex (section A.3.1), and which rays escaped.
 
@@ -88,6 +89,9 @@ def antipodal_distances(
     handle is never measured together with the body behind it. Without ``max_width`` the first
     hit is taken, as the section writes.
 
+    ``samples`` (from :func:`sample_surface`) measures those surface points along their face
+    normals instead of the vertices.
+
     Returns ``distances (V,)`` float32 metres (0 where escaped) and ``escaped (V,)`` bool — the
     ray left the mesh (open mesh, inward normals, or a vertex on a sharp edge).
     """
@@ -98,9 +102,16 @@ def antipodal_distances(
         legacy.compute_vertex_normals()
     v = np.asarray(legacy.vertices, dtype=np.float64)
     n = np.asarray(legacy.vertex_normals, dtype=np.float64)
-    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    faces = np.asarray(legacy.triangles)
     if nudge is None:
         nudge = 1e-5 * float(np.linalg.norm(v.max(0) - v.min(0)))
+    if samples is None:
+        start_face = np.zeros(len(v), np.int64)
+        start_face[faces.reshape(-1)] = np.repeat(np.arange(len(faces)), 3)
+    else:
+        v, n, start_face = (np.asarray(a) for a in samples)
+        v, n = v.astype(np.float64), n.astype(np.float64)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(legacy))
     rays = np.concatenate([v - nudge * n, -n], axis=1).astype(np.float32)
@@ -111,26 +122,23 @@ def antipodal_distances(
         return dist, escaped
     if not max_width > 0:
         raise InputError(f"antipodal_distances: max_width must be > 0 metres, got {max_width}")
-    faces = np.asarray(legacy.triangles)
     if triangle_parts is None:
         labels = np.zeros(len(faces), np.int64)
     else:
         labels = np.asarray(triangle_parts).reshape(-1)
         if labels.shape != (len(faces),):
             raise InputError(f"triangle_parts must have one label per face ({len(faces)}), got shape {np.shape(triangle_parts)}")
-    bridged = _bridged_distances(scene, rays, v, faces, labels, float(max_width), nudge)
+    bridged = _bridged_distances(scene, rays, np.asarray(legacy.vertices), faces, labels[start_face],
+                                 labels, float(max_width), nudge)
     dist = np.where(escaped, 0.0, np.maximum(dist, bridged)).astype(np.float32)
     return dist, escaped
 
 
-def _bridged_distances(scene, rays, vertices, faces, labels, max_width: float, nudge: float) -> np.ndarray:
-    """Per ray: the farthest exit from the solid within ``max_width`` before another part's
-    triangle (see :func:`antipodal_distances`); 0 where there is none."""
+def _bridged_distances(scene, rays, vertices, faces, start_part, labels, max_width: float, nudge: float) -> np.ndarray:
+    """Per ray: the farthest exit from the solid within ``max_width`` before a triangle of
+    another part than ``start_part`` (see :func:`antipodal_distances`); 0 where there is none."""
     import open3d as o3d
 
-    # The start vertex's part: the label of a triangle around it.
-    vertex_part = np.zeros(len(vertices), np.int64)
-    vertex_part[faces.reshape(-1)] = np.repeat(labels, 3)
     hits = scene.list_intersections(o3d.core.Tensor(rays))
     splits = hits["ray_splits"].numpy()
     t = hits["t_hit"].numpy().astype(np.float64)
@@ -144,13 +152,77 @@ def _bridged_distances(scene, rays, vertices, faces, labels, max_width: float, n
         order = lo + np.argsort(t[lo:hi], kind="stable")
         depth = 1  # the ray starts inside the solid
         for h in order:
-            if labels[prim[h]] != vertex_part[r] or t[h] + nudge > max_width:
+            if labels[prim[h]] != start_part[r] or t[h] + nudge > max_width:
                 break
             depth += -1 if leaving[h] else 1
             if depth <= 0:
                 out[r] = t[h] + nudge
                 depth = 0
     return out
+
+
+#: Lower edges (metres) of the antipodal-distance modes of :func:`antipodal_metadata`.
+ANTIPODAL_EDGES = (0.0, 0.01, 0.02, 0.03, 0.045, 0.06, 0.08)
+
+
+def antipodal_metadata(distances: Any, edges: Sequence[float] = ANTIPODAL_EDGES) -> np.ndarray:
+    """Metadata rows ``[R, 1_1(R) … 1_K(R), R·1_1(R) … R·1_K(R)]`` (V, 1 + 2K) for antipodal
+    distances ``R`` (V,), with ``1_k`` the indicator of the k-th interval of ``edges`` (the
+    last one open above).
+
+    The metadata field is an expectation over records (section 5.3). Of the plain ``[R]`` it
+    keeps only the mean, and where the records split — a mug's outer wall matches records of
+    its 7 cm diameter and of its 5 mm wall alike — the mean (3 cm) is neither. Of these rows
+    the expectation keeps the distribution: ``E[1_k]`` is the probability of mode k and
+    ``E[R·1_k] / E[1_k]`` its mean distance. Column 0 is still ``E[R]``, so a consumer that
+    reads only it sees the plain field; the visible grasp routine samples and scores the modes
+    (:func:`vimex_jax.grasp.affordance.antipodal_modes`).
+    """
+    r = np.asarray(distances, np.float32).reshape(-1)
+    lo = np.asarray(edges, np.float32)
+    if lo.ndim != 1 or len(lo) < 1 or np.any(np.diff(lo) <= 0):
+        raise InputError(f"antipodal_metadata: edges must be increasing, got {edges!r}")
+    hi = np.append(lo[1:], np.inf)
+    onehot = ((r[:, None] >= lo) & (r[:, None] < hi)).astype(np.float32)
+    return np.concatenate([r[:, None], onehot, r[:, None] * onehot], axis=1)
+
+
+class SurfaceSamples(NamedTuple):
+    """Points on a mesh: points (S, 3), their faces' outward unit normals (S, 3), faces (S,)."""
+
+    points: Float[np.ndarray, "S 3"]
+    normals: Float[np.ndarray, "S 3"]
+    faces: Int[np.ndarray, " S"]
+
+
+def sample_surface(mesh: Any, count: int, seed: int = 0) -> SurfaceSamples:
+    """``count`` points spread over the mesh by area (stratified, so the spread is even), with
+    the normals of their faces.
+
+    Records at the vertices describe a coarse mesh badly: a procedural cylinder has vertices on
+    its two rims only, where the vertex normals point 45° off the wall. Surface samples give
+    every face records in proportion to its area, each with the face's own normal.
+    """
+    if int(count) != count or count < 1:
+        raise InputError(f"sample_surface: count must be a positive integer, got {count!r}")
+    legacy = _legacy_mesh(mesh)
+    v = np.asarray(legacy.vertices, dtype=np.float64)
+    f = np.asarray(legacy.triangles)
+    tri = v[f]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    if not area.sum() > 0:
+        raise InputError("sample_surface: the mesh has no area")
+    rng = np.random.default_rng(seed)
+    cdf = np.cumsum(area) / area.sum()
+    faces = np.minimum(np.searchsorted(cdf, (np.arange(count) + rng.random(count)) / count), len(f) - 1)
+    a, b = rng.random(count), rng.random(count)
+    flip = a + b > 1.0
+    a, b = np.where(flip, 1.0 - a, a), np.where(flip, 1.0 - b, b)
+    t = tri[faces]
+    points = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
+    normals = cross[faces] / np.maximum(np.linalg.norm(cross[faces], axis=1, keepdims=True), 1e-30)
+    return SurfaceSamples(points, normals, faces.astype(np.int64))
 
 
 # -- descriptors from posed views ---------------------------------------------------------------
@@ -257,15 +329,24 @@ def memory_from_mesh(
     *,
     max_width: float | None = None,
     triangle_parts: Any = None,
+    samples: int | None = None,
+    seed: int = 0,
+    modes: Sequence[float] | None = None,
 ) -> Memory:
     """Records of one scanned object: one per vertex that some view sees and whose antipodal ray
     hit the far side; metadata R = 1 (antipodal distance, metres). Others are marked invalid.
     ``max_width`` and ``triangle_parts`` measure hollow parts across (see
-    :func:`antipodal_distances`)."""
+    :func:`antipodal_distances`). ``samples`` takes that many surface points
+    (:func:`sample_surface` with ``seed``) as the records instead of the vertices. ``modes``
+    (interval edges, e.g. :data:`ANTIPODAL_EDGES`) stores :func:`antipodal_metadata` rows
+    instead of ``[R]``."""
     legacy = _legacy_mesh(mesh)
-    dist, escaped = antipodal_distances(legacy, max_width=max_width, triangle_parts=triangle_parts)
-    vd = vertex_descriptors(np.asarray(legacy.vertices), views, patch_size, stride, depth_tolerance)
-    return Memory(vd.descriptors, jnp.asarray(dist)[:, None], vd.visible & ~jnp.asarray(escaped))
+    points = None if samples is None else sample_surface(legacy, samples, seed)
+    dist, escaped = antipodal_distances(legacy, max_width=max_width, triangle_parts=triangle_parts, samples=points)
+    at = np.asarray(legacy.vertices) if points is None else points.points
+    vd = vertex_descriptors(at, views, patch_size, stride, depth_tolerance)
+    meta = dist[:, None] if modes is None else antipodal_metadata(dist, modes)
+    return Memory(vd.descriptors, jnp.asarray(meta), vd.visible & ~jnp.asarray(escaped))
 
 
 def pool_memories(memories: Sequence[Memory], capacity: int | None = None) -> Memory:

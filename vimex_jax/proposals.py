@@ -12,7 +12,12 @@ fixed maximum count:
    depth step (this splits touching objects without cutting a two-coloured object into its parts);
 4. label connected components (min-label propagation with pointer jumping) on a grid
    downsampled by ``downsample``, and return the ``max_proposals`` largest as full-resolution
-   masks.
+   masks;
+5. optionally (``merge_distance`` > 0) join components that come within ``merge_distance`` of
+   each other in 3D across a small image window: a part that occludes another part of the same
+   object (a drill's barrel over its handle, a pan's rim over its handle) leaves a depth jump in
+   the image where the object is continuous in space. Objects that touch are joined too, so it
+   is off by default.
 """
 
 from __future__ import annotations
@@ -59,6 +64,10 @@ class DepthProposerConfig:
     colour_edge, colour_depth_step: a colour difference above ``colour_edge`` (RGB distance in
                     [0, 1] units) cuts a link when depth also steps by ``colour_depth_step``.
     min_area:       components smaller than this (full-resolution pixels) are dropped.
+    merge_distance: step 5: the largest components (``max_proposals`` of them) are joined when
+                    points of the two, at most ``merge_window`` pixels apart in the
+                    full-resolution image, are nearer than this in 3D (metres; 0 = off).
+    merge_window:   step 5's image window radius, in full-resolution pixels.
     """
 
     max_proposals: int = 8
@@ -72,6 +81,8 @@ class DepthProposerConfig:
     colour_depth_step: float = 0.004
     min_area: int = 300
     max_label_iterations: int = 256
+    merge_distance: float = 0.0
+    merge_window: int = 2
 
 
 class Plane(NamedTuple):
@@ -185,9 +196,44 @@ def propose_masks(config: DepthProposerConfig, rgb, points, valid, key) -> Propo
     full_active = valid & (full_height > config.min_height) & (full_height < config.max_height)
     lab_full = jnp.full((h, w), -1, jnp.int32)
     lab_full = lab_full.at[: hs * f, : ws * f].set(jnp.repeat(jnp.repeat(labels, f, 0), f, 1))
-    masks = (lab_full[None] == top_labels[:, None, None]) & full_active[None] & keep[:, None, None]
+    lab_full = jnp.where(full_active, lab_full, -1)
+    if config.merge_distance > 0:
+        groups = merge_groups(lab_full, top_labels, keep, points, config.merge_distance, config.merge_window)
+    else:
+        groups = jnp.eye(config.max_proposals, dtype=bool)
+    members = (lab_full[None] == top_labels[:, None, None]) & keep[:, None, None]  # (K, H, W)
+    # A group is emitted once, in the slot of its first (largest) member.
+    first = jnp.argmax(groups, axis=1) == jnp.arange(config.max_proposals)
+    masks = jnp.einsum("kj,jhw->khw", groups.astype(jnp.int32), members.astype(jnp.int32)) > 0
+    masks = masks & full_active[None] & (first & keep)[:, None, None]
     area = masks.sum((1, 2)).astype(jnp.float32)
-    return Proposals(masks, keep & (area > 0), area)
+    return Proposals(masks, keep & first & (area > 0), area)
+
+
+def merge_groups(labels: Array, top_labels: Array, keep: Array, points: Float[Array, "h w 3"],
+                 distance: float, window: int) -> Bool[Array, "K K"]:
+    """Which of the K components (``top_labels``, ``keep``) belong together (step 5): (K, K)
+    bool, reflexive and transitive; ``groups[k, j]`` when j is joined to k. ``labels`` (h, w)
+    are component labels (−1 where none) and ``points`` their 3D points."""
+    k_n = top_labels.shape[0]
+    member = (labels[..., None] == top_labels) & keep & (labels[..., None] >= 0)  # (h, w, K)
+    onehot = member.astype(jnp.float32)
+    h, w = labels.shape
+    adj = jnp.zeros((k_n, k_n), jnp.float32)
+    pad = ((window, window), (window, window), (0, 0))
+    onehot_p, points_p = jnp.pad(onehot, pad), jnp.pad(points, pad)
+    for dy in range(0, window + 1):
+        for dx in range(-window, window + 1):
+            if dy == 0 and dx <= 0:
+                continue
+            other = onehot_p[window + dy : window + dy + h, window + dx : window + dx + w]
+            near = jnp.sum((points - points_p[window + dy : window + dy + h, window + dx : window + dx + w]) ** 2, -1)
+            close = (near < distance * distance).astype(jnp.float32)[..., None]
+            adj = adj + jnp.einsum("hwk,hwj->kj", onehot * close, other)
+    linked = (adj + adj.T > 0) | jnp.eye(k_n, dtype=bool)
+    for _ in range(max(1, (k_n - 1).bit_length())):  # transitive closure by squaring
+        linked = (linked.astype(jnp.float32) @ linked.astype(jnp.float32)) > 0
+    return linked
 
 
 @dataclasses.dataclass(frozen=True)

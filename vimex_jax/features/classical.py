@@ -2,13 +2,15 @@
 
 What it is good for, honestly (README-ready):
 
-    ``classical-v1`` describes each 14×14 patch by its colour (CIE Lab mean and spread, and a
-    soft 4×4×4 RGB histogram) and by the orientations of its intensity gradients (a SIFT-like
+    ``classical-v2`` describes each 14×14 patch by its colour (CIE Lab mean and spread, and a
+    soft 4×4×4 RGB histogram), by the orientations of its intensity gradients (a SIFT-like
     2×2-cell × 8-orientation histogram, Gaussian weighted and L2-Hys normalised, after Lowe
-    2004). It needs no weights and runs anywhere JAX runs, on the same patch grid and API as
+    2004) and by the local thickness of the object's silhouette there (a granulometry: which
+    of five square openings of the mask keep each pixel, after Matheron 1975). It needs no weights and runs anywhere JAX runs, on the same patch grid and API as
     DINOv2, so every command works on a fresh machine. It recognises a *particular object* seen
     again from a similar viewpoint (instance-level recognition) and separates parts that differ
-    in colour or texture, such as the red handle on a white mug. It knows nothing about
+    in colour or texture, such as the red handle on a white mug, or in thickness, such as a thin
+    handle on a thick body whatever their colours. It knows nothing about
     categories: two different mugs are not more alike to it than a mug and a red ball of the
     same colours, and it is not robust to strong lighting changes or large viewpoint changes.
     For category-level tasks or semantic parts, convert a DINOv2 checkpoint
@@ -21,13 +23,16 @@ A genuinely black object therefore describes itself by its gradients (its silhou
 the black background included) only. Gradients are computed everywhere, so the object outline
 is part of the description, as it is for DINOv2.
 
-Layout of a descriptor (D = 8·cells² + 6 + bins³ = 102 by default), each block scaled by its
-weight before the whole vector is L2-normalised:
+Layout of a descriptor (D = 8·cells² + 6 + bins³ + len(radii) + 1 = 108 by default), each
+block scaled by its weight before the whole vector is L2-normalised:
 
-    [ gradient histogram (cells, cells, orientations) | Lab mean (3), Lab std (3) | sqrt RGB histogram ]
+    [ gradient histogram (cells, cells, orientations) | Lab mean (3), Lab std (3) |
+      sqrt RGB histogram | sqrt thickness histogram ]
 
 The global descriptor has the same layout over the whole crop: the mean of the patch gradient
-histograms (re-normalised), and the colour statistics and histogram of all foreground pixels.
+histograms (re-normalised), and the colour statistics and the histograms of all foreground
+pixels. ``thickness_radii=()`` drops the last block: that is ``classical-v1`` (D = 102), the
+layout before the thickness block, kept for stores built with it.
 """
 
 from __future__ import annotations
@@ -63,8 +68,11 @@ class ClassicalConfig:
     cells: spatial cells per patch side of the gradient histogram; orientations: its bins.
     hist_bins: soft bins per RGB channel of the colour histogram.
     clip: L2-Hys clipping level of the gradient block (Lowe 2004 uses 0.2).
-    weight_gradient, weight_lab, weight_hist: block weights before the final normalisation.
+    weight_gradient, weight_lab, weight_hist, weight_thickness: block weights before the final
+    normalisation.
     background_level: pixels with every channel below it (in [0, 1]) are background.
+    thickness_radii: half sizes (crop pixels) of the square openings of the thickness block
+    (:func:`thickness_classes`); () leaves the block out (``classical-v1``).
     """
 
     patch_size: int = 14
@@ -78,7 +86,7 @@ class ClassicalConfig:
     weight_lab: float = 1.0
     weight_hist: float = 0.8
     background_level: float = 4.0 / 255.0
-    thickness_radii: tuple[int, ...] = (2, 4, 8, 16, 32)
+    thickness_radii: tuple[int, ...] = (3, 6, 12, 24, 48)
     weight_thickness: float = 1.0
 
     @property
@@ -97,6 +105,11 @@ class ClassicalConfig:
                 " (pixels between patches would be ignored)"
             )
         grid_size(self.image_size, self.patch_size, self.stride)
+        radii = tuple(self.thickness_radii)
+        if any(not isinstance(r, (int, np.integer)) or r < 1 for r in radii) or list(radii) != sorted(set(radii)):
+            raise InputError(
+                f"classical featurizer: thickness_radii must be increasing positive integers, got {self.thickness_radii!r}"
+            )
         if not 0.0 < self.clip <= 1.0:
             raise InputError(f"classical featurizer: clip must be in (0, 1], got {self.clip}")
 
@@ -189,12 +202,22 @@ def _sqrt_hist(hist: Array, count: Array) -> Array:
     return jnp.sqrt(hist / jnp.maximum(count, 1e-6)[..., None]) * (count[..., None] > 0.5)
 
 
-def _box_filter(x: Float[Array, "S S"], radius: int, op) -> Float[Array, "S S"]:
-    """Separable min/max over the (2r+1)² box around each pixel; outside the crop counts as 0."""
+def _box_count(x: Float[Array, "S S"], radius: int) -> Float[Array, "S S"]:
+    """Sum of ``x`` over the (2r+1)² box around each pixel, outside the crop counting 0: four
+    lookups in a summed-area table, whatever the radius."""
     k = 2 * radius + 1
-    init = -jnp.inf if op is jax.lax.max else jnp.inf
-    rows = jax.lax.reduce_window(jnp.pad(x, ((0, 0), (radius, radius))), init, op, (1, k), (1, 1), "VALID")
-    return jax.lax.reduce_window(jnp.pad(rows, ((radius, radius), (0, 0))), init, op, (k, 1), (1, 1), "VALID")
+    padded = jnp.pad(x, ((radius + 1, radius), (radius + 1, radius)))
+    sat = jnp.cumsum(jnp.cumsum(padded, axis=0), axis=1)
+    return sat[k:, k:] - sat[:-k, k:] - sat[k:, :-k] + sat[:-k, :-k]
+
+
+def _opening(fg: Float[Array, "S S"], radius: int) -> Float[Array, "S S"]:
+    """Binary opening by the (2r+1)² square: the pixels some square inside ``fg`` covers.
+    Erosion = the box holds only foreground; dilation = the box touches an eroded pixel. The
+    counts are integers below 2^24, exact in float32."""
+    k = 2 * radius + 1
+    eroded = (_box_count(fg, radius) > k * k - 0.5).astype(fg.dtype)
+    return (_box_count(eroded, radius) > 0.5).astype(fg.dtype)
 
 
 def thickness_classes(fg: Float[Array, "S S"], radii: tuple[int, ...]) -> Float[Array, "S S K"]:
@@ -208,7 +231,7 @@ def thickness_classes(fg: Float[Array, "S S"], radii: tuple[int, ...]) -> Float[
     """
     survived = [fg]
     for r in radii:
-        survived.append(_box_filter(_box_filter(fg, r, jax.lax.min), r, jax.lax.max) * fg)
+        survived.append(_opening(fg, r) * fg)
     survived.append(jnp.zeros_like(fg))
     levels = jnp.stack(survived, axis=-1)
     return levels[..., :-1] - levels[..., 1:]
@@ -266,15 +289,16 @@ def describe_one(cfg: ClassicalConfig, crop: Float[Array, "S S 3"]) -> tuple[Arr
 
 
 class ClassicalFeaturizer(Featurizer):
-    """Weight-free featurizer ``classical-v1`` on the DINOv2 patch grid (see the module docstring).
+    """Weight-free featurizer ``classical-v2`` on the DINOv2 patch grid (see the module docstring).
 
     ``ClassicalFeaturizer(stride=7)`` or ``ClassicalFeaturizer(config=ClassicalConfig(...))``.
     Calling it on crops (B, S, S, 3) in [0, 1] returns :class:`Descriptors` with global (B, D)
-    and spatial (B, h, w, D), h = w = 1 + (S − 14) // stride, D = :attr:`dim` (102 by default).
-    Bad sizes raise :class:`~vimex_jax.errors.InputError`.
+    and spatial (B, h, w, D), h = w = 1 + (S − 14) // stride, D = :attr:`dim` (108 by default;
+    102 for ``classical-v1``, ``thickness_radii=()``). Bad sizes raise
+    :class:`~vimex_jax.errors.InputError`.
     """
 
-    name = "classical-v1"
+    name = "classical-v2"
 
     def __init__(self, config: ClassicalConfig | None = None, *, dtype: str = "float32", **overrides):
         config = dataclasses.replace(config or ClassicalConfig(), **overrides)
@@ -282,6 +306,7 @@ class ClassicalFeaturizer(Featurizer):
         if jnp.dtype(dtype) not in (jnp.dtype("float32"), jnp.dtype("bfloat16"), jnp.dtype("float16")):
             raise InputError(f"classical featurizer: dtype must be float32, bfloat16 or float16, got {dtype}")
         self.config = config
+        self.name = "classical-v2" if config.thickness_radii else "classical-v1"
         self.dtype = jnp.dtype(dtype)
         self.dim = config.dim
         self.patch_size = config.patch_size
@@ -291,7 +316,8 @@ class ClassicalFeaturizer(Featurizer):
 
     def identity(self) -> dict:
         ident = super().identity()
-        ident["config"] = dataclasses.asdict(self.config)
+        # Lists, not tuples, so an identity read back from JSON compares equal.
+        ident["config"] = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self.config).items()}
         return ident
 
     def apply(self, params, crops: Float[Array, "B S S 3"]) -> Descriptors:

@@ -8,7 +8,7 @@ from pathlib import Path
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.features.base import Featurizer
 
-CLASSICAL_NAMES = ("classical", "classical-v1")
+CLASSICAL_NAMES = ("classical", "classical-v2", "classical-v1")
 RAW_SUFFIXES = (".pth", ".pt", ".safetensors")
 
 
@@ -45,8 +45,9 @@ def make_featurizer(
 ) -> Featurizer:
     """A featurizer by name.
 
-    name: ``"classical"`` (weight-free, :class:`~vimex_jax.features.classical.ClassicalFeaturizer`)
-        or a DINOv2 variant such as ``"dinov2_vitb14"`` / ``"dinov2_vitb14_reg"``.
+    name: ``"classical"`` (weight-free, :class:`~vimex_jax.features.classical.ClassicalFeaturizer`;
+        the same as ``"classical-v2"``; ``"classical-v1"`` is its earlier layout without the
+        local-thickness block, for stores built with it) or a DINOv2 variant such as ``"dinov2_vitb14"`` / ``"dinov2_vitb14_reg"``.
     weights: for DINOv2, a directory written by ``vimex weights convert`` or a raw hub
         ``.pth``/``.safetensors`` file (converted in memory); ``None`` looks in the weights cache.
     stride, image_size: the patch grid (pixels); dtype: compute/output dtype.
@@ -58,7 +59,8 @@ def make_featurizer(
             raise InputError("the classical featurizer takes no weights; drop --weights or choose a DINOv2 variant")
         from vimex_jax.features.classical import ClassicalFeaturizer
 
-        return ClassicalFeaturizer(stride=stride, image_size=image_size, dtype=dtype)
+        extra = {"thickness_radii": ()} if name == "classical-v1" else {}
+        return ClassicalFeaturizer(stride=stride, image_size=image_size, dtype=dtype, **extra)
     from vimex_jax.backbone import dinov2
 
     try:

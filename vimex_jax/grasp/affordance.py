@@ -118,6 +118,26 @@ def metadata_at(field: ObjectField, x: Float[Array, "3"]) -> Float[Array, "R"]:
     return jnp.where(inside, field.metadata[idx[0], idx[1], idx[2]], 0.0)
 
 
+def antipodal_modes(meta: Float[Array, "R"]) -> tuple[Float[Array, "K"], Float[Array, "K"]]:
+    """The antipodal-distance modes in one voxel's expected metadata: probabilities (K,) and
+    mean distances (K,).
+
+    Metadata laid out as :func:`vimex_jax.memory.antipodal_metadata` (``R = 1 + 2K`` columns)
+    gives its K modes; plain metadata (any other width) is one mode of probability 1 at
+    ``meta[0]``. A voxel without records (all zero, e.g. off the surface) has the single mode
+    0 with probability 1, as the plain field reads 0 there.
+    """
+    width = meta.shape[-1]
+    if width >= 3 and width % 2 == 1:
+        k = (width - 1) // 2
+        prob = meta[1 : 1 + k]
+        mean = jnp.where(prob > 1e-6, meta[1 + k :] / jnp.maximum(prob, 1e-12), 0.0)
+        empty = ~jnp.any(prob > 1e-6)
+        prob = jnp.where(empty, jnp.arange(k) == 0, jnp.where(prob > 1e-6, prob, 0.0)).astype(meta.dtype)
+        return prob, mean
+    return jnp.ones((1,), meta.dtype), meta[:1]
+
+
 def part_mass(
     field: ObjectField, part: Int[Array, ""] | int, center: Float[Array, "3"], half_extent: Float[Array, ""] | float
 ) -> Float[Array, ""]:

@@ -93,8 +93,10 @@ class GraspConfig:
                          the scene, when it has one (:class:`SceneCollision`; 3 mm).
       slope_weight:      visible weight: scale of the far-contact term ``(cos φ - 1) /
                          align_temperature``, with ``tan φ = |∇R|`` the slope of the antipodal
-                         distance along the surface (:func:`~vimex_jax.grasp.visible.far_tilt`;
-                         1; 0 turns it off).
+                         distance along the surface (:func:`~vimex_jax.grasp.visible.far_tilt`).
+                         0, off: where the memory's records disagree, the slope of the
+                         expected distance is noise, and on the sim benchmark the term cost
+                         3-4 points of success; 1 weighs it like the alignment.
       cavity_weight:     visible weight: scale of the concave-contact term ``(cos θ - 1) /
                          align_temperature`` with ``sin θ = finger_width / L``, ``L`` the
                          empty width in front of the contact

@@ -57,6 +57,7 @@ from vimex_jax.fields import ObjectField
 from vimex_jax.geometry import se3, voxels
 from vimex_jax.grasp.affordance import (
     Affordance,
+    antipodal_modes,
     blur,
     metadata_at,
     normal_at,
@@ -81,6 +82,12 @@ _CAVITY_REACH = 0.2
 _CAVITY_SAMPLES = 40
 # Part probabilities below this count as this, so logs stay finite.
 _PROB_FLOOR = 1e-6
+
+
+# The sampler opens the gripper to R + clearance, less where the gripper's opening ends; a
+# particle keeps at least this share of the clearance (1/4: 5 mm for the default 2 cm, so a
+# 7.2 cm mug still fits an 8 cm gripper) or the far finger would start inside the object.
+_MIN_CLEARANCE_SHARE = 0.25
 
 
 def unit(v: Float[Array, "3"]) -> Float[Array, "3"]:
@@ -227,10 +234,12 @@ def cavity_width(field: ObjectField, x: Float[Array, "3"], n: Float[Array, "3"])
 def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
     """One visible-grasp proposal (section 6). See the module docstring for the distribution."""
     cfg = context.config
-    k_pt, k_mid, k_tilt, k_alpha = jax.random.split(key, 4)
+    k_pt, k_mid, k_tilt, k_alpha, k_mode = jax.random.split(key, 5)
     x_c = sample_state_point(k_pt, field, voxels.SURFACE)
     n = stored_normal(field, x_c)
-    r = metadata_at(field, x_c)[0]
+    prob, mean = antipodal_modes(metadata_at(field, x_c))
+    mode = jax.random.categorical(k_mode, jnp.where(prob > 0, jnp.log(jnp.maximum(prob, 1e-30)), -jnp.inf))
+    r = mean[mode]
     x_mid = x_c - 0.5 * r * n + cfg.mid_sigma * jax.random.normal(k_mid, (3,))
     closing = unit(-n + cfg.tilt_sigma * jax.random.normal(k_tilt, (3,)))
     alpha = jax.random.uniform(k_alpha, (), maxval=2.0 * jnp.pi)
@@ -267,12 +276,17 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
     grip = cfg.gripper
     x_c, pose, width = particle.contact, particle.pose, particle.width
     n = unit(normal_at(field, x_c))
-    r = metadata_at(field, x_c)[0]
     x_mid, closing = pose[:3, 3], pose[:3, 0]
 
     align = (jnp.abs(jnp.dot(closing, n)) - 1.0) / cfg.align_temperature
-    err = x_c - 0.5 * r * n - x_mid
-    center = -jnp.dot(err, err) / (2.0 * cfg.center_sigma**2)
+    # Centring on half the antipodal distance: the log-likelihood of the fingertip centre under
+    # the metadata's modes, log Σ_k p_k exp(-‖x_c - R_k/2 n - x_mid‖² / 2σ²); with one mode
+    # (plain [R] metadata) that is the Gaussian penalty of section 6, 0 at best.
+    prob, mean = antipodal_modes(metadata_at(field, x_c))
+    err = x_c[None, :] - 0.5 * mean[:, None] * n[None, :] - x_mid[None, :]
+    log_lik = jnp.where(prob > 0, jnp.log(jnp.maximum(prob, 1e-30)) - jnp.sum(err * err, axis=-1) / (2.0 * cfg.center_sigma**2), -jnp.inf)
+    center = jax.nn.logsumexp(log_lik)
+    r = mean[jnp.argmax(log_lik)]  # the mode this particle was drawn from, most likely
 
     idx, inside = voxel_index(field, x_c)
     tilt = jnp.where(inside, far_tilt(field)[idx[0], idx[1], idx[2]], 0.0)
@@ -293,9 +307,8 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
     ok = (
         (state_at(field, x_c) == voxels.SURFACE)
         & (r > 0)
-        & (r < width)
         & (width <= grip.max_opening)
-        & (r + cfg.clearance <= grip.max_opening)
+        & (width - r >= _MIN_CLEARANCE_SHARE * cfg.clearance)
         & ~hits_surface
         & ~hits_hidden
         & ~hits_scene
