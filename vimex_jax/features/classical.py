@@ -202,22 +202,17 @@ def _sqrt_hist(hist: Array, count: Array) -> Array:
     return jnp.sqrt(hist / jnp.maximum(count, 1e-6)[..., None]) * (count[..., None] > 0.5)
 
 
-def _box_count(x: Float[Array, "S S"], radius: int) -> Float[Array, "S S"]:
-    """Sum of ``x`` over the (2r+1)² box around each pixel, outside the crop counting 0: four
-    lookups in a summed-area table, whatever the radius."""
-    k = 2 * radius + 1
-    padded = jnp.pad(x, ((radius + 1, radius), (radius + 1, radius)))
-    sat = jnp.cumsum(jnp.cumsum(padded, axis=0), axis=1)
-    return sat[k:, k:] - sat[:-k, k:] - sat[k:, :-k] + sat[:-k, :-k]
-
-
-def _opening(fg: Float[Array, "S S"], radius: int) -> Float[Array, "S S"]:
-    """Binary opening by the (2r+1)² square: the pixels some square inside ``fg`` covers.
-    Erosion = the box holds only foreground; dilation = the box touches an eroded pixel. The
-    counts are integers below 2^24, exact in float32."""
-    k = 2 * radius + 1
-    eroded = (_box_count(fg, radius) > k * k - 0.5).astype(fg.dtype)
-    return (_box_count(eroded, radius) > 0.5).astype(fg.dtype)
+def _box_counts(x: Float[Array, "S S"], radii: tuple[int, ...]) -> list[Array]:
+    """Sums of ``x`` over the (2r+1)² box around each pixel for every r in ``radii``, outside
+    the crop counting 0: four lookups per radius in one summed-area table."""
+    size = x.shape[0]
+    pad = max(radii)
+    sat = jnp.cumsum(jnp.cumsum(jnp.pad(x, ((pad + 1, pad), (pad + 1, pad))), axis=0), axis=1)
+    out = []
+    for r in radii:
+        hi, lo = slice(pad + 1 + r, pad + 1 + r + size), slice(pad - r, pad - r + size)
+        out.append(sat[hi, hi] - sat[lo, hi] - sat[hi, lo] + sat[lo, lo])
+    return out
 
 
 def thickness_classes(fg: Float[Array, "S S"], radii: tuple[int, ...]) -> Float[Array, "S S K"]:
@@ -227,11 +222,16 @@ def thickness_classes(fg: Float[Array, "S S"], radii: tuple[int, ...]) -> Float[
     The opening (erosion then dilation) keeps the pixels covered by some (2r+1)² square that fits
     inside the silhouette, so the class is the size of the largest such square: a granulometry
     (Matheron 1975). It is colour-free: a handle is thin and a body thick whatever they are
-    painted. K = len(radii) + 1; background pixels are all zero.
+    painted. K = len(radii) + 1; background pixels are all zero. Erosion: the box around a
+    pixel holds only foreground; dilation: the box around it touches an eroded pixel. Both are
+    box counts from summed-area tables (integers below 2^24, exact in float32), so the cost
+    does not grow with the radius.
     """
     survived = [fg]
-    for r in radii:
-        survived.append(_opening(fg, r) * fg)
+    for r, count in zip(radii, _box_counts(fg, radii)):
+        k = 2 * r + 1
+        eroded = (count > k * k - 0.5).astype(fg.dtype)
+        survived.append((_box_counts(eroded, (r,))[0] > 0.5).astype(fg.dtype) * fg)
     survived.append(jnp.zeros_like(fg))
     levels = jnp.stack(survived, axis=-1)
     return levels[..., :-1] - levels[..., 1:]
