@@ -124,7 +124,7 @@ class GraspConfig:
     refine_translation_sigma: float = 0.002
     refine_rotation_sigma: float = 0.1
     support_clearance: float = 0.003
-    slope_weight: float = 1.0
+    slope_weight: float = 0.0
     cavity_weight: float = 3.0
 
     def __post_init__(self):
