@@ -352,14 +352,16 @@ def test_mixing_normalises_the_union(field, table):
     out = infer_grasps(field, *table, 0, key, CFG_SMALL)
     ctx = _context(table, CFG_SMALL)
     k_vis, k_occ = jax.random.split(key)
-    vis = _draw(VISIBLE_GRASP, field, ctx, k_vis, 32)
-    occ = _draw(OCCLUDED_GRASP, field, ctx, k_occ, 32)
+    n_vis, n_occ = CFG_SMALL.num_visible, CFG_SMALL.num_occluded
+    assert (n_vis, n_occ) == (48, 16)  # the default visible_fraction, 0.75
+    vis = _draw(VISIBLE_GRASP, field, ctx, k_vis, n_vis)
+    occ = _draw(OCCLUDED_GRASP, field, ctx, k_occ, n_occ)
     np.testing.assert_allclose(out.pose, np.concatenate([vis.pose, occ.pose]), atol=1e-6)
     raw = jnp.concatenate([_weigh(VISIBLE_GRASP, field, ctx, vis), _weigh(OCCLUDED_GRASP, field, ctx, occ)])
     assert np.isfinite(np.asarray(raw)).sum() > 0
     expected = np.asarray(raw) - float(jax.nn.logsumexp(raw))
     np.testing.assert_allclose(out.log_weight, expected, atol=1e-4)
-    np.testing.assert_array_equal(out.routine, [grasp.VISIBLE] * 32 + [grasp.OCCLUDED] * 32)
+    np.testing.assert_array_equal(out.routine, [grasp.VISIBLE] * n_vis + [grasp.OCCLUDED] * n_occ)
     np.testing.assert_array_equal(out.best, np.argsort(-expected, kind="stable")[:4])
 
 
