@@ -485,8 +485,8 @@ def test_antipodal_modes_read_back_the_records_distribution(field):
     mixed = _modes_field(field)
     prob, mean = antipodal_modes(metadata_at(mixed, jnp.asarray([0.001, 0.001, FRONT_Z])))
     prob, mean = np.asarray(prob), np.asarray(mean)
-    assert prob.shape == (7,) and np.isclose(prob.sum(), 1.0)
-    # 1 cm falls in the [1, 2) cm mode, 3.2 cm in [3, 4.5) cm.
+    assert prob.shape == (14,) and np.isclose(prob.sum(), 1.0)
+    # 1 cm falls in the [1, 2) cm mode, 3.2 cm in [3, 4.5) cm, both of records facing free space.
     np.testing.assert_allclose(prob[[1, 3]], [1.0 - P_DEEP, P_DEEP], atol=1e-6)
     np.testing.assert_allclose(mean[[1, 3]], [SHALLOW, DEPTH], rtol=1e-5)
     # Column 0 is still the plain expectation, between the two: neither mode.
@@ -495,8 +495,28 @@ def test_antipodal_modes_read_back_the_records_distribution(field):
     # Plain [R] metadata is one mode of probability 1; an empty voxel the single mode 0.
     p1, m1 = antipodal_modes(jnp.asarray([0.05]))
     assert np.asarray(p1).tolist() == [1.0] and np.isclose(float(m1[0]), 0.05)
-    p0, m0 = antipodal_modes(jnp.zeros(15))
-    assert np.asarray(p0)[0] == 1.0 and np.asarray(p0)[1:].sum() == 0 and float(m0[0]) == 0.0
+    p0, m0 = antipodal_modes(jnp.zeros(29))
+    assert p0.shape == (14,) and np.asarray(p0)[0] == 1.0 and np.asarray(p0)[1:].sum() == 0 and float(m0[0]) == 0.0
+
+
+def test_antipodal_modes_keep_the_side_the_contact_faces():
+    """Records of a mug's outer wall (7.2 cm across, facing free space) and of its inner wall
+    (5 mm, facing the object): a contact facing free space reads only the first, one facing
+    the object only the second; a side without records falls back to every mode."""
+    from vimex_jax.grasp.affordance import antipodal_modes
+    from vimex_jax.memory import antipodal_metadata
+
+    rows = antipodal_metadata([0.072, 0.005], facing=[False, True])
+    row = jnp.asarray(0.5 * rows[0] + 0.5 * rows[1])
+    for facing, r in ((False, 0.072), (True, 0.005)):
+        prob, mean = antipodal_modes(row, jnp.asarray(facing))
+        prob, mean = np.asarray(prob), np.asarray(mean)
+        assert np.isclose(prob.max(), 1.0) and np.isclose(mean[prob.argmax()], r)
+    both, _ = antipodal_modes(row)
+    assert np.isclose(np.asarray(both).max(), 0.5)
+    only_outer = jnp.asarray(rows[0])
+    fallback, mean = antipodal_modes(only_outer, jnp.asarray(True))
+    assert np.isclose(float(mean[np.argmax(np.asarray(fallback))]), 0.072)
 
 
 def test_visible_centring_is_the_mixture_likelihood_of_the_modes(field, table):

@@ -259,15 +259,19 @@ def test_sample_surface_spreads_points_by_area_on_the_faces():
 
 
 def test_antipodal_metadata_rows_and_memory_from_mesh_with_samples_and_modes():
-    rows = memory.antipodal_metadata([0.004, 0.025, 0.2])
+    rows = memory.antipodal_metadata([0.004, 0.025, 0.2], facing=[False, True, False])
     k = len(memory.ANTIPODAL_EDGES)
-    assert rows.shape == (3, 1 + 2 * k)
+    m = 2 * k  # each interval on both sides
+    assert rows.shape == (3, 1 + 2 * m)
     np.testing.assert_allclose(rows[:, 0], [0.004, 0.025, 0.2])
-    np.testing.assert_array_equal(rows[:, 1 : 1 + k].argmax(1), [0, 2, k - 1])  # last mode open above
-    np.testing.assert_allclose(rows[:, 1 : 1 + k].sum(1), 1.0)
-    np.testing.assert_allclose(rows[:, 1 + k :], rows[:, :1] * rows[:, 1 : 1 + k])
+    # The facing record's mode is in the second half; the last interval is open above.
+    np.testing.assert_array_equal(rows[:, 1 : 1 + m].argmax(1), [0, k + 2, k - 1])
+    np.testing.assert_allclose(rows[:, 1 : 1 + m].sum(1), 1.0)
+    np.testing.assert_allclose(rows[:, 1 + m :], rows[:, :1] * rows[:, 1 : 1 + m])
     with pytest.raises(InputError, match="edges"):
         memory.antipodal_metadata([0.01], edges=(0.02, 0.01))
+    with pytest.raises(InputError, match="facing"):
+        memory.antipodal_metadata([0.01, 0.02], facing=[True])
     # memory_from_mesh with surface samples and mode rows: the sphere seen from z = -0.5.
     r = 0.05
     mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=12)
@@ -281,6 +285,18 @@ def test_antipodal_metadata_rows_and_memory_from_mesh_with_samples_and_modes():
                                   samples=500, modes=memory.ANTIPODAL_EDGES)
     valid = np.asarray(mem.valid)
     meta = np.asarray(mem.metadata)
-    assert len(valid) == 500 and valid.sum() > 50 and meta.shape == (500, 1 + 2 * k)
+    assert len(valid) == 500 and valid.sum() > 50 and meta.shape == (500, 1 + 4 * k)
     np.testing.assert_allclose(meta[valid, 0], 2 * r, rtol=0.03)
-    assert np.all(meta[valid, k] == 1.0)  # 10 cm: the last mode (8 cm and above)
+    assert np.all(meta[valid, k] == 1.0)  # 10 cm, facing free space: the first side's last mode
+
+
+def test_facing_the_object_finds_the_cups_inner_wall():
+    cup = _cup()
+    s = memory.sample_surface(cup, 3000, seed=2)
+    r = np.linalg.norm(s.points[:, :2], axis=1)
+    side = (np.abs(s.normals[:, 2]) < 1e-6) & (s.points[:, 2] > 0.02) & (s.points[:, 2] < 0.08)
+    outward = np.einsum("ij,ij->i", s.normals[:, :2], s.points[:, :2]) > 0
+    outer, inner = side & outward & (np.abs(r - 0.036) < 2e-3), side & ~outward & (np.abs(r - 0.031) < 2e-3)
+    assert outer.sum() > 50 and inner.sum() > 50
+    facing = memory.facing_the_object(cup, s)
+    assert not facing[outer].any() and facing[inner].all()

@@ -305,8 +305,9 @@ def _c_mean(stats) -> float:
 #: pan's inner floor, which lies a few mm above the table, and its colour-edge cuts split the
 #: two-coloured drills into pieces; sim objects stand at least 2 cm apart, so depth alone
 #: separates them.
-#: Metadata columns of the demo's memory records: ``memory.antipodal_metadata`` with its default modes.
-MEMORY_METADATA_DIM = 1 + 2 * 7
+#: Metadata columns of the demo's memory records: ``memory.antipodal_metadata`` with its default
+#: edges (7 distance intervals on each of two sides).
+MEMORY_METADATA_DIM = 1 + 4 * 7
 
 SIM_PROPOSER_SETTINGS = dict(min_height=0.003, colour_edge=2.0, depth_jump=0.05, merge_distance=0.01)
 

@@ -165,26 +165,57 @@ def _bridged_distances(scene, rays, vertices, faces, start_part, labels, max_wid
 ANTIPODAL_EDGES = (0.0, 0.01, 0.02, 0.03, 0.045, 0.06, 0.08)
 
 
-def antipodal_metadata(distances: Any, edges: Sequence[float] = ANTIPODAL_EDGES) -> np.ndarray:
-    """Metadata rows ``[R, 1_1(R) … 1_K(R), R·1_1(R) … R·1_K(R)]`` (V, 1 + 2K) for antipodal
-    distances ``R`` (V,), with ``1_k`` the indicator of the k-th interval of ``edges`` (the
-    last one open above).
+def antipodal_metadata(distances: Any, edges: Sequence[float] = ANTIPODAL_EDGES, facing: Any = None) -> np.ndarray:
+    """Metadata rows ``[R, 1_1 … 1_M, R·1_1 … R·1_M]`` (V, 1 + 2M) for antipodal distances ``R``
+    (V,): M = 2K modes, the K intervals of ``edges`` (the last one open above) on each of two
+    sides — records whose outward normal looks into free space (modes 1..K) and records that
+    face the object across a cavity (``facing``, (V,) bool, e.g. a mug's inner wall; modes
+    K+1..2K; default: none do).
 
     The metadata field is an expectation over records (section 5.3). Of the plain ``[R]`` it
     keeps only the mean, and where the records split — a mug's outer wall matches records of
-    its 7 cm diameter and of its 5 mm wall alike — the mean (3 cm) is neither. Of these rows
-    the expectation keeps the distribution: ``E[1_k]`` is the probability of mode k and
-    ``E[R·1_k] / E[1_k]`` its mean distance. Column 0 is still ``E[R]``, so a consumer that
-    reads only it sees the plain field; the visible grasp routine samples and scores the modes
-    (:func:`vimex_jax.grasp.affordance.antipodal_modes`).
+    its 7 cm diameter and of its 5 mm inner wall alike — the mean (3 cm) is neither. Of these
+    rows the expectation keeps the distribution: ``E[1_m]`` is the probability of mode m and
+    ``E[R·1_m] / E[1_m]`` its mean distance. The side lets a consumer keep the modes of records
+    that lie like the scene's surface: the visible grasp routine reads only the facing modes at
+    a contact that faces the object across a cavity and only the others elsewhere. Column 0 is
+    still ``E[R]``, so a consumer that reads only it sees the plain field
+    (:func:`vimex_jax.grasp.affordance.antipodal_modes` reads the rest).
     """
     r = np.asarray(distances, np.float32).reshape(-1)
     lo = np.asarray(edges, np.float32)
     if lo.ndim != 1 or len(lo) < 1 or np.any(np.diff(lo) <= 0):
         raise InputError(f"antipodal_metadata: edges must be increasing, got {edges!r}")
+    face = np.zeros(len(r), bool) if facing is None else np.asarray(facing, bool).reshape(-1)
+    if face.shape != r.shape:
+        raise InputError(f"antipodal_metadata: facing must have one flag per distance ({len(r)}), got {np.shape(facing)}")
     hi = np.append(lo[1:], np.inf)
     onehot = ((r[:, None] >= lo) & (r[:, None] < hi)).astype(np.float32)
+    onehot = np.concatenate([onehot * ~face[:, None], onehot * face[:, None]], axis=1)
     return np.concatenate([r[:, None], onehot, r[:, None] * onehot], axis=1)
+
+
+def facing_the_object(mesh: Any, samples: "SurfaceSamples | None" = None, start: float = 0.008,
+                      reach: float = 0.2) -> np.ndarray:
+    """(V,) bool per vertex (or per sample): the ray along the outward normal, from ``start``
+    metres out, meets the mesh again within ``reach`` — the record faces the object across a
+    cavity (a mug's inner wall, a handle's inner side), as the visible grasp routine's
+    ``cavity_width`` asks of the scene."""
+    import open3d as o3d
+
+    legacy = _legacy_mesh(mesh)
+    if samples is None:
+        if not legacy.has_vertex_normals():
+            legacy.compute_vertex_normals()
+        p, n = np.asarray(legacy.vertices), np.asarray(legacy.vertex_normals)
+    else:
+        p, n = np.asarray(samples.points), np.asarray(samples.normals)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(legacy))
+    rays = np.concatenate([p + start * n, n], axis=1).astype(np.float32)
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return np.isfinite(t) & (t < reach - start)
 
 
 class SurfaceSamples(NamedTuple):
@@ -345,7 +376,7 @@ def memory_from_mesh(
     dist, escaped = antipodal_distances(legacy, max_width=max_width, triangle_parts=triangle_parts, samples=points)
     at = np.asarray(legacy.vertices) if points is None else points.points
     vd = vertex_descriptors(at, views, patch_size, stride, depth_tolerance)
-    meta = dist[:, None] if modes is None else antipodal_metadata(dist, modes)
+    meta = dist[:, None] if modes is None else antipodal_metadata(dist, modes, facing_the_object(legacy, points))
     return Memory(vd.descriptors, jnp.asarray(meta), vd.visible & ~jnp.asarray(escaped))
 
 

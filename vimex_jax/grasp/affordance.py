@@ -118,22 +118,32 @@ def metadata_at(field: ObjectField, x: Float[Array, "3"]) -> Float[Array, "R"]:
     return jnp.where(inside, field.metadata[idx[0], idx[1], idx[2]], 0.0)
 
 
-def antipodal_modes(meta: Float[Array, "R"]) -> tuple[Float[Array, "K"], Float[Array, "K"]]:
-    """The antipodal-distance modes in one voxel's expected metadata: probabilities (K,) and
-    mean distances (K,).
+def antipodal_modes(
+    meta: Float[Array, "R"], facing: Bool[Array, ""] | None = None
+) -> tuple[Float[Array, "M"], Float[Array, "M"]]:
+    """The antipodal-distance modes in one voxel's expected metadata: probabilities (M,) and
+    mean distances (M,).
 
-    Metadata laid out as :func:`vimex_jax.memory.antipodal_metadata` (``R = 1 + 2K`` columns)
-    gives its K modes; plain metadata (any other width) is one mode of probability 1 at
-    ``meta[0]``. A voxel without records (all zero, e.g. off the surface) has the single mode
-    0 with probability 1, as the plain field reads 0 there.
+    Metadata laid out as :func:`vimex_jax.memory.antipodal_metadata` (``R = 1 + 2M`` columns,
+    M even: the first half of the modes from records facing free space, the second from
+    records facing the object) gives its M modes; with ``facing`` only that side's modes are
+    kept and renormalised, unless that side has none. Plain metadata (any other width) is one
+    mode of probability 1 at ``meta[0]``. A voxel without records (all zero, e.g. off the
+    surface) has the single mode 0 with probability 1, as the plain field reads 0 there.
     """
     width = meta.shape[-1]
-    if width >= 3 and width % 2 == 1:
-        k = (width - 1) // 2
-        prob = meta[1 : 1 + k]
-        mean = jnp.where(prob > 1e-6, meta[1 + k :] / jnp.maximum(prob, 1e-12), 0.0)
-        empty = ~jnp.any(prob > 1e-6)
-        prob = jnp.where(empty, jnp.arange(k) == 0, jnp.where(prob > 1e-6, prob, 0.0)).astype(meta.dtype)
+    if width >= 5 and width % 4 == 1:
+        m = (width - 1) // 2
+        prob = meta[1 : 1 + m]
+        mean = jnp.where(prob > 1e-6, meta[1 + m :] / jnp.maximum(prob, 1e-12), 0.0)
+        prob = jnp.where(prob > 1e-6, prob, 0.0)
+        if facing is not None:
+            side = (jnp.arange(m) >= m // 2) == facing
+            kept = jnp.where(side, prob, 0.0)
+            total = jnp.sum(kept)
+            prob = jnp.where(total > 1e-6, kept / jnp.maximum(total, 1e-12), prob)
+        empty = ~jnp.any(prob > 0)
+        prob = jnp.where(empty, jnp.arange(m) == 0, prob).astype(meta.dtype)
         return prob, mean
     return jnp.ones((1,), meta.dtype), meta[:1]
 

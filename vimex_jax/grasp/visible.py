@@ -237,7 +237,7 @@ def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext)
     k_pt, k_mid, k_tilt, k_alpha, k_mode = jax.random.split(key, 5)
     x_c = sample_state_point(k_pt, field, voxels.SURFACE)
     n = stored_normal(field, x_c)
-    prob, mean = antipodal_modes(metadata_at(field, x_c))
+    prob, mean = antipodal_modes(metadata_at(field, x_c), jnp.isfinite(cavity_width(field, x_c, n)))
     mode = jax.random.categorical(k_mode, jnp.where(prob > 0, jnp.log(jnp.maximum(prob, 1e-30)), -jnp.inf))
     r = mean[mode]
     x_mid = x_c - 0.5 * r * n + cfg.mid_sigma * jax.random.normal(k_mid, (3,))
@@ -282,7 +282,8 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
     # Centring on half the antipodal distance: the log-likelihood of the fingertip centre under
     # the metadata's modes, log Σ_k p_k exp(-‖x_c - R_k/2 n - x_mid‖² / 2σ²); with one mode
     # (plain [R] metadata) that is the Gaussian penalty of section 6, 0 at best.
-    prob, mean = antipodal_modes(metadata_at(field, x_c))
+    across = cavity_width(field, x_c, n)
+    prob, mean = antipodal_modes(metadata_at(field, x_c), jnp.isfinite(across))
     err = x_c[None, :] - 0.5 * mean[:, None] * n[None, :] - x_mid[None, :]
     log_lik = jnp.where(prob > 0, jnp.log(jnp.maximum(prob, 1e-30)) - jnp.sum(err * err, axis=-1) / (2.0 * cfg.center_sigma**2), -jnp.inf)
     center = jax.nn.logsumexp(log_lik)
@@ -291,7 +292,7 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
     idx, inside = voxel_index(field, x_c)
     tilt = jnp.where(inside, far_tilt(field)[idx[0], idx[1], idx[2]], 0.0)
     far = cfg.slope_weight * (jax.lax.rsqrt(1.0 + tilt * tilt) - 1.0) / cfg.align_temperature
-    s_bend = jnp.minimum(grip.finger_width / cavity_width(field, x_c, n), 1.0)
+    s_bend = jnp.minimum(grip.finger_width / across, 1.0)
     bend = cfg.cavity_weight * (jnp.sqrt(1.0 - s_bend * s_bend) - 1.0) / cfg.align_temperature
 
     local = gripper_points_by_axis(grip, width)
