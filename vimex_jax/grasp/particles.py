@@ -67,7 +67,8 @@ class GraspConfig:
       gripper:           the :class:`GripperConfig`.
       clearance:         visible: opening = antipodal distance + clearance (2 cm, 1 cm a side:
                          the memory's antipodal distance is blurred by about a centimetre, and
-                         a far finger that starts inside the object cannot close on its back).
+                         a far finger that starts inside the object cannot close on its back;
+                         up to ``max_opening``, and a particle keeps at least a quarter of it).
       mid_sigma:         visible: std of the fingertip-centre proposal around
                          ``x_c - R/2 n_c`` (3 mm).
       tilt_sigma:        visible: std of the closing-axis perturbation away from the normal

@@ -2,10 +2,13 @@
 
 Decision variable: the contact ``x_c`` on the object surface, parametrised by the end-effector
 pose T_end. Proposal: ``x_c`` uniform over surface voxels (jittered inside the voxel); the
-fingertip centre ``x_mid ~ N(x_c - R(x_c)/2 · n_c, mid_sigma²)`` with ``R`` the expected antipodal
-distance (``field.metadata[..., 0]``) and ``n_c`` the outward normal; the closing axis ``-n_c``
-slightly perturbed (``tilt_sigma``); the approach direction perpendicular to it at an angle
-``α ~ U[0, 2π)`` about it; opening ``R + clearance``.
+antipodal distance ``R`` drawn from the metadata's modes at ``x_c`` (``affordance.antipodal_modes``:
+with plain ``[R]`` metadata the expected distance ``field.metadata[..., 0]``; with
+``memory.antipodal_metadata`` rows one of the modes, by its probability, among those of the
+side the contact faces — free space, or the object across a cavity); the fingertip centre
+``x_mid ~ N(x_c - R/2 · n_c, mid_sigma²)`` with ``n_c`` the outward normal; the closing axis
+``-n_c`` slightly perturbed (``tilt_sigma``); the approach direction perpendicular to it at an
+angle ``α ~ U[0, 2π)`` about it; opening ``min(R + clearance, max_opening)``.
 
 Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 0 at its best)::
 
@@ -13,14 +16,18 @@ Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 
   + mass_weight · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
                                                                x_c (:func:`part_term`)
   + (|ŵ · n_c| - 1) / align_temperature                         closing axis along the normal
-  - ‖x_c - R/2 · n_c - x_mid‖² / (2 center_sigma²)              midpoint half R inside
+  + log Σ_k p_k exp(-‖x_c - R_k/2 · n_c - x_mid‖² / (2 center_sigma²))
+                                                               midpoint half R inside, under
+                                                               the modes (one mode: section
+                                                               6's Gaussian penalty)
   + slope_weight · (cos φ - 1) / align_temperature              far side square to the near
                                                                one, tan φ = |∇R| (far_tilt)
   + cavity_weight · (cos θ - 1) / align_temperature             no flat pad in a concave spot,
                                                                sin θ = finger_width / L
                                                                (cavity_width)
-  -inf unless: x_c is a surface voxel; R > 0 (metadata present), R < width ≤ max_opening and
-  R + clearance ≤ max_opening; no gripper point in a SURFACE voxel, no point of the near
+  -inf unless: x_c is a surface voxel; R > 0 (metadata present) for the mode that explains
+  the particle best; width ≤ max_opening and width - R at least a quarter of ``clearance``;
+  no gripper point in a SURFACE voxel, no point of the near
   finger or the palm in an OCCLUDED one; no valid scene point within collision_radius of the
   gripper; every gripper point support_clearance above the scene's support plane, if any.
 
@@ -38,8 +45,10 @@ same for every part; the surface mean is the part evidence the descriptors give,
 between the two routines (the occluded one uses it too). A cube with no surface voxel falls
 back to the volume mean.
 
-``ObjectField`` stores the *expected* metadata, not ``p[R(x) = R_i]`` per record, so the
-metadata-probability factor is the presence test ``R > 0`` (zero off the surface, as 5.3 says).
+``ObjectField`` stores the *expected* metadata, not ``p[R(x) = R_i]`` per record. With plain
+``[R]`` metadata the metadata-probability factor is the presence test ``R > 0`` (zero off the
+surface, as 5.3 says); with mode rows the expectation is the distribution over the modes, and
+the centring term above is its likelihood.
 The far finger may pass through OCCLUDED voxels: section 6 forbids only the visible surface,
 and the object's unseen back is exactly where that finger has to go; the near finger and the
 palm may not (they are on the seen side, where hidden means inside the object).
