@@ -149,17 +149,22 @@ def test_vertex_descriptor_errors():
         memory.vertex_descriptors(np.zeros((3, 2)), [view])
 
 
-def test_memory_from_mesh_keeps_the_visible_front_of_a_sphere():
-    r = 0.05
+def _sphere_seen(r: float):
+    """A sphere of radius ``r`` at the origin and a view of it from a camera at z = -0.5
+    looking +z, its depth by ray-sphere intersection."""
     mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=12)
-    # Camera at z = -0.5 looking +z; depth of the sphere by ray-sphere intersection.
     v, u = np.mgrid[0:H, 0:W]
     d = np.stack([(u - 19.5) / F, (v - 14.5) / F, np.ones_like(u, float)], -1)
     b = d @ np.array([0, 0, 0.5])
     a = (d * d).sum(-1)
     disc = b * b - a * (0.25 - r * r)
     depth = np.where(disc > 0, (b - np.sqrt(np.maximum(disc, 0))) / a, np.nan).astype(np.float32)
-    view = _view(-0.5, (12.0, 2.0), 2.0, depth)
+    return mesh, _view(-0.5, (12.0, 2.0), 2.0, depth)
+
+
+def test_memory_from_mesh_keeps_the_visible_front_of_a_sphere():
+    r = 0.05
+    mesh, view = _sphere_seen(r)
     mem = memory.memory_from_mesh(mesh, [view], depth_tolerance=0.003)
     valid = np.asarray(mem.valid)
     z = np.asarray(mesh.vertices)[:, 2]
@@ -274,15 +279,8 @@ def test_antipodal_metadata_rows_and_memory_from_mesh_with_samples_and_modes():
         memory.antipodal_metadata([0.01, 0.02], facing=[True])
     # memory_from_mesh with surface samples and mode rows: the sphere seen from z = -0.5.
     r = 0.05
-    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=12)
-    v, u = np.mgrid[0:H, 0:W]
-    d = np.stack([(u - 19.5) / F, (v - 14.5) / F, np.ones_like(u, float)], -1)
-    b = d @ np.array([0, 0, 0.5])
-    a = (d * d).sum(-1)
-    disc = b * b - a * (0.25 - r * r)
-    depth = np.where(disc > 0, (b - np.sqrt(np.maximum(disc, 0))) / a, np.nan).astype(np.float32)
-    mem = memory.memory_from_mesh(mesh, [_view(-0.5, (12.0, 2.0), 2.0, depth)], depth_tolerance=0.003,
-                                  samples=500, modes=memory.ANTIPODAL_EDGES)
+    mesh, view = _sphere_seen(r)
+    mem = memory.memory_from_mesh(mesh, [view], depth_tolerance=0.003, samples=500, modes=memory.ANTIPODAL_EDGES)
     valid = np.asarray(mem.valid)
     meta = np.asarray(mem.metadata)
     assert len(valid) == 500 and valid.sum() > 50 and meta.shape == (500, 1 + 4 * k)
