@@ -298,3 +298,10 @@ def test_facing_the_object_finds_the_cups_inner_wall():
     assert outer.sum() > 50 and inner.sum() > 50
     facing = memory.facing_the_object(cup, s)
     assert not facing[outer].any() and facing[inner].all()
+    # The same question the visible routine asks of the scene, from the same start and reach.
+    import inspect
+
+    from vimex_jax.grasp import visible
+
+    params = inspect.signature(memory.facing_the_object).parameters
+    assert (params["start"].default, params["reach"].default) == (visible._CAVITY_START, visible._CAVITY_REACH)

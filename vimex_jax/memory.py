@@ -200,7 +200,7 @@ def facing_the_object(mesh: Any, samples: "SurfaceSamples | None" = None, start:
     """(V,) bool per vertex (or per sample): the ray along the outward normal, from ``start``
     metres out, meets the mesh again within ``reach`` — the record faces the object across a
     cavity (a mug's inner wall, a handle's inner side), as the visible grasp routine's
-    ``cavity_width`` asks of the scene."""
+    ``cavity_width`` asks of the scene (the defaults are its start and reach)."""
     import open3d as o3d
 
     legacy = _legacy_mesh(mesh)
