@@ -28,6 +28,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import numpy as np
 
 from vimex_jax.errors import InputError
+from vimex_jax.memory import ANTIPODAL_EDGES
 
 #: Object name → the picture of each exemplar, for thumbnails: {object: {image name: thumbnail}}.
 Thumbnails = dict
@@ -306,8 +307,8 @@ def _c_mean(stats) -> float:
 #: two-coloured drills into pieces; sim objects stand at least 2 cm apart, so depth alone
 #: separates them.
 #: Metadata columns of the demo's memory records: ``memory.antipodal_metadata`` with its default
-#: edges (7 distance intervals on each of two sides).
-MEMORY_METADATA_DIM = 1 + 4 * 7
+#: edges (each distance interval on each of two sides, a probability and a mean each).
+MEMORY_METADATA_DIM = 1 + 4 * len(ANTIPODAL_EDGES)
 
 SIM_PROPOSER_SETTINGS = dict(min_height=0.003, colour_edge=2.0, depth_jump=0.05, merge_distance=0.01)
 
