@@ -150,8 +150,9 @@ def main(argv=None) -> int:
                 verdict = {k: bool(getattr(e, k)[0]) for k in verdict}
             return det, best, verdict
 
-        det, best, verdict = judge(*runs[0])
-        over_keys = float(np.mean([judge(*run)[2]["success"] for run in runs]))
+        judged = [judge(*run) for run in runs]
+        det, best, verdict = judged[0]
+        over_keys = float(np.mean([v["success"] for _, _, v in judged]))
         result = runs[0][0]
         labels = [d.object for d in result]
         failure = first_failure(det is not None, bool(best), verdict["antipodal"], verdict["collision_free"], verdict["on_part"])
