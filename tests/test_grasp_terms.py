@@ -13,7 +13,20 @@ from test_fields import CFG as FIELD_CFG
 from test_fields import INTR as FIELD_INTR
 from test_fields import reference as field_reference
 from test_fields import scene as field_scene
-from test_grasp import CFG_SMALL, DEPTH, FRONT_Z, TABLE_Y, _camera_points, _hand_grasp, _states, box_field, make_field, table_points
+from test_grasp import (  # noqa: F401  (field and table are the box fixtures, shared)
+    CFG_SMALL,
+    DEPTH,
+    FRONT_Z,
+    TABLE_Y,
+    _camera_points,
+    _hand_grasp,
+    _states,
+    box_field,
+    field,
+    make_field,
+    table,
+    table_points,
+)
 from vimex_jax import engine, fields
 from vimex_jax.errors import InputError
 from vimex_jax.geometry import camera, voxels
@@ -40,16 +53,6 @@ SAMPLES = 24  # occluded.py's _CLOSING_SAMPLES: 3.5 mm steps over the 8 cm openi
 _vis = jax.jit(weigh_visible)
 _occ = jax.jit(weigh_occluded)
 _cosines = jax.jit(contact_cosines, static_argnums=4)
-
-
-@pytest.fixture(scope="module")
-def field():
-    return box_field()
-
-
-@pytest.fixture(scope="module")
-def table():
-    return table_points()
 
 
 def _context(scene, config=GraspConfig(), support=None):
