@@ -2,7 +2,8 @@
 
 Random weights (a transformers ``Dinov2Model`` converted with our converter, so both run the same
 numbers), the same batch, torch.set_num_threads = CPU count (XLA uses all cores too), runs
-interleaved, median of ``--repeats``. Also our bf16 mode and, when importable, the classical
+interleaved, median of ``--repeats``. Ours is jitted with ``dinov2.compiler_options()``, as the
+featurizer and the engine jit it; on the CPU it is also timed with XLA's default options. Also our bf16 mode and, when importable, the classical
 featurizer. Prints a Markdown table and writes JSON.
 
     python benchmarks/backbone.py                       # ViT-S/14 and ViT-B/14 at 224, batch 8
@@ -87,11 +88,15 @@ def main() -> int:
         sd = {k: v.detach().numpy() for k, v in hf.state_dict().items()}
         cfg, params = convert.convert_state_dict(sd, variant)
         fns = {}
-        f32 = jax.jit(lambda p, x, cfg=cfg: dinov2.apply(cfg, p, x))
+        options = dinov2.compiler_options()  # what the featurizer and the engine jit with
+        f32 = jax.jit(lambda p, x, cfg=cfg: dinov2.apply(cfg, p, x), compiler_options=options)
         fns["jax fp32"] = lambda f=f32: f(params, x_jax)
+        if options:
+            plain = jax.jit(lambda p, x, cfg=cfg: dinov2.apply(cfg, p, x))
+            fns["jax fp32, XLA default options"] = lambda f=plain: f(params, x_jax)
         if not args.no_bf16:
             p16 = dinov2.cast_params(params, jnp.bfloat16)
-            b16 = jax.jit(lambda p, x, cfg=cfg: dinov2.apply(cfg, p, x, dtype=jnp.bfloat16))
+            b16 = jax.jit(lambda p, x, cfg=cfg: dinov2.apply(cfg, p, x, dtype=jnp.bfloat16), compiler_options=options)
             fns["jax bf16"] = lambda f=b16: f(p16, x_jax)
 
         def torch_run(m=hf):

@@ -125,3 +125,19 @@ def test_grid_matrices_skip_rule_and_cache():
     assert axis_matrix(37, 16, Interpolation.SIZE) is axis_matrix(37, 16, Interpolation.SIZE)
     with pytest.raises(InputError):
         axis_matrix(0, 16, Interpolation.SIZE)
+
+
+def test_cpu_compiler_options_keep_nans_in_their_image(tiny):
+    _, cfg, params = tiny
+    feat = DinoV2Featurizer(cfg, params, image_size=112)
+    assert dinov2.compiler_options("gpu") is None
+    assert feat.compiler_options == dinov2.compiler_options()
+    crops = np.random.default_rng(2).random((2, 112, 112, 3)).astype(np.float32)
+    crops[1, 50, 60, 0] = np.nan
+    d = feat(crops)
+    # A NaN pixel reaches every token of its image through attention, whatever the fast max does,
+    # and no token of the other image.
+    assert np.isnan(np.asarray(d.spatial[1])).all() and np.isnan(np.asarray(d.glb[1])).all()
+    assert np.isfinite(np.asarray(d.spatial[0])).all() and np.isfinite(np.asarray(d.glb[0])).all()
+    plain = jax.jit(feat.apply)(feat.params, jnp.asarray(crops[:1]))
+    np.testing.assert_allclose(d.spatial[0], plain.spatial[0], atol=1e-6)

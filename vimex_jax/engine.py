@@ -896,8 +896,10 @@ class Engine:
         # the one compiled recognition-to-grasps function (same keys as infer_arrays).
         self._propose = jax.jit(propose)
         self._propose_batch = jax.jit(jax.vmap(propose))
-        self._infer = jax.jit(traced)
-        self._infer_batch = jax.jit(jax.vmap(traced, in_axes=(None, None, 0, 0, 0, 0, 0)))
+        # The featurizer's compiler options (DINOv2's faster CPU attention) for the whole scene.
+        options = featurizer.compiler_options
+        self._infer = jax.jit(traced, compiler_options=options)
+        self._infer_batch = jax.jit(jax.vmap(traced, in_axes=(None, None, 0, 0, 0, 0, 0)), compiler_options=options)
 
     def refresh(self) -> None:
         """Re-read the task (after edits) and the negative stores into :attr:`arrays`."""

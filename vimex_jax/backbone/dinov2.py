@@ -206,10 +206,25 @@ class Attention(nnx.Module):
 
     def __call__(self, x: Float[Array, "B T D"]) -> Float[Array, "B T D"]:
         b, t, d = x.shape
-        # Hub layout: qkv output columns are [q | k | v], each heads x head_dim.
-        qkv = self.qkv(x).reshape(b, t, 3, self.num_heads, d // self.num_heads)
-        out = jax.nn.dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2])
-        return self.proj(out.reshape(b, t, d))
+        h = self.num_heads
+        # Hub layout: qkv output columns are [q | k | v], each heads x head_dim. One copy puts the
+        # heads before the tokens, so both attention products are plain batched matmuls.
+        qkv = self.qkv(x).reshape(b, t, 3, h, d // h).transpose(2, 0, 3, 1, 4)
+        q, k, v = qkv[0] * (d // h) ** -0.5, qkv[1], qkv[2]
+        # Softmax in float32, normalised after the value product: the row sums come out of the
+        # same matmul as a ones column of v, which saves two passes over the (T, T) weights.
+        logits = jnp.einsum("bhtc,bhsc->bhts", q, k, preferred_element_type=jnp.float32)
+        weights = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True)).astype(x.dtype)
+        v1 = jnp.concatenate([v, jnp.ones((b, h, t, 1), v.dtype)], axis=-1)
+        out = jnp.einsum("bhts,bhsc->bhtc", weights, v1, preferred_element_type=jnp.float32)
+        out = (out[..., :-1] / out[..., -1:]).astype(x.dtype)
+        return self.proj(out.transpose(0, 2, 1, 3).reshape(b, t, d))
+
+
+def gelu(x):
+    """Exact (erf) GELU, as ``torch.nn.GELU()``; ``erf`` runs about 3x faster than ``jax.nn.gelu``'s
+    ``erfc`` form on XLA's CPU backend, with the same values to float32 rounding."""
+    return 0.5 * x * (1.0 + jax.lax.erf(x * 0.7071067811865476))
 
 
 class Mlp(nnx.Module):
@@ -219,7 +234,7 @@ class Mlp(nnx.Module):
         self.fc2 = nnx.Linear(cfg.ffn_hidden, cfg.embed_dim, kernel_init=init, rngs=rngs)
 
     def __call__(self, x):
-        return self.fc2(jax.nn.gelu(self.fc1(x), approximate=False))
+        return self.fc2(gelu(self.fc1(x)))
 
 
 class SwiGLU(nnx.Module):
@@ -323,6 +338,28 @@ class DinoV2(nnx.Module):
             registers=x[:, 1:r],
             intermediates=tuple(kept[blocks.index(i)] for i in intermediate),
         )
+
+
+# XLA CPU options for a jit that runs the backbone (measured on ViT-S/14, benchmarks/backbone.py):
+# - the YNNPACK fusion of the attention (dot, max, exp, dot in one library call) runs slower than
+#   XLA's own batched matmuls and loops here, so it is switched off;
+# - the NaN-propagating max that XLA emits by default costs 3x a plain max over the logits rows;
+#   a NaN logit still makes its row NaN through ``logits - max``.
+CPU_COMPILER_OPTIONS = {
+    "xla_cpu_experimental_ynn_fusion_type": "",
+    "xla_cpu_enable_fast_min_max": True,
+}
+
+
+def compiler_options(backend: str | None = None) -> dict | None:
+    """Options for ``jax.jit(..., compiler_options=...)`` of a function that runs the backbone.
+
+    :data:`CPU_COMPILER_OPTIONS` when ``backend`` (default: JAX's default backend) is the CPU,
+    else None. The featurizers and the engine pass them to their own jits; pass them to yours
+    when you jit :func:`apply` yourself. They change speed only, not the numbers.
+    """
+    backend = jax.default_backend() if backend is None else backend
+    return dict(CPU_COMPILER_OPTIONS) if backend == "cpu" else None
 
 
 def check_input(cfg: DinoV2Config, shape: tuple, stride: int) -> tuple[int, int]:

@@ -82,9 +82,15 @@ class Featurizer(abc.ABC):
             "grid": [int(h), int(w)],
         }
 
+    @property
+    def compiler_options(self) -> dict | None:
+        """XLA options for jits that run :meth:`apply` (None: XLA's defaults). The featurizer's
+        own jits and the engine's use them; pass them to yours, ``jax.jit(f, compiler_options=...)``."""
+        return None
+
     @functools.cached_property
     def _jit_apply(self):
-        return jax.jit(self.apply)
+        return jax.jit(self.apply, compiler_options=self.compiler_options)
 
     def __call__(self, crops: Float[Array, "B S S 3"]) -> Descriptors:
         """Jit-compiled :meth:`apply` on this featurizer's parameters."""
@@ -105,7 +111,7 @@ class Featurizer(abc.ABC):
 
     @functools.cached_property
     def _jit_describe(self):
-        return jax.jit(self.describe_apply)
+        return jax.jit(self.describe_apply, compiler_options=self.compiler_options)
 
     def describe(
         self,

@@ -57,6 +57,11 @@ class DinoV2Featurizer(Featurizer):
         # Cast once here so every call does not re-cast (casting again inside apply is a no-op).
         self.params = params if self.dtype == jnp.float32 else dinov2.cast_params(params, self.dtype)
 
+    @property
+    def compiler_options(self) -> dict | None:
+        """:func:`vimex_jax.backbone.dinov2.compiler_options` (faster attention on the CPU)."""
+        return dinov2.compiler_options()
+
     def apply(self, params: Any, crops: Float[Array, "B S S 3"]) -> Descriptors:
         """Descriptors of [0, 1] RGB crops (B, S, S, 3): ImageNet normalisation, DINOv2, L2.
 

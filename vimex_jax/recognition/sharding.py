@@ -42,16 +42,21 @@ class HostDescriptors(NamedTuple):
     valid: Bool[np.ndarray, " B"]
 
 
-@functools.partial(jax.jit, static_argnums=0)
 def _describe(featurizer: Featurizer, params, images, masks):
     """Section 4 crop then descriptors, for a batch; the function ``Featurizer.describe`` jits.
 
-    Jitted once at module level with the featurizer static, so every describer of the same
+    Jitted with the featurizer static (:func:`_jitted_describe`), so every describer of the same
     featurizer shares compiled code; the output follows the inputs' batch sharding.
     """
     out, transforms = featurizer.describe_apply(params, images, masks)
     b, h, w, d = out.spatial.shape
     return out.glb.astype(jnp.float32), out.spatial.reshape(b, h * w, d).astype(jnp.float32), transforms.valid
+
+
+@functools.cache
+def _jitted_describe(options: tuple):
+    """:func:`_describe` jitted with the featurizer static, one jit per set of compiler options."""
+    return jax.jit(_describe, static_argnums=0, compiler_options=dict(options) or None)
 
 
 class ShardedDescriber:
@@ -90,7 +95,8 @@ class ShardedDescriber:
             masks = np.concatenate([masks, np.zeros((pad,) + masks.shape[1:], bool)])
         images = jax.device_put(images, self.batch_sharding)
         masks = jax.device_put(masks, self.batch_sharding)
-        glb, spatial, valid = _describe(self.featurizer, self.params, images, masks)
+        options = tuple(sorted((self.featurizer.compiler_options or {}).items()))
+        glb, spatial, valid = _jitted_describe(options)(self.featurizer, self.params, images, masks)
         return HostDescriptors(np.asarray(glb)[:b], np.asarray(spatial)[:b], np.asarray(valid)[:b])
 
 
