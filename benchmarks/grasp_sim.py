@@ -117,7 +117,10 @@ def main(argv=None) -> int:
 
     grasp = GraspConfig(num_particles=config.particles, top_k=min(16, config.particles))
     try:
-        grasp = dataclasses.replace(grasp, **{k: float(v) for k, v in (o.split("=", 1) for o in args.grasp)})
+        pairs = [o.split("=", 1) for o in args.grasp]
+        grasp = dataclasses.replace(grasp, **{k: type(getattr(grasp, k))(float(v)) for k, v in pairs})
+    except AttributeError as err:
+        ap.error(f"--grasp names a field GraspConfig does not have ({err})")
     except (ValueError, TypeError) as err:
         ap.error(f"--grasp takes FIELD=VALUE with a GraspConfig number field ({err})")
     engine = Engine(described.task, featurizer, demo.engine_config(featurizer, config, len(instances), grasp=grasp))

@@ -313,14 +313,18 @@ MEMORY_METADATA_DIM = 1 + 4 * len(ANTIPODAL_EDGES)
 SIM_PROPOSER_SETTINGS = dict(min_height=0.003, colour_edge=2.0, depth_jump=0.05, merge_distance=0.01)
 
 
-def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: int = 2, max_memory: int = 512,
-                  **overrides):
-    """The :class:`~vimex_jax.engine.EngineConfig` the demo and the grasp benchmark run."""
+def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: int | None = None,
+                  max_memory: int = 512, **overrides):
+    """The :class:`~vimex_jax.engine.EngineConfig` the demo and the grasp benchmark run.
+
+    ``max_parts`` defaults to the most parts :func:`build_task` annotates on one instance."""
     from vimex_jax.engine import EngineConfig
     from vimex_jax.geometry.voxels import VoxelConfig
     from vimex_jax.grasp import GraspConfig
     from vimex_jax.proposals import DepthProposerConfig
 
+    if max_parts is None:
+        max_parts = max(len(benchmark_parts(n)) for n in config.instances)
     kw = dict(image_size=config.image_size, max_proposals=config.max_proposals, max_objects=num_objects,
               proposer=DepthProposerConfig(max_proposals=config.max_proposals, **SIM_PROPOSER_SETTINGS),
               max_positives=positives_per_object(config), max_user_negatives=1, max_excluded=1, max_parts=max_parts,
