@@ -136,7 +136,7 @@ def bench_one(name: str, args) -> list[dict]:
     # The proposer gets the half of the scene key the Engine gives it, so the slots match.
     f_prop = jax.jit(lambda r, d, k: eng_mod.stage_proposals(cfg, r, d, intr_c, jax.random.split(k)[0]))
     points, props = f_prop(rgb, depth, key)
-    f_desc = jax.jit(lambda p, r, pr: eng_mod.stage_describe(cfg, p, r, pr))
+    f_desc = jax.jit(lambda p, r, pr: eng_mod.stage_describe(cfg, p, r, pr), compiler_options=featurizer.compiler_options)
     glb, spatial, crop_t, valid = f_desc(params, rgb, props)
     f_rec = jax.jit(lambda a, g, s, v: eng_mod.stage_recognise(cfg, a, g, s, v))
     rec, assigned = f_rec(arrays, glb, spatial, valid)

@@ -324,7 +324,7 @@ def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: i
     from vimex_jax.proposals import DepthProposerConfig
 
     if max_parts is None:
-        max_parts = max(len(benchmark_parts(n)) for n in config.instances)
+        max_parts = max((len(benchmark_parts(n)) for n in config.instances), default=1)
     kw = dict(image_size=config.image_size, max_proposals=config.max_proposals, max_objects=num_objects,
               proposer=DepthProposerConfig(max_proposals=config.max_proposals, **SIM_PROPOSER_SETTINGS),
               max_positives=positives_per_object(config), max_user_negatives=1, max_excluded=1, max_parts=max_parts,

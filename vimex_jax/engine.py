@@ -483,8 +483,9 @@ def stage_describe(config: EngineConfig, params, rgb, proposals: Proposals):
         desc = config.featurizer.apply(params, crop[None])
         return desc.glb[0].astype(jnp.float32), desc.spatial[0].astype(jnp.float32), crop_t
 
-    # One crop at a time (lax.map): a scene fills a few of the slots, and the featurizer's cost
-    # per crop is the same batched or not on a CPU.
+    # One crop at a time (lax.map): a scene fills a few of the slots and empty ones are skipped.
+    # On a CPU a crop costs about as much alone as in a batch (DINOv2: 10-15 % more alone, less
+    # than running the empty slots would).
     glb, spatial, crop_t = jax.lax.map(lambda i: _only_where(proposals.valid[i], describe, i),
                                        jnp.arange(proposals.valid.shape[0]))
     return glb, spatial, crop_t, proposals.valid & crop_t.valid
