@@ -3,8 +3,9 @@
 Random weights (a transformers ``Dinov2Model`` converted with our converter, so both run the same
 numbers), the same batch, torch.set_num_threads = CPU count (XLA uses all cores too), runs
 interleaved, median of ``--repeats``. Ours is jitted with ``dinov2.compiler_options()``, as the
-featurizer and the engine jit it; on the CPU it is also timed with XLA's default options. Also our bf16 mode and, when importable, the classical
-featurizer. Prints a Markdown table and writes JSON.
+featurizer and the engine jit it; on the CPU it is also timed with XLA's default options. Also
+our bf16 mode and, when importable, the classical featurizer. Prints a Markdown table and
+writes JSON.
 
     python benchmarks/backbone.py                       # ViT-S/14 and ViT-B/14 at 224, batch 8
     python benchmarks/backbone.py --variants dinov2_vits14 --repeats 3 --batch 4

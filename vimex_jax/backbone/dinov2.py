@@ -356,7 +356,8 @@ def compiler_options(backend: str | None = None) -> dict | None:
 
     :data:`CPU_COMPILER_OPTIONS` when ``backend`` (default: JAX's default backend) is the CPU,
     else None. The featurizers and the engine pass them to their own jits; pass them to yours
-    when you jit :func:`apply` yourself. They change speed only, not the numbers.
+    when you jit :func:`apply` yourself. They change speed, not the results: a NaN input still
+    gives NaN descriptors (the plain max only drops NaN propagation through the max itself).
     """
     backend = jax.default_backend() if backend is None else backend
     return dict(CPU_COMPILER_OPTIONS) if backend == "cpu" else None
