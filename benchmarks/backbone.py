@@ -73,6 +73,7 @@ def main() -> int:
     x_jax = jnp.asarray(crops)
     x_torch = torch.from_numpy(np.ascontiguousarray(crops.transpose(0, 3, 1, 2)))
 
+    options = dinov2.compiler_options()  # what the featurizer and the engine jit with
     rows, results = [], []
     for variant in args.variants:
         ref_cfg = dinov2.config_for(variant)
@@ -89,7 +90,6 @@ def main() -> int:
         sd = {k: v.detach().numpy() for k, v in hf.state_dict().items()}
         cfg, params = convert.convert_state_dict(sd, variant)
         fns = {}
-        options = dinov2.compiler_options()  # what the featurizer and the engine jit with
         f32 = jax.jit(lambda p, x, cfg=cfg: dinov2.apply(cfg, p, x), compiler_options=options)
         fns["jax fp32"] = lambda f=f32: f(params, x_jax)
         if options:

@@ -6,8 +6,9 @@ What it is good for, honestly (README-ready):
     soft 4×4×4 RGB histogram), by the orientations of its intensity gradients (a SIFT-like
     2×2-cell × 8-orientation histogram, Gaussian weighted and L2-Hys normalised, after Lowe
     2004) and by the local thickness of the object's silhouette there (a granulometry: which
-    of five square openings of the mask keep each pixel, after Matheron 1975). It needs no weights and runs anywhere JAX runs, on the same patch grid and API as
-    DINOv2, so every command works on a fresh machine. It recognises a *particular object* seen
+    of five square openings of the mask keep each pixel, after Matheron 1975). It needs no
+    weights and runs anywhere JAX runs, on the same patch grid and API as DINOv2, so every
+    command works on a fresh machine. It recognises a *particular object* seen
     again from a similar viewpoint (instance-level recognition) and separates parts that differ
     in colour or texture, such as the red handle on a white mug, or in thickness, such as a thin
     handle on a thick body whatever their colours. It knows nothing about
