@@ -23,11 +23,14 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
     python benchmarks/grasp_sim.py                 # 48 cases at 640x480
     python benchmarks/grasp_sim.py --quick         # first instances only, 2 poses
     python benchmarks/grasp_sim.py --out /tmp/g    # pictures elsewhere
+    python benchmarks/grasp_sim.py --grasp mass_weight=6 --classical weight_thickness=2
+                                                   # one config against the defaults
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -88,10 +91,40 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=os.path.join(RESULTS, "grasp_sim"), help="folder for the per-scene pictures")
     ap.add_argument("--grasp", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a GraspConfig number, e.g. --grasp mass_weight=4 (repeatable)")
+    ap.add_argument("--classical", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a ClassicalConfig weight of the featurizer, e.g. --classical "
+                         "weight_thickness=2 (repeatable)")
     ap.add_argument("--name", default="grasp_sim", help="results file stem (default grasp_sim)")
     args = ap.parse_args(argv)
     if args.keys < 1:
         ap.error("--keys must be at least 1")
+    if args.particles < 1:
+        ap.error("--particles must be at least 1")
+
+    # The overrides first, so a mistyped one fails before anything is built.
+    from vimex_jax.errors import InputError
+    from vimex_jax.features.classical import ClassicalConfig, ClassicalFeaturizer
+    from vimex_jax.grasp import GraspConfig
+
+    def overridden(base, options, flag):
+        """``base`` with ``--flag FIELD=VALUE`` numbers replaced, each cast to the field's type."""
+        try:
+            pairs = [o.split("=", 1) for o in options]
+            return dataclasses.replace(base, **{k: type(getattr(base, k))(float(v)) for k, v in pairs})
+        except InputError as err:  # a value the config refuses
+            ap.error(f"{flag}: {err}")
+        except AttributeError as err:
+            ap.error(f"{flag} names a field {type(base).__name__} does not have ({err})")
+        except (ValueError, TypeError) as err:
+            ap.error(f"{flag} takes FIELD=VALUE with a {type(base).__name__} number field ({err})")
+
+    grasp = overridden(GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)), args.grasp, "--grasp")
+    featurizer = None
+    if args.classical:
+        try:
+            featurizer = ClassicalFeaturizer(overridden(ClassicalConfig(), args.classical, "--classical"))
+        except InputError as err:
+            ap.error(f"--classical: {err}")
 
     from tqdm import tqdm
 
@@ -107,22 +140,11 @@ def main(argv=None) -> int:
                              particles=args.particles, max_proposals=4, seed=args.seed,
                              category_positives=not args.single_instance_positives)
     intrinsics = config.intrinsics.to_camera()
-    featurizer = make_featurizer("classical")
+    if featurizer is None:
+        featurizer = make_featurizer("classical")
     t0 = time.perf_counter()
     described = demo.build_task(featurizer, config)
     t_describe = time.perf_counter() - t0
-    import dataclasses
-
-    from vimex_jax.grasp import GraspConfig
-
-    grasp = GraspConfig(num_particles=config.particles, top_k=min(16, config.particles))
-    try:
-        pairs = [o.split("=", 1) for o in args.grasp]
-        grasp = dataclasses.replace(grasp, **{k: type(getattr(grasp, k))(float(v)) for k, v in pairs})
-    except AttributeError as err:
-        ap.error(f"--grasp names a field GraspConfig does not have ({err})")
-    except (ValueError, TypeError) as err:
-        ap.error(f"--grasp takes FIELD=VALUE with a GraspConfig number field ({err})")
     engine = Engine(described.task, featurizer, demo.engine_config(featurizer, config, len(instances), grasp=grasp))
 
     os.makedirs(args.out, exist_ok=True)
@@ -213,7 +235,7 @@ def main(argv=None) -> int:
     with open(md_path, "w") as f:
         f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n" + table + "\n")
     path = write_json(args.name, {
-        "config": {"grasp_overrides": args.grasp, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "seed": args.seed, "keys": args.keys,
+        "config": {"grasp_overrides": args.grasp, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "seed": args.seed, "keys": args.keys,
                    "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
         "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
         "mean_rates_over_keys": {"first_instance": mean_rates[0], "second_instance": mean_rates[1] if n2 else None,

@@ -3,6 +3,7 @@
 import contextlib
 import io
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -122,3 +123,21 @@ def test_bench_lists_and_refuses_unknown_names(capsys, tmp_path, monkeypatch):
     monkeypatch.setenv("VIMEX_BENCHMARKS", str(tmp_path / "gone"))
     assert main(["bench", "--list"]) == 2
     assert "VIMEX_BENCHMARKS" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag, option, message", [
+    ("--classical", "no_such=1", "--classical names a field ClassicalConfig does not have"),
+    ("--classical", "weight_lab=heavy", "--classical takes FIELD=VALUE with a ClassicalConfig number field"),
+    ("--grasp", "mass_weight", "--grasp takes FIELD=VALUE with a GraspConfig number field"),
+    ("--grasp", "mass_weight=-1", "--grasp: GraspConfig.mass_weight must be >= 0, got -1.0"),
+    ("--classical", "clip=3", "--classical: classical featurizer: clip must be in (0, 1], got 3.0"),
+])
+def test_grasp_benchmark_names_a_bad_override(flag, option, message):
+    """The overrides are read before anything is built, so a mistyped one fails in seconds."""
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parent.parent / "benchmarks" / "grasp_sim.py"
+    done = subprocess.run([sys.executable, str(script), flag, option], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert message in done.stderr.strip().splitlines()[-1]
