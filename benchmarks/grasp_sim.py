@@ -25,6 +25,7 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
     python benchmarks/grasp_sim.py --out /tmp/g    # pictures elsewhere
     python benchmarks/grasp_sim.py --grasp mass_weight=6 --classical weight_thickness=2
                                                    # one config against the defaults
+    python benchmarks/grasp_sim.py --voxels 48 --memory 2048   # finer grids, more records
 """
 
 from __future__ import annotations
@@ -84,6 +85,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-second-instance", action="store_true", help="skip the second instances")
     ap.add_argument("--particles", type=int, default=4096,
                     help="grasp particles per detection, shared by its parts (default 4096)")
+    ap.add_argument("--voxels", type=int, default=32, help="voxels per side of each object's grid (default 32)")
+    ap.add_argument("--memory", type=int, default=512, help="memory records per object (default 512)")
     ap.add_argument("--seed", type=int, default=0, help="benchmark and exemplar seed (default 0)")
     ap.add_argument("--keys", type=int, default=1,
                     help="run the engine on every scene with this many PRNG keys and also report the "
@@ -100,6 +103,8 @@ def main(argv=None) -> int:
         ap.error("--keys must be at least 1")
     if args.particles < 1:
         ap.error("--particles must be at least 1")
+    if args.voxels < 2 or args.memory < 1:
+        ap.error("--voxels must be at least 2 and --memory at least 1")
 
     # The overrides first, so a mistyped one fails before anything is built.
     from vimex_jax.errors import InputError
@@ -138,14 +143,16 @@ def main(argv=None) -> int:
     instances = tuple(names[0] for names in CATALOG.values())
     config = demo.DemoConfig(instances=instances, negative_instances=(), backgrounds=24,
                              particles=args.particles, max_proposals=4, seed=args.seed,
+                             voxels=(args.voxels,) * 3,
                              category_positives=not args.single_instance_positives)
     intrinsics = config.intrinsics.to_camera()
     if featurizer is None:
         featurizer = make_featurizer("classical")
     t0 = time.perf_counter()
-    described = demo.build_task(featurizer, config)
+    described = demo.build_task(featurizer, config, max_memory=args.memory)
     t_describe = time.perf_counter() - t0
-    engine = Engine(described.task, featurizer, demo.engine_config(featurizer, config, len(instances), grasp=grasp))
+    engine = Engine(described.task, featurizer, demo.engine_config(featurizer, config, len(instances), max_memory=args.memory,
+                                                                          grasp=grasp))
 
     os.makedirs(args.out, exist_ok=True)
     rows, cases_doc, infer_times = [], [], []
@@ -235,7 +242,7 @@ def main(argv=None) -> int:
     with open(md_path, "w") as f:
         f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n" + table + "\n")
     path = write_json(args.name, {
-        "config": {"grasp_overrides": args.grasp, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "seed": args.seed, "keys": args.keys,
+        "config": {"grasp_overrides": args.grasp, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys,
                    "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
         "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
         "mean_rates_over_keys": {"first_instance": mean_rates[0], "second_instance": mean_rates[1] if n2 else None,
