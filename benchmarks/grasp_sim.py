@@ -124,18 +124,15 @@ def main(argv=None) -> int:
             ap.error(f"{flag} takes FIELD=VALUE with a {type(base).__name__} number field ({err})")
 
     grasp = overridden(GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)), args.grasp, "--grasp")
-    featurizer = None
-    if args.classical:
-        try:
-            featurizer = ClassicalFeaturizer(overridden(ClassicalConfig(), args.classical, "--classical"))
-        except InputError as err:
-            ap.error(f"--classical: {err}")
+    try:  # without overrides, the default classical featurizer
+        featurizer = ClassicalFeaturizer(overridden(ClassicalConfig(), args.classical, "--classical"))
+    except InputError as err:
+        ap.error(f"--classical: {err}")
 
     from tqdm import tqdm
 
     from vimex_jax import demo, visualize
     from vimex_jax.engine import Engine
-    from vimex_jax.features.registry import make_featurizer
     from vimex_jax.sim import CATALOG, GraspEvaluator, benchmark_scenes
 
     poses = args.poses or (2 if args.quick else 4)
@@ -146,13 +143,11 @@ def main(argv=None) -> int:
                              voxels=(args.voxels,) * 3,
                              category_positives=not args.single_instance_positives)
     intrinsics = config.intrinsics.to_camera()
-    if featurizer is None:
-        featurizer = make_featurizer("classical")
     t0 = time.perf_counter()
     described = demo.build_task(featurizer, config, max_memory=args.memory)
     t_describe = time.perf_counter() - t0
-    engine = Engine(described.task, featurizer, demo.engine_config(featurizer, config, len(instances), max_memory=args.memory,
-                                                                          grasp=grasp))
+    engine_config = demo.engine_config(featurizer, config, len(instances), max_memory=args.memory, grasp=grasp)
+    engine = Engine(described.task, featurizer, engine_config)
 
     os.makedirs(args.out, exist_ok=True)
     rows, cases_doc, infer_times = [], [], []
