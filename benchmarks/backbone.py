@@ -15,6 +15,7 @@ writes JSON.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -90,14 +91,17 @@ def main() -> int:
         sd = {k: v.detach().numpy() for k, v in hf.state_dict().items()}
         cfg, params = convert.convert_state_dict(sd, variant)
         fns = {}
-        f32 = jax.jit(lambda p, x, cfg=cfg: dinov2.apply(cfg, p, x), compiler_options=options)
+        def forward(p, x, cfg=cfg, dtype=jnp.float32):
+            return dinov2.apply(cfg, p, x, dtype=dtype)
+
+        f32 = jax.jit(forward, compiler_options=options)
         fns["jax fp32"] = lambda f=f32: f(params, x_jax)
         if options:
-            plain = jax.jit(lambda p, x, cfg=cfg: dinov2.apply(cfg, p, x))
+            plain = jax.jit(forward)
             fns["jax fp32, XLA default options"] = lambda f=plain: f(params, x_jax)
         if not args.no_bf16:
             p16 = dinov2.cast_params(params, jnp.bfloat16)
-            b16 = jax.jit(lambda p, x, cfg=cfg: dinov2.apply(cfg, p, x, dtype=jnp.bfloat16), compiler_options=options)
+            b16 = jax.jit(functools.partial(forward, dtype=jnp.bfloat16), compiler_options=options)
             fns["jax bf16"] = lambda f=b16: f(p16, x_jax)
 
         def torch_run(m=hf):

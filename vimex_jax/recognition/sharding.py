@@ -76,6 +76,7 @@ class ShardedDescriber:
         self.batch_sharding = NamedSharding(self.mesh, PartitionSpec(BATCH_AXIS))
         replicated = NamedSharding(self.mesh, PartitionSpec())
         self.params = jax.device_put(featurizer.params, replicated)
+        self._describe = _jitted_describe(tuple(sorted((featurizer.compiler_options or {}).items())))
 
     @property
     def num_devices(self) -> int:
@@ -95,8 +96,7 @@ class ShardedDescriber:
             masks = np.concatenate([masks, np.zeros((pad,) + masks.shape[1:], bool)])
         images = jax.device_put(images, self.batch_sharding)
         masks = jax.device_put(masks, self.batch_sharding)
-        options = tuple(sorted((self.featurizer.compiler_options or {}).items()))
-        glb, spatial, valid = _jitted_describe(options)(self.featurizer, self.params, images, masks)
+        glb, spatial, valid = self._describe(self.featurizer, self.params, images, masks)
         return HostDescriptors(np.asarray(glb)[:b], np.asarray(spatial)[:b], np.asarray(valid)[:b])
 
 
