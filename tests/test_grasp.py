@@ -320,14 +320,22 @@ def _finite_first(samples, logw, k):
 
 
 @pytest.mark.parametrize("aff", [VISIBLE_GRASP, OCCLUDED_GRASP], ids=["visible", "occluded"])
-def test_vmapped_weighting_equals_a_loop_and_eager(field, table, aff):
+def test_vmapped_weighting_equals_a_loop(field, table, aff):
     ctx = _context(table, CFG_SMALL)
     samples = _draw(aff, field, ctx, jax.random.key(4), 32)
     batched = np.asarray(_weigh(aff, field, ctx, samples))
     assert np.isfinite(batched).sum() >= 2 and np.isinf(batched).sum() >= 2
     looped = [float(_ONE[aff](field, ctx, jax.tree.map(lambda a, i=i: a[i], samples))) for i in range(32)]
     np.testing.assert_allclose(batched, looped, rtol=1e-5)
-    # Eager (op by op) equals compiled, on the best particle.
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("aff", [VISIBLE_GRASP, OCCLUDED_GRASP], ids=["visible", "occluded"])
+def test_eager_weighting_equals_compiled(field, table, aff):
+    """Op by op (no jit) equals compiled, on the best particle (eager costs 4-8 s per routine)."""
+    ctx = _context(table, CFG_SMALL)
+    samples = _draw(aff, field, ctx, jax.random.key(4), 32)
+    batched = np.asarray(_weigh(aff, field, ctx, samples))
     with jax.disable_jit():
         for particle in _finite_first(samples, batched, 1):
             eager = float(aff.log_density(field, ctx, particle))
