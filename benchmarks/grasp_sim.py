@@ -26,6 +26,14 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
     python benchmarks/grasp_sim.py --grasp mass_weight=6 --classical weight_thickness=2
                                                    # one config against the defaults
     python benchmarks/grasp_sim.py --voxels 48 --memory 2048   # finer grids, more records
+    python benchmarks/grasp_sim.py --ceilings      # what better ranking could reach
+
+``--ceilings`` asks where the misses come from. For the first key it judges every particle with a
+finite weight, heaviest first, and reports three rates besides the real one:
+  - known geometry: the heaviest particle that is antipodal and collision-free, as if the weights
+    knew the hidden side of the object;
+  - known part: the heaviest particle on the asked part, as if the part field were exact;
+  - any particle: some particle succeeds (the particle set's own limit).
 """
 
 from __future__ import annotations
@@ -57,6 +65,26 @@ def first_failure(recognised: bool, found: bool, antipodal: bool, collision_free
     if not on_part:
         return "off part"
     return ""
+
+
+def ceiling_verdicts(referee, det, case) -> dict:
+    """Success of the heaviest particle that the referee finds geometrically sound, of the heaviest
+    on the asked part, and of any particle (``--ceilings``); all False without a detection."""
+    out = dict(known_geometry=False, known_part=False, any_particle=False)
+    g = det.grasps.get(case.part_name) if det is not None else None
+    if g is None:
+        return out
+    finite = np.flatnonzero(np.isfinite(g.log_weight))
+    if len(finite) == 0:
+        return out
+    order = finite[np.argsort(-g.log_weight[finite], kind="stable")]
+    e = referee.evaluate(g.pose[order], np.clip(g.width[order], 1e-4, referee.gripper.max_opening),
+                         case.target_object, case.part_name)
+    sound = e.antipodal & e.collision_free
+    out["known_geometry"] = bool(sound.any() and e.success[np.argmax(sound)])
+    out["known_part"] = bool(e.on_part.any() and e.success[np.argmax(e.on_part)])
+    out["any_particle"] = bool(e.success.any())
+    return out
 
 
 def scene_picture(case, det, intrinsics, top: int = 3):
@@ -91,11 +119,14 @@ def main(argv=None) -> int:
     ap.add_argument("--keys", type=int, default=1,
                     help="run the engine on every scene with this many PRNG keys and also report the "
                          "mean success over them (the best particle varies with the key; default 1)")
+    ap.add_argument("--ceilings", action="store_true",
+                    help="also judge every particle of the first key and report the success of better "
+                         "rankings: known geometry, known part, any particle (module docstring)")
     ap.add_argument("--out", default=os.path.join(RESULTS, "grasp_sim"), help="folder for the per-scene pictures")
     ap.add_argument("--grasp", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a GraspConfig number, e.g. --grasp mass_weight=4 (repeatable)")
     ap.add_argument("--classical", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a ClassicalConfig weight of the featurizer, e.g. --classical "
+                    help="override a ClassicalConfig number of the featurizer, e.g. --classical "
                          "weight_thickness=2 (repeatable)")
     ap.add_argument("--name", default="grasp_sim", help="results file stem (default grasp_sim)")
     args = ap.parse_args(argv)
@@ -179,6 +210,7 @@ def main(argv=None) -> int:
 
         judged = [judge(*run) for run in runs]
         det, best, verdict = judged[0]
+        ceilings = ceiling_verdicts(referee, det, case) if args.ceilings else {}
         over_keys = float(np.mean([v["success"] for _, _, v in judged]))
         result = runs[0][0]
         labels = [d.object for d in result]
@@ -192,7 +224,7 @@ def main(argv=None) -> int:
         cases_doc.append({"category": case.category, "instance": case.instance, "second_instance": second_inst,
                           "pose": case.pose_index, "part": case.part_name, "recognised": det is not None,
                           "detections": labels, "exact": bool(det.exact) if det is not None else None,
-                          **verdict, "failure": failure or None, "success_over_keys": over_keys,
+                          **verdict, **ceilings, "failure": failure or None, "success_over_keys": over_keys,
                           "best_grasp": None if not best else {"pose": np.asarray(best[0].pose).tolist(),
                                                                "width": float(best[0].width),
                                                                "routine": best[0].routine,
@@ -225,19 +257,31 @@ def main(argv=None) -> int:
         ["second instance", n2, pct(second_rate, n2)] + ([pct(mean_rates[1], n2)] if args.keys > 1 else []),
         ["all", n, pct(all_rate)] + ([pct(mean_all)] if args.keys > 1 else []),
     ])
+    ceiling_table = ""
+    if args.ceilings:
+        sets = [("first instance (annotated)", [c for c in cases_doc if not c["second_instance"]]),
+                ("second instance", [c for c in cases_doc if c["second_instance"]]), ("all", cases_doc)]
+        ceiling_table = markdown_table(
+            ["set (first key)", "best grasp", "known geometry", "known part", "any particle"],
+            [[name, *(pct(rate(sel, k)[0], bool(sel)) for k in ("success", "known_geometry", "known_part", "any_particle"))]
+             for name, sel in sets])
     med = float(np.median(infer_times[1:])) if len(infer_times) > 1 else float("nan")
     print(table)
     print()
     print(summary)
     print()
+    if ceiling_table:
+        print(ceiling_table)
+        print()
     print("failures by first failing stage: " + (", ".join(f"{k} {v}" for k, v in sorted(causes.items())) or "none"))
     print(f"describe {t_describe:.1f} s; engine per scene: first (compile) {infer_times[0]:.1f} s, then median {med:.2f} s")
     print(f"pictures in {args.out}")
     md_path = os.path.join(RESULTS, f"{args.name}.md")
     with open(md_path, "w") as f:
-        f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n" + table + "\n")
+        f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n"
+                + (ceiling_table + "\n\n" if ceiling_table else "") + table + "\n")
     path = write_json(args.name, {
-        "config": {"grasp_overrides": args.grasp, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys,
+        "config": {"grasp_overrides": args.grasp, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings,
                    "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
         "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
         "mean_rates_over_keys": {"first_instance": mean_rates[0], "second_instance": mean_rates[1] if n2 else None,

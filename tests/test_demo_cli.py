@@ -141,3 +141,47 @@ def test_grasp_benchmark_names_a_bad_override(flag, option, message):
     done = subprocess.run([sys.executable, str(script), flag, option], capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
     assert message in done.stderr.strip().splitlines()[-1]
+
+
+def test_grasp_benchmark_ceilings_take_the_heaviest_particle_of_each_kind():
+    """``--ceilings``: with the referee's verdicts per particle, known geometry is the success of
+    the heaviest antipodal and collision-free particle, known part that of the heaviest on-part
+    one, any particle whether one succeeds; -inf particles are never judged."""
+    import importlib.util
+    from types import SimpleNamespace
+
+    spec = importlib.util.spec_from_file_location("grasp_sim", Path(__file__).resolve().parent.parent / "benchmarks" / "grasp_sim.py")
+    grasp_sim = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(grasp_sim)
+
+    # Particle i carries i in its pose; the verdicts are per particle, whatever the order asked.
+    antipodal = np.array([1, 1, 0, 1, 1], bool)
+    free = np.array([0, 1, 1, 1, 1], bool)
+    on_part = np.array([1, 0, 1, 1, 1], bool)
+    log_weight = np.array([-1.0, -2.0, -0.5, -3.0, -np.inf])  # heaviest first: 2, 0, 1, 3; 4 never
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, 0, 3] = np.arange(5)
+    asked = []
+
+    def evaluate(p, w, target_object, target_part):
+        i = p[:, 0, 3].astype(int)
+        asked.append(i.tolist())
+        ok = antipodal[i] & free[i] & on_part[i]
+        return SimpleNamespace(antipodal=antipodal[i], collision_free=free[i], on_part=on_part[i], success=ok)
+
+    referee = SimpleNamespace(evaluate=evaluate, gripper=SimpleNamespace(max_opening=0.08))
+    case = SimpleNamespace(part_name="handle", target_object=0)
+    grasps = SimpleNamespace(pose=poses, width=np.full(5, 0.03), log_weight=log_weight)
+    det = SimpleNamespace(grasps={"handle": grasps})
+    got = grasp_sim.ceiling_verdicts(referee, det, case)
+    assert asked == [[2, 0, 1, 3]]
+    # Heaviest sound particle: 1 (off part, fails); heaviest on part: 2 (not antipodal, fails);
+    # 3 succeeds.
+    assert got == dict(known_geometry=False, known_part=False, any_particle=True)
+    on_part[1] = True  # now the heaviest sound particle succeeds
+    assert grasp_sim.ceiling_verdicts(referee, det, case)["known_geometry"] is True
+    antipodal[2] = free[2] = True  # and the heaviest on-part one
+    assert grasp_sim.ceiling_verdicts(referee, det, case)["known_part"] is True
+    assert grasp_sim.ceiling_verdicts(referee, None, case) == dict(known_geometry=False, known_part=False, any_particle=False)
+    grasps.log_weight = np.full(5, -np.inf)
+    assert grasp_sim.ceiling_verdicts(referee, det, case) == dict(known_geometry=False, known_part=False, any_particle=False)
