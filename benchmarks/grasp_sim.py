@@ -67,6 +67,11 @@ def first_failure(recognised: bool, found: bool, antipodal: bool, collision_free
     return ""
 
 
+def judged_widths(referee, widths) -> np.ndarray:
+    """Openings as the referee takes them: within (0, max_opening]."""
+    return np.clip(np.asarray(widths, np.float64), 1e-4, referee.gripper.max_opening)
+
+
 def ceiling_verdicts(referee, det, case) -> dict:
     """Success of the heaviest particle that the referee finds geometrically sound, of the heaviest
     on the asked part, and of any particle (``--ceilings``); all False without a detection."""
@@ -78,7 +83,7 @@ def ceiling_verdicts(referee, det, case) -> dict:
     if len(finite) == 0:
         return out
     order = finite[np.argsort(-g.log_weight[finite], kind="stable")]
-    e = referee.evaluate(g.pose[order], np.clip(g.width[order], 1e-4, referee.gripper.max_opening),
+    e = referee.evaluate(g.pose[order], judged_widths(referee, g.width[order]),
                          case.target_object, case.part_name)
     sound = e.antipodal & e.collision_free
     out["known_geometry"] = bool(sound.any() and e.success[np.argmax(sound)])
@@ -203,7 +208,7 @@ def main(argv=None) -> int:
             verdict = dict(antipodal=False, collision_free=False, on_part=False, success=False)
             if best:
                 g = best[0]
-                e = referee.evaluate(np.asarray(g.pose)[None], np.asarray([np.clip(g.width, 1e-4, referee.gripper.max_opening)]),
+                e = referee.evaluate(np.asarray(g.pose)[None], judged_widths(referee, [g.width]),
                                      case.target_object, case.part_name)
                 verdict = {k: bool(getattr(e, k)[0]) for k in verdict}
             return det, best, verdict
@@ -235,10 +240,12 @@ def main(argv=None) -> int:
         n = len(sel)
         return (sum(c[field] for c in sel) / n if n else float("nan")), n
 
-    first_rate, n1 = rate([c for c in cases_doc if not c["second_instance"]])
-    second_rate, n2 = rate([c for c in cases_doc if c["second_instance"]])
+    first_cases = [c for c in cases_doc if not c["second_instance"]]
+    second_cases = [c for c in cases_doc if c["second_instance"]]
+    first_rate, n1 = rate(first_cases)
+    second_rate, n2 = rate(second_cases)
     all_rate, n = rate(cases_doc)
-    mean_rates = [rate([c for c in cases_doc if c["second_instance"] == s], "success_over_keys")[0] for s in (False, True)]
+    mean_rates = [rate(sel, "success_over_keys")[0] for sel in (first_cases, second_cases)]
     mean_all = rate(cases_doc, "success_over_keys")[0]
     causes = {}
     for c in cases_doc:
@@ -259,8 +266,7 @@ def main(argv=None) -> int:
     ])
     ceiling_table = ""
     if args.ceilings:
-        sets = [("first instance (annotated)", [c for c in cases_doc if not c["second_instance"]]),
-                ("second instance", [c for c in cases_doc if c["second_instance"]]), ("all", cases_doc)]
+        sets = [("first instance (annotated)", first_cases), ("second instance", second_cases), ("all", cases_doc)]
         ceiling_table = markdown_table(
             ["set (first key)", "best grasp", "known geometry", "known part", "any particle"],
             [[name, *(pct(rate(sel, k)[0], bool(sel)) for k in ("success", "known_geometry", "known_part", "any_particle"))]

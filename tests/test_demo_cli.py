@@ -13,6 +13,8 @@ import pytest
 from vimex_jax import outputs
 from vimex_jax.cli import main
 
+GRASP_SIM = Path(__file__).resolve().parent.parent / "benchmarks" / "grasp_sim.py"
+
 
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
@@ -137,8 +139,7 @@ def test_grasp_benchmark_names_a_bad_override(flag, option, message):
     import subprocess
     import sys
 
-    script = Path(__file__).resolve().parent.parent / "benchmarks" / "grasp_sim.py"
-    done = subprocess.run([sys.executable, str(script), flag, option], capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, str(GRASP_SIM), flag, option], capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
     assert message in done.stderr.strip().splitlines()[-1]
 
@@ -150,7 +151,7 @@ def test_grasp_benchmark_ceilings_take_the_heaviest_particle_of_each_kind():
     import importlib.util
     from types import SimpleNamespace
 
-    spec = importlib.util.spec_from_file_location("grasp_sim", Path(__file__).resolve().parent.parent / "benchmarks" / "grasp_sim.py")
+    spec = importlib.util.spec_from_file_location("grasp_sim", GRASP_SIM)
     grasp_sim = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(grasp_sim)
 

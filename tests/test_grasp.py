@@ -319,11 +319,16 @@ def _finite_first(samples, logw, k):
     return [jax.tree.map(lambda a, i=i: a[i], samples) for i in order]
 
 
-@pytest.mark.parametrize("aff", [VISIBLE_GRASP, OCCLUDED_GRASP], ids=["visible", "occluded"])
-def test_vmapped_weighting_equals_a_loop(field, table, aff):
+def _drawn_and_weighed(aff, field, table):
+    """32 particles of ``aff`` and their vmapped weights, for the compiled-against-loop/eager checks."""
     ctx = _context(table, CFG_SMALL)
     samples = _draw(aff, field, ctx, jax.random.key(4), 32)
-    batched = np.asarray(_weigh(aff, field, ctx, samples))
+    return ctx, samples, np.asarray(_weigh(aff, field, ctx, samples))
+
+
+@pytest.mark.parametrize("aff", [VISIBLE_GRASP, OCCLUDED_GRASP], ids=["visible", "occluded"])
+def test_vmapped_weighting_equals_a_loop(field, table, aff):
+    ctx, samples, batched = _drawn_and_weighed(aff, field, table)
     assert np.isfinite(batched).sum() >= 2 and np.isinf(batched).sum() >= 2
     looped = [float(_ONE[aff](field, ctx, jax.tree.map(lambda a, i=i: a[i], samples))) for i in range(32)]
     np.testing.assert_allclose(batched, looped, rtol=1e-5)
@@ -333,9 +338,7 @@ def test_vmapped_weighting_equals_a_loop(field, table, aff):
 @pytest.mark.parametrize("aff", [VISIBLE_GRASP, OCCLUDED_GRASP], ids=["visible", "occluded"])
 def test_eager_weighting_equals_compiled(field, table, aff):
     """Op by op (no jit) equals compiled, on the best particle (eager costs 4-8 s per routine)."""
-    ctx = _context(table, CFG_SMALL)
-    samples = _draw(aff, field, ctx, jax.random.key(4), 32)
-    batched = np.asarray(_weigh(aff, field, ctx, samples))
+    ctx, samples, batched = _drawn_and_weighed(aff, field, table)
     with jax.disable_jit():
         for particle in _finite_first(samples, batched, 1):
             eager = float(aff.log_density(field, ctx, particle))
