@@ -27,6 +27,13 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
                                                    # one config against the defaults
     python benchmarks/grasp_sim.py --voxels 48 --memory 2048   # finer grids, more records
     python benchmarks/grasp_sim.py --ceilings      # what better ranking could reach
+    python benchmarks/grasp_sim.py --no-shape-completion   # one-view fields only
+
+Shape completion (``EngineConfig.shape_completion``, on by default): the task keeps the
+annotated instance's mesh, the engine registers it to each detection and, where the fit passes,
+fills in the field's hidden side, so the far finger is tested against the far side it will meet.
+The "scan fitted" column says where that happened; a second instance, another shape, is refused
+by the fit's thresholds and keeps the one-view field.
 
 ``--ceilings`` asks where the misses come from. For the first key it judges every particle with a
 finite weight, heaviest first, and reports three rates besides the real one:
@@ -133,6 +140,9 @@ def main(argv=None) -> int:
     ap.add_argument("--classical", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a ClassicalConfig number of the featurizer, e.g. --classical "
                          "weight_thickness=2 (repeatable)")
+    ap.add_argument("--no-shape-completion", action="store_true",
+                    help="grasp from the one-view fields alone: do not register the annotated "
+                         "instance's scan to the detections (EngineConfig.shape_completion = None)")
     ap.add_argument("--name", default="grasp_sim", help="results file stem (default grasp_sim)")
     args = ap.parse_args(argv)
     if args.keys < 1:
@@ -182,7 +192,9 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     described = demo.build_task(featurizer, config, max_memory=args.memory)
     t_describe = time.perf_counter() - t0
-    engine_config = demo.engine_config(featurizer, config, len(instances), max_memory=args.memory, grasp=grasp)
+    completion = {"shape_completion": None} if args.no_shape_completion else {}
+    engine_config = demo.engine_config(featurizer, config, len(instances), max_memory=args.memory, grasp=grasp,
+                                       **completion)
     engine = Engine(described.task, featurizer, engine_config)
 
     os.makedirs(args.out, exist_ok=True)
@@ -223,12 +235,14 @@ def main(argv=None) -> int:
         second_inst = case.instance != case.annotated_instance
         stem = f"{case.instance}_pose{case.pose_index}_{case.part_name}"
         visualize.write_png(os.path.join(args.out, f"{stem}.png"), scene_picture(case, det, intrinsics))
+        fitted = det is not None and bool(det.shape.ok)
         rows.append([case.category, case.instance, case.pose_index, case.part_name, "yes" if det is not None else "no",
-                     *("yes" if verdict[k] else "no" for k in ("antipodal", "collision_free", "on_part", "success")),
+                     "yes" if fitted else "no", *("yes" if verdict[k] else "no" for k in ("antipodal", "collision_free", "on_part", "success")),
                      failure or "-", *([f"{over_keys:.2f}"] if args.keys > 1 else [])])
         cases_doc.append({"category": case.category, "instance": case.instance, "second_instance": second_inst,
                           "pose": case.pose_index, "part": case.part_name, "recognised": det is not None,
                           "detections": labels, "exact": bool(det.exact) if det is not None else None,
+                          "scan_fitted": fitted,
                           **verdict, **ceilings, "failure": failure or None, "success_over_keys": over_keys,
                           "best_grasp": None if not best else {"pose": np.asarray(best[0].pose).tolist(),
                                                                "width": float(best[0].width),
@@ -251,7 +265,7 @@ def main(argv=None) -> int:
     for c in cases_doc:
         if c["failure"]:
             causes[c["failure"]] = causes.get(c["failure"], 0) + 1
-    headers = ["category", "instance", "pose", "part", "recognised", "antipodal", "collision-free", "on-part",
+    headers = ["category", "instance", "pose", "part", "recognised", "scan fitted", "antipodal", "collision-free", "on-part",
                "success", "first failure"] + ([f"success over {args.keys} keys"] if args.keys > 1 else [])
     table = markdown_table(headers, rows)
 
@@ -279,6 +293,9 @@ def main(argv=None) -> int:
     if ceiling_table:
         print(ceiling_table)
         print()
+    fits = [f"{name} {sum(c['scan_fitted'] for c in sel)}/{len(sel)}" for name, sel in
+            (("first instance", first_cases), ("second instance", second_cases)) if sel]
+    print("scan fitted (first key): " + ("off" if args.no_shape_completion else ", ".join(fits)))
     print("failures by first failing stage: " + (", ".join(f"{k} {v}" for k, v in sorted(causes.items())) or "none"))
     print(f"describe {t_describe:.1f} s; engine per scene: first (compile) {infer_times[0]:.1f} s, then median {med:.2f} s")
     print(f"pictures in {args.out}")
@@ -287,7 +304,7 @@ def main(argv=None) -> int:
         f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n"
                 + (ceiling_table + "\n\n" if ceiling_table else "") + table + "\n")
     path = write_json(args.name, {
-        "config": {"grasp_overrides": args.grasp, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings,
+        "config": {"grasp_overrides": args.grasp, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings, "shape_completion": not args.no_shape_completion,
                    "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
         "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
         "mean_rates_over_keys": {"first_instance": mean_rates[0], "second_instance": mean_rates[1] if n2 else None,

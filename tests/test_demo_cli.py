@@ -55,6 +55,7 @@ def test_demo_writes_everything_and_reports(demo_run):
     for g in graded:
         assert g["success"] == (g["antipodal"] and g["collision_free"] and g["on_part"])
     assert [d["object"] for d in summary["scenes"][0]["detections"]] == [d.object for d in results[0]]
+    assert [d["scan_fitted"] for d in summary["scenes"][0]["detections"]] == [bool(d.shape.ok) for d in results[0]]
 
 
 def test_demo_pictures_are_images_of_the_scene(demo_run):

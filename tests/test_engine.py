@@ -13,9 +13,11 @@ from vimex_jax import engine as E
 from vimex_jax import sim
 from vimex_jax.errors import InputError, MismatchError, VimexError
 from vimex_jax.features.classical import ClassicalFeaturizer
+from vimex_jax.geometry import voxels
+from vimex_jax.geometry.register import inside_model
 from vimex_jax.geometry.voxels import VoxelConfig
 from vimex_jax.grasp import GraspConfig
-from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories
+from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories, shape_model
 from vimex_jax.recognition import stats as nstats
 from vimex_jax.recognition.distance import SinkhornConfig
 from vimex_jax.recognition.source import ArraySource
@@ -26,6 +28,7 @@ from vimex_jax.task import TaskDescription
 
 INTR = sim.default_intrinsics(320, 240, 300.0)
 OBJECTS = ("mug_red", "pan_black")
+SCANNED = "mug_red"  # the object whose mesh the task keeps (the pan has none)
 SINKHORN = SinkhornConfig(iterations=50, momentum=1.5)
 
 
@@ -64,6 +67,8 @@ def _build_task(f):
         posed = [PosedView(spatial[i], jax.tree.map(lambda x: x[i], tr), v.intrinsics.to_camera(),
                            v.objects[0].object_to_camera, v.depth) for i, v in enumerate(views[name])]
         task.set_memory(name, pool_memories([memory_from_mesh((obj.vertices, obj.triangles), posed)], capacity=512))
+        if name == SCANNED:
+            task.set_shape(name, shape_model((obj.vertices, obj.triangles), 1024))
         others = [n for n in desc if n != name]
         negatives[name] = ArraySource(np.concatenate([desc[n][0] for n in others]),
                                       np.concatenate([flat(desc[n][1]) for n in others]), name=f"negatives of {name}")
@@ -76,7 +81,7 @@ def setup():
     task, negatives = _build_task(f)
     config = E.EngineConfig.for_featurizer(
         f, image_size=(240, 320), max_proposals=4, max_objects=2, max_positives=3, max_parts=3,
-        max_memory=512, max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN,
+        max_memory=512, max_shape=1024, max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN,
         voxels=VoxelConfig(shape=(16, 16, 16)), grasp=GraspConfig(num_particles=32, top_k=4),
         collision_points=64)
     engine = E.Engine(task, f, config, negatives=negatives)
@@ -115,6 +120,30 @@ def test_two_task_objects_found_with_right_labels(setup, two_object_scene):
         for part, grasps in det.best_grasps.items():
             lw = [g.log_weight for g in grasps]
             assert lw == sorted(lw, reverse=True)
+
+
+def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_scene):
+    engine, _ = setup
+    scene = two_object_scene
+    result = engine.infer(scene.rgb, scene.depth, INTR._asdict(), key=0)
+    mug = max((d for d in result if d.object == SCANNED), key=lambda d: d.mask.sum())
+    truth = scene.objects[scene.names.index(SCANNED)].object_to_camera
+    assert mug.shape.ok and bool(mug.field.completed)
+    # Where the scan sits: its axis (object z) and its origin, as the scene placed them.
+    assert np.degrees(np.arccos(np.clip(mug.shape.pose[:3, 2] @ truth[:3, 2], -1, 1))) < 5.0
+    assert np.linalg.norm(mug.shape.pose[:3, 3] - truth[:3, 3]) < 0.006
+    # The hidden voxels left are inside the registered scan; some behind the seen surface were
+    # emptied (one view alone marks everything behind the surface hidden).
+    state = mug.field.state
+    centres = np.asarray(voxels.voxel_centers(mug.field.grid, state.shape))
+    hidden = state == voxels.OCCLUDED
+    scan = jax.tree.map(jnp.asarray, engine.task.objects[SCANNED].shape)
+    assert hidden.sum() > 20 and np.all(np.asarray(inside_model(scan, jnp.asarray(mug.shape.pose), centres[hidden])))
+    behind = np.cumsum(state == voxels.SURFACE, axis=2) > 0  # deeper than a seen voxel in its column
+    assert np.any(behind & (state == voxels.NULL) & (np.cumsum(hidden[:, :, ::-1], axis=2)[:, :, ::-1] > 0))
+    for det in result:
+        if det.object != SCANNED:
+            assert not det.shape.ok and not bool(det.field.completed)
 
 
 @pytest.mark.parametrize("objects", [OBJECTS, ("drill_blue", "mug_red")])

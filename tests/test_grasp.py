@@ -7,7 +7,9 @@ import pytest
 
 import vimex_jax.grasp as grasp
 from vimex_jax.errors import InputError
-from vimex_jax.fields import ObjectField
+from vimex_jax.fields import ObjectField, complete_field
+from vimex_jax.geometry.register import Registration
+from vimex_jax.memory import shape_model
 from vimex_jax.geometry import voxels
 from vimex_jax.grasp import GraspConfig, GraspContext, GraspSample, GripperConfig, SceneCollision, infer_grasps
 from vimex_jax.grasp.affordance import draw, normalize_log_weights, weigh
@@ -410,3 +412,54 @@ def test_bad_inputs_raise_input_errors(field, table):
         GraspConfig(num_particles=8, top_k=9)
     with pytest.raises(InputError, match="visible_fraction"):
         GraspConfig(visible_fraction=1.5)
+
+
+def _with_hidden_plate(field):
+    """The box field with hidden voxels right behind the back face (z 0.532-0.56), where a grasp
+    closing through the front face puts its far finger: one view cannot tell it from the box."""
+    c = np.asarray(voxels.voxel_centers(field.grid, field.state.shape))
+    plate = (np.abs(c[..., 0]) < 0.02) & (np.abs(c[..., 1]) < 0.028) & (c[..., 2] > 0.532) & (c[..., 2] < 0.56)
+    state = np.where(plate, voxels.OCCLUDED, np.asarray(field.state))
+    prob = np.where(plate[None], 0.3, np.asarray(field.part_prob))
+    return make_field(state, field.normals, prob, field.metadata), c, plate
+
+
+def _box_scan():
+    """The box's own surface (the scan a task would hold), already in the camera frame."""
+    import open3d as o3d
+
+    box = o3d.geometry.TriangleMesh.create_box(0.04, 0.056, DEPTH)
+    box.translate((-0.02, -0.028, 0.500))
+    return jax.tree.map(jnp.asarray, shape_model(box, 3000))
+
+
+_FIT = Registration(jnp.eye(4), jnp.float32(1.0), jnp.float32(0.0), jnp.bool_(True))
+
+
+def test_complete_field_empties_hidden_voxels_outside_the_scan(field):
+    plated, c, plate = _with_hidden_plate(field)
+    done = complete_field(plated, _box_scan(), _FIT)
+    state = np.asarray(done.state)
+    box_hidden = np.asarray(field.state) == voxels.OCCLUDED
+    assert bool(done.completed) and box_hidden.sum() > 100
+    assert np.all(state[box_hidden] == voxels.OCCLUDED)  # the box's own inside stays solid
+    assert np.all(state[plate] == voxels.NULL) and np.all(np.asarray(done.part_prob)[0][plate] == 0.0)
+    np.testing.assert_array_equal(state[~plate], np.asarray(field.state)[~plate])
+    np.testing.assert_allclose(np.asarray(done.part_sat)[0, -1, -1, -1],
+                               np.asarray(done.part_prob)[0].sum() * VOXEL**3, rtol=1e-5)
+    refused = complete_field(plated, _box_scan(), _FIT._replace(ok=jnp.bool_(False)))
+    assert not bool(refused.completed)
+    np.testing.assert_array_equal(refused.state, plated.state)
+
+
+def test_completed_field_keeps_the_far_finger_out_of_the_hidden_side(field, table):
+    plated, _, _ = _with_hidden_plate(field)
+    ctx = _context(table)
+    g = _hand_grasp([-0.012, 0.0, FRONT_Z], [0, 0, 1], [1, 0, 0], [0.0, 0.0, DEPTH / 2])
+    # One view: the far finger may enter hidden voxels, whatever they hide.
+    assert np.isfinite(_ONE_VIS(plated, ctx, g))
+    # Known to be solid: it may not.
+    assert _ONE_VIS(plated._replace(completed=jnp.bool_(True)), ctx, g) == -np.inf
+    # The scan says the plate is empty space: admissible again, with the same weight as before.
+    done = complete_field(plated, _box_scan(), _FIT)
+    assert np.isclose(_ONE_VIS(done, ctx, g), _ONE_VIS(plated, ctx, g))

@@ -15,6 +15,7 @@ import pytest
 
 from vimex_jax import task as task_mod
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
+from vimex_jax.geometry.register import ShapeModel
 from vimex_jax.memory import Memory
 from vimex_jax.scribbles import Part
 from vimex_jax.task import NegativeRef, TaskCapacity, TaskDescription
@@ -44,6 +45,9 @@ def build(seed=0):
     t.add_part("cup", Part("rim", rng.normal(size=(2, 8)).astype(np.float32), rng.normal(size=8).astype(np.float32), -0.125))
     t.set_memory("cup", Memory(rng.normal(size=(6, 8)).astype(np.float32), rng.uniform(size=(6, 1)).astype(np.float32),
                                np.array([1, 1, 1, 0, 1, 1], bool)))
+    normals = rng.normal(size=(5, 3)).astype(np.float32)
+    t.set_shape("cup", ShapeModel(rng.normal(size=(5, 3)).astype(np.float32), normals / np.linalg.norm(normals, axis=1, keepdims=True),
+                                  np.full(5, 1e-3, np.float32), np.array([1, 1, 1, 1, 0], bool)))
     t.add_object("pan")  # no store, no parts, no memory: empty arrays must survive a save
     t.add_positive("pan", *descs(rng, 1), ["p.png"])
     return t
@@ -67,6 +71,9 @@ def assert_same(a: TaskDescription, b: TaskDescription):
         if oa.memory is not None:
             for x, y in zip(oa.memory, ob.memory):
                 np.testing.assert_array_equal(x, y)
+        assert (oa.shape is None) == (ob.shape is None)
+        if oa.shape is not None:
+            chex.assert_trees_all_equal(oa.shape, ob.shape)
     chex.assert_trees_all_equal(a.arrays(), b.arrays())
 
 
@@ -136,6 +143,37 @@ def test_input_checks_name_the_object():
         t.add_part("mug", Part("x", np.zeros((1, 8)), np.zeros(8), 0.0))
     with pytest.raises(MismatchError, match="negative store /s.*stride: 7 vs 14"):
         t.add_object("bowl", NegativeRef("/s", {**IDENT, "stride": 7}, 5))
+
+
+def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
+    t = build()
+    a = t.arrays(TaskCapacity(shape=8))
+    assert a.shape.points.shape == (2, 8, 3) and a.shape.areas.shape == (2, 8)
+    np.testing.assert_array_equal(a.shape.valid, [[1, 1, 1, 1, 0, 0, 0, 0], [0] * 8])  # the pan has no scan
+    np.testing.assert_array_equal(a.shape.points[0, :5], t.objects["cup"].shape.points)
+    with pytest.raises(InputError, match="needs 5 shape but the capacity is 4"):
+        t.arrays(TaskCapacity(shape=4))
+    good = t.objects["cup"].shape
+    for bad, match in (
+        (good._replace(points=good.points[:, :2]), "'cup' shape: points"),
+        (good._replace(areas=good.areas[:3]), "'cup' shape: points"),
+        (good._replace(normals=2 * good.normals), "unit length"),
+        (good._replace(areas=-good.areas), "positive"),
+        (good._replace(points=np.full_like(good.points, np.nan)), "finite"),
+    ):
+        with pytest.raises(InputError, match=match):
+            t.set_shape("cup", bad)
+    assert "scanned shape: 4 surface point(s)" in t.summary()
+    # A task saved before scans were kept (no "shape" in its manifest) loads without one.
+    t.save(tmp_path / "cup.task")
+    manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
+    assert manifest["objects"][0]["shape"] == {"points": 5} and manifest["objects"][1]["shape"] is None
+    for o in manifest["objects"]:
+        del o["shape"]
+    (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
+    assert TaskDescription.load(tmp_path / "cup.task").objects["cup"].shape is None
+    t.set_shape("cup", None)
+    assert t.objects["cup"].shape is None
 
 
 def test_capacity_fixes_shapes_and_the_engine_does_not_retrace():

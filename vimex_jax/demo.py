@@ -241,7 +241,8 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
     (one unit per instance and per negative instance).
     """
     from vimex_jax import scribbles, visualize
-    from vimex_jax.sim import exemplar_views, scribbles_from_parts
+    from vimex_jax.memory import shape_model
+    from vimex_jax.sim import exemplar_views, memory_input, scribbles_from_parts
     from vimex_jax.task import TaskDescription
 
     source, stats, neg_names, neg_thumbs = negative_store(featurizer, config, progress)
@@ -275,6 +276,8 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
                 raise InputError(f"part {part!r} of {instance!r} is covered by no patch in any of {len(views)} views")
             task.add_part(name, scribbles.make_part(part, descs, stats))
         task.set_memory(name, _memory_records(featurizer, views, spatial, tr, max_memory))
+        scan = memory_input(views)
+        task.set_shape(name, shape_model((scan.vertices, scan.triangles)))
         views_of[name] = views
         thumbs[name] = {n: visualize.thumbnail(v.rgb, v.mask(0)) for n, v in zip(image_names, views)}
         if progress:

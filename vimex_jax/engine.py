@@ -48,8 +48,9 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.features import preprocess
 from vimex_jax.features.base import Featurizer
-from vimex_jax.fields import FieldConfig, ObjectField, object_field
+from vimex_jax.fields import FieldConfig, ObjectField, complete_field, object_field
 from vimex_jax.geometry import camera, voxels
+from vimex_jax.geometry.register import RegisterConfig, Registration, register
 from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps_all_parts
 from vimex_jax.proposals import DepthProposerConfig, Proposals, fit_plane, from_sam, propose_masks
 from vimex_jax.recognition.distance import SinkhornConfig, d_ot, transport_bound
@@ -98,6 +99,12 @@ class EngineConfig:
                      drill barrel into successes (benchmarks/grasp_sim.py).
     grasp:           particles per detection (one set weighed for each of its parts) and the
                      grasp loss (GraspConfig).
+    max_shape:       S, points of an object's scanned surface (``TaskDescription.set_shape``).
+    shape_completion: how each detection's scan is registered to it (``geometry.register``)
+                     to fill in the hidden side of its field (``fields.complete_field``): the
+                     far finger is then tested against the far side it will meet. ``None``
+                     turns it off; an object without a scan, or a fit that fails its
+                     thresholds (another instance, a bad mask), keeps the one-view field.
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
     collision_stride: pixel stride of the point image they are drawn from;
     collision_reach: metres around the object's box beyond which scene points are ignored.
@@ -132,6 +139,8 @@ class EngineConfig:
     surface_block: int = 1024
     metadata_scale: float = 100.0
     grasp: GraspConfig = GraspConfig()
+    max_shape: int = 2048
+    shape_completion: RegisterConfig | None = RegisterConfig()
     collision_points: int = 256
     collision_stride: int = 4
     collision_reach: float = 0.12
@@ -144,7 +153,7 @@ class EngineConfig:
         object.__setattr__(self, "image_size", tuple(int(n) for n in self.image_size))
         positive = ("crop_size", "patch_size", "stride", "max_proposals", "max_objects", "max_positives",
                     "max_user_negatives", "max_excluded", "max_parts", "max_memory", "metadata_dim",
-                    "max_k", "working_set", "positive_solves", "negative_solves", "bound_chunk", "memory_chunk",
+                    "max_shape", "max_k", "working_set", "positive_solves", "negative_solves", "bound_chunk", "memory_chunk",
                     "surface_block", "collision_points", "collision_stride")
         for name in positive:
             value = getattr(self, name)
@@ -187,7 +196,8 @@ class EngineConfig:
 
         return TaskCapacity(objects=self.max_objects, positives=self.max_positives,
                             negatives=self.max_user_negatives, excluded=self.max_excluded,
-                            parts=self.max_parts, memory=self.max_memory, metadata_dim=self.metadata_dim)
+                            parts=self.max_parts, memory=self.max_memory, metadata_dim=self.metadata_dim,
+                            shape=self.max_shape)
 
 
 # --------------------------------------------------------------------------------------- arrays
@@ -260,6 +270,8 @@ class EngineOutput(NamedTuple):
     grasps:      GraspParticles with leading (Dn, N) axes (N = max_parts); all ``-inf``
                  log-weights on empty slots and padded parts.
     part_valid:  (Dn, N) whether part n of the slot's object exists.
+    shapes:      Registration with leading (Dn,) axis: the scan's pose (model → camera) and
+                 fit in each slot; ``ok`` False where the field was not completed.
     """
 
     proposals: Proposals
@@ -272,6 +284,7 @@ class EngineOutput(NamedTuple):
     fields: ObjectField
     grasps: GraspParticles
     part_valid: Bool[Array, "Dn N"]
+    shapes: Registration
 
 
 # ---------------------------------------------------------------------------- the pure path
@@ -546,6 +559,33 @@ def stage_fields(config: EngineConfig, arrays: EngineArrays, depth, intr, masks,
     return jax.lax.map(lambda i: _only_where(slots.valid[i], field_of, i), jnp.arange(config.detections))
 
 
+def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, masks, fields: ObjectField,
+                     slots: Slots, key) -> tuple[ObjectField, Registration]:
+    """Register every detection's scanned shape to its mask and complete its field; the
+    registrations (pose, fit, ``ok``) come back with the fields. A no-op when
+    ``shape_completion`` is None (every ``ok`` False)."""
+    depth = depth.astype(jnp.float32)
+    dn = slots.valid.shape[0]
+    if config.shape_completion is None:
+        return fields, jax.tree.map(lambda a: jnp.broadcast_to(a, (dn,) + a.shape), _no_fit())
+    keys = jax.random.split(key, dn)
+
+    def complete(slot):
+        model = _slice(arrays.task.shape, jnp.maximum(slots.object[slot], 0))
+        fit = register(model, depth, masks[slots.proposal[slot]], intr, keys[slot], config.shape_completion)
+        fit = fit._replace(ok=fit.ok & slots.valid[slot])
+        return complete_field(_slice(fields, slot), model, fit), fit
+
+    # Empty slots and objects without a scan skip the search (their fit is all zeros, not ok).
+    has_scan = jnp.any(arrays.task.shape.valid[jnp.maximum(slots.object, 0)], axis=1) & slots.valid
+    return jax.lax.map(lambda i: jax.lax.cond(has_scan[i], complete, lambda j: (_slice(fields, j), _no_fit()), i),
+                       jnp.arange(dn))
+
+
+def _no_fit() -> Registration:
+    return Registration(jnp.eye(4), jnp.zeros(()), jnp.zeros(()), jnp.zeros((), bool))
+
+
 def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.PointImage, masks, fields: ObjectField,
                  slots: Slots, key) -> tuple[GraspParticles, Bool[Array, "Dn N"]]:
     """Grasp particles of every (detection slot, part); padded parts and empty slots get -inf
@@ -584,9 +624,11 @@ def _infer_scene(config: EngineConfig, arrays: EngineArrays, params, rgb, depth,
     rec, assigned = stage_recognise(config, arrays, glb, spatial, valid)
     slots = detection_slots(config, assigned)
     fields = stage_fields(config, arrays, depth, intr, proposals.masks, spatial, crop_t, slots)
+    k_shape = jax.random.fold_in(key, 2)  # the grasp key stays what it was before completion
+    fields, shapes = stage_completion(config, arrays, depth, intr, proposals.masks, fields, slots, k_shape)
     grasps, part_valid = stage_grasps(config, arrays, points, proposals.masks, fields, slots, k_grasp)
     return EngineOutput(proposals, crop_t, rec, assigned, slots.proposal, slots.object, slots.valid,
-                        fields, grasps, part_valid)
+                        fields, grasps, part_valid, shapes)
 
 
 def infer_arrays(
@@ -767,6 +809,8 @@ class Detection:
     metadata: (X, Y, Z, R) expected metadata (antipodal distance in channel 0).
     grasps: {part: GraspParticles (NumPy, all particles)}; best_grasps: {part: [Grasp, ...]}
     heaviest first, only grasps with a finite weight.
+    shape: the registration of the object's scan (:class:`~vimex_jax.geometry.register.
+    Registration`, NumPy); ``shape.ok`` says whether the field's hidden side was filled in.
     """
 
     object: str
@@ -787,6 +831,7 @@ class Detection:
     metadata: np.ndarray
     grasps: dict
     best_grasps: dict
+    shape: Registration | None = None
 
 
 class EngineResult(list):
@@ -835,7 +880,7 @@ def _build_result(engine: "Engine", out: EngineOutput) -> EngineResult:
             num_uncertain=int(rec.num_uncertain[q, o]), marginal_error=float(rec.marginal_error[q, o]),
             neighbours=neighbours, field=field, part_names=part_names,
             part_prob={p: field.part_prob[n] for n, p in enumerate(part_names)},
-            metadata=field.metadata, grasps=grasps, best_grasps=best,
+            metadata=field.metadata, grasps=grasps, best_grasps=best, shape=_slice(out.shapes, slot),
         ))
     return EngineResult(detections, out)
 

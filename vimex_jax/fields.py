@@ -22,7 +22,8 @@ from jaxtyping import Array, Bool, Float, Int8
 
 from vimex_jax.errors import InputError
 from vimex_jax.features import preprocess
-from vimex_jax.geometry import camera, voxels
+from vimex_jax.geometry import camera, register, voxels
+from vimex_jax.geometry.register import Registration, ShapeModel
 from vimex_jax.geometry.voxels import VoxelGrid
 from vimex_jax.memory import Memory
 
@@ -40,6 +41,9 @@ class ObjectField(NamedTuple):
     metadata:  (X, Y, Z, R) expected metadata under ``p[R(x) = R_i]`` (section 5.3) on surface
                voxels, 0 elsewhere; for grasping R = 1, the antipodal distance in metres.
     valid:     () whether this slot holds an object (False for padding in the engine).
+    completed: () whether the hidden side is known (:func:`complete_field`): then every
+               OCCLUDED voxel is solid and the hidden empty space is NULL; otherwise OCCLUDED
+               means "behind the seen surface", solid or not.
     """
 
     grid: VoxelGrid
@@ -49,6 +53,7 @@ class ObjectField(NamedTuple):
     part_sat: Float[Array, "N X1 Y1 Z1"]
     metadata: Float[Array, "X Y Z R"]
     valid: Bool[Array, ""]
+    completed: Bool[Array, ""] = False
 
 
 class PartSet(NamedTuple):
@@ -272,4 +277,24 @@ def object_field(
 
     meta = _surface_metadata(spatial, gxy.reshape(-1, 2), surface.reshape(-1), memory, config)
     metadata = meta.reshape(*shape, -1)
-    return ObjectField(grid, state, normals, part_prob, part_sat, metadata, valid)
+    return ObjectField(grid, state, normals, part_prob, part_sat, metadata, valid, jnp.zeros((), bool))
+
+
+def complete_field(field: ObjectField, model: ShapeModel, registration: Registration) -> ObjectField:
+    """The field with its hidden side filled in from a registered scan (``geometry.register``):
+    OCCLUDED voxels outside the posed model become NULL (empty space behind the object), the
+    rest stay OCCLUDED and are now known to be solid (``completed`` True). A registration that
+    failed (``ok`` False) leaves the field as it was. Part probabilities of the emptied voxels
+    are 0, as on any NULL voxel."""
+    shape = field.state.shape
+    centres = voxels.voxel_centers(field.grid, shape).reshape(-1, 3)
+    solid = register.inside_model(model, registration.pose, centres).reshape(shape)
+    use = registration.ok & field.valid
+    emptied = use & (field.state == voxels.OCCLUDED) & ~solid
+    part_prob = jnp.where(emptied[None], 0.0, field.part_prob)
+    return field._replace(
+        state=jnp.where(emptied, voxels.NULL, field.state).astype(field.state.dtype),
+        part_prob=part_prob,
+        part_sat=jax.vmap(voxels.summed_area_table)(part_prob * jnp.prod(field.grid.voxel_size)),
+        completed=use,
+    )

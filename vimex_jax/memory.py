@@ -380,6 +380,19 @@ def memory_from_mesh(
     return Memory(vd.descriptors, jnp.asarray(meta), vd.visible & ~jnp.asarray(escaped))
 
 
+def shape_model(mesh: Any, count: int = 2048, seed: int = 0):
+    """The scanned object's surface as a :class:`~vimex_jax.geometry.register.ShapeModel`:
+    ``count`` points spread over the mesh by area with their faces' outward normals, for
+    registering the scan to a scene (``geometry.register``) and completing the hidden side."""
+    from vimex_jax.geometry.register import ShapeModel
+
+    legacy = _legacy_mesh(mesh)
+    s = sample_surface(legacy, count, seed)
+    area = float(legacy.get_surface_area())
+    return ShapeModel(s.points.astype(np.float32), s.normals.astype(np.float32),
+                      np.full(count, area / count, np.float32), np.ones(count, bool))
+
+
 def pool_memories(memories: Sequence[Memory], capacity: int | None = None) -> Memory:
     """Pool several objects' records into one Memory (A.3.1): valid records first, in order,
     padded with invalid zero rows to ``capacity`` (default: the number of valid records).

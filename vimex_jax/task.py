@@ -5,7 +5,8 @@ and spatial descriptors (with their image names), a reference to the negative st
 featurizer identity and size), K of the any-top-K rule (and the cross-validation curve when it was
 chosen that way), the user's decision on every negative that mining marked (keep / move to
 positives / remove) and the negatives the user added; the parts annotated on the object
-(section 4 / 5.2: annotation descriptors, mean, ``c_A``); its memory records (A.3.1). Task-wide:
+(section 4 / 5.2: annotation descriptors, mean, ``c_A``); its memory records (A.3.1) and, when
+the object was scanned, its surface (for completing the hidden side at grasp time). Task-wide:
 ``c_mean``, the featurizer identity and the descriptor size, and a format version.
 
 Edits take effect at once: :meth:`TaskDescription.arrays` always reflects the current state, as
@@ -39,6 +40,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.fields import PartSet
+from vimex_jax.geometry.register import ShapeModel
 from vimex_jax.memory import Memory
 from vimex_jax.scribbles import Part
 
@@ -87,6 +89,7 @@ class ObjectDescription:
     neg_spatial: np.ndarray | None = None  # (m, P, D)
     parts: dict[str, Part] = dataclasses.field(default_factory=dict)
     memory: Memory | None = None
+    shape: ShapeModel | None = None
 
     @property
     def excluded(self) -> list[int]:
@@ -109,13 +112,14 @@ class TaskCapacity:
     parts: int | None = None
     memory: int | None = None
     metadata_dim: int | None = None
+    shape: int | None = None
 
 
 class TaskArrays(NamedTuple):
     """The arrays a compiled engine needs, padded to fixed sizes, with validity masks.
 
     O objects, Np positives, Nn user-added negatives, E excluded store indices, N parts,
-    M memory records with R metadata values; P patches, D descriptor size.
+    M memory records with R metadata values, S shape points; P patches, D descriptor size.
     """
 
     c_mean: Float[Array, ""]
@@ -131,6 +135,7 @@ class TaskArrays(NamedTuple):
     excluded_valid: Bool[Array, "O E"]
     parts: PartSet  # means (O, N, D), c_A (O, N), valid (O, N)
     memory: Memory  # descriptors (O, M, D), metadata (O, M, R), valid (O, M)
+    shape: ShapeModel  # points (O, S, 3), normals (O, S, 3), valid (O, S); all invalid: no scan
 
 
 def _as_batch(x, trailing: int, what: str) -> np.ndarray:
@@ -330,6 +335,34 @@ class TaskDescription:
             )
         obj.memory = Memory(d, m, v)
 
+    def set_shape(self, name: str, shape: ShapeModel | None) -> None:
+        """The object's scanned surface (``memory.shape_model``): points (S, 3) and outward unit
+        normals (S, 3) in the scan's frame, metres, the area each point stands for (S,) m², and
+        valid (S,). The engine registers it to each
+        detection to fill in the hidden side (``geometry.register``); None removes it."""
+        obj = self._object(name)
+        if shape is None:
+            obj.shape = None
+            return
+        pts = np.asarray(shape.points, dtype=np.float32)
+        nrm = np.asarray(shape.normals, dtype=np.float32)
+        areas = np.asarray(shape.areas, dtype=np.float32)
+        ok = np.asarray(shape.valid, dtype=bool)
+        if (pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape or areas.shape != (len(pts),)
+                or ok.shape != (len(pts),) or not len(pts)):
+            raise InputError(
+                f"object {name!r} shape: points (S, 3), normals (S, 3), areas (S,) and valid (S,) with S >= 1 "
+                f"expected, got {pts.shape}, {nrm.shape}, {areas.shape}, {ok.shape}"
+            )
+        if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(nrm)) and np.all(np.isfinite(areas))):
+            raise InputError(f"object {name!r} shape: points, normals and areas must be finite")
+        if np.any(areas[ok] <= 0):
+            raise InputError(f"object {name!r} shape: areas must be positive")
+        lengths = np.linalg.norm(nrm[ok], axis=1)
+        if lengths.size and np.max(np.abs(lengths - 1.0)) > 1e-3:
+            raise InputError(f"object {name!r} shape: normals must have unit length (one has {lengths[np.argmax(np.abs(lengths - 1))]:.4f})")
+        obj.shape = ShapeModel(pts, nrm, areas, ok)
+
     # -- the engine's view ---------------------------------------------------------------------
     def arrays(self, capacity: TaskCapacity = TaskCapacity()) -> TaskArrays:
         """The current state as padded fixed-size arrays (:class:`TaskArrays`), NumPy-backed.
@@ -359,6 +392,7 @@ class TaskDescription:
         n_n = size("parts", [len(o.parts) for o in objs])
         m_n = size("memory", [len(m.valid) for m in mems])
         r_n = size("metadata_dim", list(rs))
+        s_n = size("shape", [len(o.shape.valid) for o in objs if o.shape is not None])
         d, p = self.dim, self.num_patches
 
         def pad(rows: np.ndarray, n: int, dtype=np.float32) -> np.ndarray:
@@ -378,11 +412,12 @@ class TaskDescription:
             if o is None:
                 rows.append((False, 1, z(np_n, d), z(np_n, p, d), valid(0, np_n), z(nn_n, d), z(nn_n, p, d), valid(0, nn_n),
                              np.zeros(e_n, np.int32), valid(0, e_n), z(n_n, d), z(n_n), valid(0, n_n),
-                             z(m_n, d), z(m_n, r_n), valid(0, m_n)))
+                             z(m_n, d), z(m_n, r_n), valid(0, m_n), z(s_n, 3), z(s_n, 3), z(s_n), valid(0, s_n)))
                 continue
             parts = list(o.parts.values())
             means = np.stack([pt.mean for pt in parts]) if parts else z(0, d)
             mem = o.memory or Memory(z(0, d), z(0, r_n), np.zeros(0, bool))
+            shp = o.shape or ShapeModel(z(0, 3), z(0, 3), z(0), np.zeros(0, bool))
             rows.append((
                 True, o.k,
                 pad(o.glb, np_n), pad(o.spatial, np_n), valid(len(o.image_names), np_n),
@@ -391,6 +426,8 @@ class TaskDescription:
                 pad(means, n_n), pad(np.asarray([pt.c_A for pt in parts], np.float32), n_n), valid(len(parts), n_n),
                 pad(np.asarray(mem.descriptors), m_n), pad(np.asarray(mem.metadata), m_n),
                 pad(np.asarray(mem.valid), m_n, bool),
+                pad(np.asarray(shp.points), s_n), pad(np.asarray(shp.normals), s_n), pad(np.asarray(shp.areas), s_n),
+                pad(np.asarray(shp.valid), s_n, bool),
             ))
         cols = [np.stack(c) for c in zip(*rows)]
         return TaskArrays(
@@ -402,6 +439,7 @@ class TaskDescription:
             excluded=cols[8], excluded_valid=cols[9],
             parts=PartSet(means=cols[10], c_A=cols[11], valid=cols[12]),
             memory=Memory(descriptors=cols[13], metadata=cols[14], valid=cols[15]),
+            shape=ShapeModel(points=cols[16], normals=cols[17], areas=cols[18], valid=cols[19]),
         )
 
     def object_names(self) -> list[str]:
@@ -440,6 +478,8 @@ class TaskDescription:
                 lines.append(f"  memory: {int(np.sum(m.valid))} record(s) of {m.metadata.shape[1]} metadata value(s)")
             else:
                 lines.append("  memory: none")
+            if o.shape is not None:
+                lines.append(f"  scanned shape: {int(np.sum(o.shape.valid))} surface point(s)")
         return "\n".join(lines)
 
     # -- saving and loading --------------------------------------------------------------------
@@ -455,6 +495,9 @@ class TaskDescription:
             if o.memory is not None:
                 for field in Memory._fields:
                     flat[f"{pre}.memory.{field}"] = np.asarray(getattr(o.memory, field))
+            if o.shape is not None:
+                for field in ShapeModel._fields:
+                    flat[f"{pre}.shape.{field}"] = np.asarray(getattr(o.shape, field))
         return {k: np.ascontiguousarray(v) for k, v in flat.items()}
 
     def _manifest(self, arrays: dict[str, np.ndarray]) -> dict:
@@ -470,6 +513,7 @@ class TaskDescription:
                 "added_negatives": list(o.negative_names),
                 "parts": [{"name": p.name, "num_descriptors": int(len(p.descriptors)), "c_A": float(p.c_A)} for p in o.parts.values()],
                 "memory": None if o.memory is None else {"records": int(len(o.memory.valid)), "metadata_dim": int(o.memory.metadata.shape[1])},
+                "shape": None if o.shape is None else {"points": int(len(o.shape.valid))},
             })
         from vimex_jax import __version__
 
@@ -584,6 +628,8 @@ class TaskDescription:
                                                  flat[f"{pre}.parts.{j}.mean"], float(pm["c_A"]))
                 if om["memory"] is not None:
                     obj.memory = Memory(*(flat[f"{pre}.memory.{f}"] for f in Memory._fields))
+                if om.get("shape") is not None:  # absent from tasks saved before scans were kept
+                    obj.shape = ShapeModel(*(flat[f"{pre}.shape.{f}"] for f in ShapeModel._fields))
                 task.objects[obj.name] = obj
         except (KeyError, TypeError, ValueError) as err:
             raise FileFormatError(f"{mpath}: incomplete task manifest ({type(err).__name__}: {err})") from None

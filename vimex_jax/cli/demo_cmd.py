@@ -126,6 +126,7 @@ def run(args) -> int:
             tqdm.write(f"  detection {i}: {det.object} ({det.rank} of K={det.k} negatives nearer"
                        f"{'' if det.exact else ', inexact'}"
                        + (f"; nearest {nearest.kind} {near_id} d={nearest.distance:+.3f}" if nearest else "")
+                       + f"; scan {'fitted' if det.shape.ok else 'not fitted'}"
                        + f") -> ground truth: {truth}", file=sys.stdout)
         for v in graded:
             tqdm.write(f"    grasp {v.object}/{v.part}: antipodal {_tick(v.antipodal)}, collision-free "
@@ -135,7 +136,8 @@ def run(args) -> int:
         verdicts.extend(v._replace(detection=s) for v in graded)
         scenes_doc.append({"scene": stem, "objects": names, "recognition": summary,
                            "detections": [{"object": d.object, "ground_truth": scene.names[g] if g >= 0 else None,
-                                           "exact": d.exact, "rank": d.rank, "k": d.k} for d, g in zip(result, matches)],
+                                           "exact": d.exact, "rank": d.rank, "k": d.k,
+                                           "scan_fitted": bool(d.shape.ok)} for d, g in zip(result, matches)],
                            "grasps": [v._asdict() for v in graded]})
 
     print("\ngrasp success per object and part (best grasp, judged on the ground truth):")

@@ -27,7 +27,8 @@ c_mean and every part's c_A come from the negative store's statistics (--negativ
 store both are 0 and a warning says so. K defaults to {k}; --cross-validate chooses it on the
 positives and the store.
 
---memory MESH.ply --views DIR adds memory records (antipodal distances, section A.3.1). DIR holds
+--memory MESH.ply --views DIR adds memory records (antipodal distances, section A.3.1) and keeps
+the mesh's surface, which the engine registers to each detection to fill in its hidden side. DIR holds
 the posed photos of the scanned object and a cameras.json:
 
     {{"intrinsics": {{"fx": .., "fy": .., "cx": .., "cy": .., "width": .., "height": ..}},
@@ -194,7 +195,9 @@ def build(args) -> None:
         task.add_part(name, scribbles.make_part(part, descs, stats))
 
     if args.memory:
-        task.set_memory(name, _memory(featurizer, Path(args.memory), Path(args.views)))
+        records, scan = _memory(featurizer, Path(args.memory), Path(args.views))
+        task.set_memory(name, records)
+        task.set_shape(name, scan)
 
     task.save(out)
     obj = task.objects[name]
@@ -205,7 +208,8 @@ def build(args) -> None:
 
 
 def _memory(featurizer, mesh_path: Path, views_dir: Path):
-    """Memory records of a scanned mesh from posed photos (A.3.1); layout in --help."""
+    """Memory records of a scanned mesh from posed photos (A.3.1), and the mesh's surface for
+    completing the hidden side at grasp time; layout in --help."""
     import json
 
     import numpy as np
@@ -241,4 +245,4 @@ def _memory(featurizer, mesh_path: Path, views_dir: Path):
             raise FileFormatError(f"{cams}: view {k} needs image, depth, world_to_camera and intrinsics ({err})") from None
         desc, tr = featurizer.describe(image[None], mask[None])
         views.append(memory.PosedView(np.asarray(desc.spatial[0]), type(tr)(*(x[0] for x in tr)), intr, pose, depth))
-    return memory.memory_from_mesh(mesh, views, featurizer.patch_size, featurizer.stride)
+    return memory.memory_from_mesh(mesh, views, featurizer.patch_size, featurizer.stride), memory.shape_model(mesh)

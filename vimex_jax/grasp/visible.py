@@ -28,7 +28,7 @@ Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 
   -inf unless: x_c is a surface voxel; R > 0 (metadata present) for the mode that explains
   the particle best; width ≤ max_opening and width - R at least a quarter of ``clearance``;
   no gripper point in a SURFACE voxel, no point of the near
-  finger or the palm in an OCCLUDED one; no valid scene point within collision_radius of the
+  finger or the palm in an OCCLUDED one (no point at all on a completed field); no valid scene point within collision_radius of the
   gripper; every gripper point support_clearance above the scene's support plane, if any.
 
 The first four are section 6's. The two after them are ours. The camera does not see the far
@@ -51,7 +51,9 @@ surface, as 5.3 says); with mode rows the expectation is the distribution over t
 the centring term above is its likelihood.
 The far finger may pass through OCCLUDED voxels: section 6 forbids only the visible surface,
 and the object's unseen back is exactly where that finger has to go; the near finger and the
-palm may not (they are on the seen side, where hidden means inside the object).
+palm may not (they are on the seen side, where hidden means inside the object). On a
+``completed`` field (``fields.complete_field``: the hidden side filled in from the registered
+scan) OCCLUDED means solid, and no gripper point may enter one.
 """
 
 from __future__ import annotations
@@ -310,9 +312,10 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
     hits_surface = jnp.any(states == voxels.SURFACE)
     # The closing axis is -n, so the -x finger is the near one, outside the seen surface: it and
     # the palm must stay out of hidden voxels too (they would sit inside the object); only the
-    # far finger has to go behind the surface.
+    # far finger has to go behind the surface. On a completed field the hidden voxels left are
+    # the object's own far side, which the far finger must not enter either.
     near_or_palm = (local[0] <= -0.5 * width + 1e-6) | (local[2] <= grip.tip_extent - grip.finger_length + 1e-6)
-    hits_hidden = jnp.any(near_or_palm & (states == voxels.OCCLUDED))
+    hits_hidden = jnp.any((near_or_palm | field.completed) & (states == voxels.OCCLUDED))
     hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision_radius)
     ok = (
         (state_at(field, x_c) == voxels.SURFACE)

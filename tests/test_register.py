@@ -1,0 +1,129 @@
+"""Registering a scanned shape to one RGB-D view (completing a field with it: test_grasp.py)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import open3d as o3d
+import pytest
+
+from vimex_jax.errors import InputError
+from vimex_jax.geometry import camera, register as reg
+from vimex_jax.memory import shape_model
+from vimex_jax.sim import make_object, make_scene
+
+_register = jax.jit(reg.register, static_argnames=("config",))
+
+
+def _random_pose(rng):
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    rot = q * np.sign(np.diag(r))
+    if np.linalg.det(rot) < 0:
+        rot[:, 0] *= -1
+    return rot.astype(np.float32), rng.normal(size=3).astype(np.float32)
+
+
+def test_kabsch_recovers_a_rigid_motion_and_ignores_zero_weights():
+    rng = np.random.default_rng(0)
+    rot, t = _random_pose(rng)
+    src = rng.normal(size=(50, 3)).astype(np.float32)
+    dst = src @ rot.T + t
+    dst[:10] += rng.normal(size=(10, 3)).astype(np.float32)  # outliers, weighted out
+    w = np.r_[np.zeros(10), np.ones(40)].astype(np.float32)
+    r_hat, t_hat = reg.kabsch(jnp.asarray(src), jnp.asarray(dst), jnp.asarray(w))
+    np.testing.assert_allclose(r_hat, rot, atol=1e-4)
+    np.testing.assert_allclose(t_hat, t, atol=1e-4)
+    assert np.isclose(np.linalg.det(np.asarray(r_hat)), 1.0, atol=1e-5)
+    r0, t0 = reg.kabsch(jnp.asarray(src), jnp.asarray(dst), jnp.zeros(50))
+    np.testing.assert_array_equal(r0, np.eye(3))
+    np.testing.assert_array_equal(t0, np.zeros(3))
+
+
+def test_start_rotations_are_rotations_starting_at_the_identity():
+    rots = reg.start_rotations(64)
+    assert rots.shape == (64, 3, 3)
+    np.testing.assert_allclose(rots @ np.swapaxes(rots, 1, 2), np.broadcast_to(np.eye(3), rots.shape), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(rots), 1.0, atol=1e-5)
+    np.testing.assert_allclose(rots[0], np.eye(3), atol=1e-6)
+    # Spread out: the rotation axes' z components cover both signs.
+    assert len({np.sign(r[2, 2]) for r in rots}) == 2
+
+
+def test_free_space_violation_counts_points_the_camera_saw_past():
+    intr = camera.CameraIntrinsics(100.0, 100.0, 32.0, 32.0, 64, 64)
+    depth = np.full((64, 64), 1.0, np.float32)
+    depth[:, 40:] = 0.6  # a nearer surface on the right
+    depth[:5, :5] = 0.0  # missing readings say nothing
+    pts = np.array([
+        [0.0, 0.0, 0.95],  # pixel (32, 32), 5 cm in front of the 1 m wall: seen past
+        [0.0, 0.0, 1.05],  # behind the wall: hidden, fine
+        [-0.3, -0.3, 1.0 - 0.05],  # in front of a missing reading: unknown, fine
+        [0.076, 0.0, 0.95],  # pixel 40: its nearest neighbours are 0.6 m, so not flagged
+        [0.0, 0.0, -1.0],  # behind the camera
+    ], np.float32)
+    pts[2] = [(2 - 32) * 0.95 / 100, (2 - 32) * 0.95 / 100, 0.95]
+    pts[3] = [(39.5 - 32) * 0.95 / 100, 0.0, 0.95]
+    valid = np.ones(len(pts), bool)
+    share = reg.free_space_violation(jnp.asarray(pts), jnp.asarray(valid), jnp.asarray(depth), intr, 0.01)
+    assert np.isclose(float(share), 1 / 5)
+    valid[0] = False
+    assert float(reg.free_space_violation(jnp.asarray(pts), jnp.asarray(valid), jnp.asarray(depth), intr, 0.01)) == 0.0
+
+
+def test_inside_model_agrees_with_mesh_occupancy():
+    obj = make_object("mug_red")
+    model = shape_model((obj.vertices, obj.triangles), 4096)
+    rng = np.random.default_rng(1)
+    lo, hi = obj.vertices.min(0) - 0.01, obj.vertices.max(0) + 0.01
+    pts = rng.uniform(lo, hi, size=(4000, 3)).astype(np.float32)
+    pose = np.eye(4, dtype=np.float32)
+    pose[:3, 3] = (0.1, -0.05, 0.7)
+    got = np.asarray(reg.inside_model(jax.tree.map(jnp.asarray, model), jnp.asarray(pose), jnp.asarray(pts + pose[:3, 3])))
+    truth = np.zeros(len(pts), bool)
+    for c in range(obj.num_components):
+        mesh = obj.component(c)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+        truth |= scene.compute_occupancy(o3d.core.Tensor(pts), nsamples=3).numpy().astype(bool)
+    assert truth.sum() > 100  # the wall and the handle are in the box
+    assert (got == truth).mean() > 0.97
+    empty = model._replace(valid=np.zeros_like(model.valid))
+    assert not np.any(np.asarray(reg.inside_model(jax.tree.map(jnp.asarray, empty), jnp.asarray(pose), jnp.asarray(pts))))
+
+
+@pytest.fixture(scope="module")
+def drill_view():
+    scene = make_scene(["drill_red"], seed=3)
+    return scene, scene.intrinsics.to_camera()
+
+
+def _fit(scene, intr, name):
+    obj = make_object(name)
+    model = jax.tree.map(jnp.asarray, shape_model((obj.vertices, obj.triangles)))
+    mask = jnp.asarray(scene.object_ids == 0)
+    return jax.tree.map(np.asarray, _register(model, jnp.asarray(scene.depth, jnp.float32), mask, intr, jax.random.key(0)))
+
+
+def test_register_recovers_the_pose_of_the_scanned_object(drill_view):
+    scene, intr = drill_view
+    fit = _fit(scene, intr, "drill_red")
+    truth = scene.objects[0].object_to_camera
+    angle = np.degrees(np.arccos(np.clip((np.trace(fit.pose[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
+    assert fit.ok and fit.inliers > 0.9 and fit.violation < 0.01
+    assert angle < 3.0 and np.linalg.norm(fit.pose[:3, 3] - truth[:3, 3]) < 0.005
+
+
+def test_register_refuses_a_scan_of_another_object(drill_view):
+    scene, intr = drill_view
+    fit = _fit(scene, intr, "pan_black")
+    assert not fit.ok
+    empty = jax.tree.map(np.asarray, _register(
+        jax.tree.map(jnp.asarray, shape_model((make_object("drill_red").vertices, make_object("drill_red").triangles))),
+        jnp.asarray(scene.depth, jnp.float32), jnp.zeros(scene.depth.shape, bool), intr, jax.random.key(0)))
+    assert not empty.ok and np.all(np.isfinite(empty.pose))
+
+
+def test_register_config_refuses_bad_values():
+    with pytest.raises(InputError, match="starts"):
+        reg.RegisterConfig(starts=0)
+    with pytest.raises(InputError, match="trim_end"):
+        reg.RegisterConfig(trim_start=0.01, trim_end=0.02)

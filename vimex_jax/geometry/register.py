@@ -1,0 +1,288 @@
+"""Rigid registration of a scanned object's surface model to one RGB-D view (shape completion).
+
+One view shows an object's near side only. The task description already holds the object's
+scanned mesh (section A.3.1 builds the memory from it); registered to the scene, its surface
+says which hidden voxels are solid and which are empty space, so a grasp's far finger can be
+tested against the far side it will actually meet.
+
+:func:`register` is multi-start ICP with fixed shapes: a fixed set of start rotations, each
+refined by trimmed point-to-point ICP (every scene point is matched to its nearest model point,
+since a view sees only part of the model; weighted Kabsch, Umeyama 1991), and scored by how
+well the scene points lie on the model and how few model points sit where the camera saw
+empty space (in front of the observed depth). Everything is batched over the start rotations;
+no host round trip, no data-dependent shapes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, PRNGKeyArray
+
+from vimex_jax.errors import InputError
+from vimex_jax.geometry import camera, se3
+
+
+class ShapeModel(NamedTuple):
+    """Surface samples of a scanned object in its own frame (metres), padded.
+
+    points:  (M, 3) surface points.
+    normals: (M, 3) outward unit normals.
+    areas:   (M,) surface area each point stands for (m²; they sum to the surface's area).
+    valid:   (M,) False for padding.
+    """
+
+    points: Float[Array, "M 3"]
+    normals: Float[Array, "M 3"]
+    areas: Float[Array, "M"]
+    valid: Bool[Array, "M"]
+
+
+class Registration(NamedTuple):
+    """The best start's result.
+
+    pose:      (4, 4) model → camera.
+    inliers:   () share of the scene points within ``RegisterConfig.inlier_distance`` of the model.
+    violation: () share of the model points the camera would have seen in front of the observed
+               depth (they contradict the view).
+    ok:        () whether the fit passes both thresholds; a failed fit must not be used.
+    """
+
+    pose: Float[Array, "4 4"]
+    inliers: Float[Array, ""]
+    violation: Float[Array, ""]
+    ok: Bool[Array, ""]
+
+
+@dataclasses.dataclass(frozen=True)
+class RegisterConfig:
+    """Static settings of :func:`register` (metres).
+
+    starts:           start rotations (a fixed quasi-uniform set over SO(3)).
+    scene_points:     scene points drawn from the object's mask (with replacement).
+    coarse_points, coarse_iterations: every start first runs this many ICP iterations against
+                      about this many model points (an even subsample);
+    keep:             the best ``keep`` coarse fits then run ``iterations`` more against the
+                      whole model, and the best of those is the result.
+    trim_start, trim_end: correspondences farther than this are ignored; the cut shrinks
+                      geometrically from the first to the second over the iterations.
+    inlier_distance:  a scene point within this of the model counts as explained.
+    free_space_tolerance: a model point this far in front of the observed depth contradicts it.
+    min_inliers, max_violation: the fit is accepted when both hold.
+    violation_weight: score = (1 - inliers) + violation_weight · violation.
+    """
+
+    starts: int = 384
+    scene_points: int = 256
+    coarse_points: int = 512
+    coarse_iterations: int = 8
+    keep: int = 8
+    iterations: int = 24
+    trim_start: float = 0.03
+    trim_end: float = 0.006
+    inlier_distance: float = 0.003
+    free_space_tolerance: float = 0.01
+    min_inliers: float = 0.8
+    max_violation: float = 0.03
+    violation_weight: float = 2.0
+
+    def __post_init__(self):
+        counts = (self.starts, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep, self.iterations)
+        if min(counts) < 1:
+            raise InputError(
+                "RegisterConfig starts, scene_points, coarse_points, coarse_iterations, keep and iterations "
+                f"must be >= 1, got {counts}"
+            )
+        if not 0 < self.trim_end <= self.trim_start:
+            raise InputError(f"RegisterConfig needs 0 < trim_end <= trim_start, got {self.trim_end}, {self.trim_start}")
+
+
+def start_rotations(count: int, seed: int = 0) -> np.ndarray:
+    """(count, 3, 3) rotations spread over SO(3): a Sobol-free low-discrepancy set (uniform
+    quaternions from a fixed-seed generator, the identity first)."""
+    rng = np.random.default_rng(seed)
+    u1, u2, u3 = rng.random((3, count))
+    q = np.stack(
+        [np.sqrt(1 - u1) * np.sin(2 * np.pi * u2), np.sqrt(1 - u1) * np.cos(2 * np.pi * u2),
+         np.sqrt(u1) * np.sin(2 * np.pi * u3), np.sqrt(u1) * np.cos(2 * np.pi * u3)], axis=1
+    )
+    q[0] = (0.0, 0.0, 0.0, 1.0)
+    x, y, z, w = q.T
+    rot = np.stack(
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+         2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+         2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1
+    )
+    return rot.reshape(count, 3, 3).astype(np.float32)
+
+
+def kabsch(
+    src: Float[Array, "N 3"], dst: Float[Array, "N 3"], weight: Float[Array, "N"]
+) -> tuple[Float[Array, "3 3"], Float[Array, "3"]]:
+    """The rotation R and translation t minimising ``Σ w ‖R src + t − dst‖²`` (no reflection).
+    All-zero weights give the identity."""
+    total = jnp.sum(weight)
+    w = weight / jnp.maximum(total, 1e-12)
+    mu_s, mu_d = w @ src, w @ dst
+    cov = ((dst - mu_d) * w[:, None]).T @ (src - mu_s)
+    u, _, vt = jnp.linalg.svd(cov)
+    d = jnp.sign(jnp.linalg.det(u @ vt))
+    rot = u @ jnp.diag(jnp.array([1.0, 1.0, 1.0]).at[2].set(jnp.where(d == 0, 1.0, d))) @ vt
+    rot = jnp.where(total > 1e-12, rot, jnp.eye(3))
+    return rot, jnp.where(total > 1e-12, mu_d - rot @ mu_s, 0.0)
+
+
+def _nearest(a: Float[Array, "N 3"], b: Float[Array, "M 3"], b_ok: Bool[Array, "M"]):
+    """Index of, and distance to, the nearest valid ``b`` for every ``a``."""
+    d2 = jnp.sum(a * a, 1)[:, None] - 2.0 * a @ b.T + jnp.sum(b * b, 1)[None, :]
+    d2 = jnp.where(b_ok[None, :], d2, jnp.inf)
+    idx = jnp.argmin(d2, axis=1)
+    return idx, jnp.sqrt(jnp.maximum(jnp.take_along_axis(d2, idx[:, None], 1)[:, 0], 0.0))
+
+
+def _facing(placed: Float[Array, "M 3"], normals: Float[Array, "M 3"], valid: Bool[Array, "M"]) -> Bool[Array, "M"]:
+    """Model points that face the camera (at the origin) in their current pose: only those can
+    be what a scene point shows. Matching a seen point to the far side of a thin wall would pull
+    the fit by the wall's thickness."""
+    return valid & (jnp.sum(normals * placed, axis=1) < 0.0)
+
+
+def free_space_violation(
+    points: Float[Array, "M 3"], valid: Bool[Array, "M"], depth: Float[Array, "H W"],
+    intr: camera.CameraIntrinsics, tolerance: float,
+) -> Float[Array, ""]:
+    """Share of the valid ``points`` (camera frame) that lie more than ``tolerance`` in front of
+    every depth reading within a pixel of their projection: the camera saw past them. (The
+    nearest pixel alone would flag the model's own outline, which projects onto background
+    half the time.)"""
+    uv, z = camera.project(intr, points)
+    h, w = depth.shape
+    readings = jnp.where(jnp.isfinite(depth) & (depth > 0), depth, jnp.inf)
+    nearest = jax.lax.reduce_window(readings, jnp.inf, jax.lax.min, (3, 3), (1, 1), "SAME")
+    col = jnp.floor(uv[:, 0]).astype(jnp.int32)
+    row = jnp.floor(uv[:, 1]).astype(jnp.int32)
+    inside = (z > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    seen = nearest[jnp.clip(row, 0, h - 1), jnp.clip(col, 0, w - 1)]
+    bad = valid & inside & jnp.isfinite(seen) & (z < seen - tolerance)
+    return jnp.sum(bad) / jnp.maximum(jnp.sum(valid), 1)
+
+
+def _plane_step(placed, normals, scene, weight):
+    """One damped Gauss-Newton step of point-to-plane ICP: the small motion (ω, v) of the
+    placed model minimising ``Σ w ((p + ω × p + v − q) · n)²`` over the matched pairs."""
+    a = jnp.concatenate([jnp.cross(placed, normals), normals], axis=1)  # (S, 6)
+    r = jnp.sum((placed - scene) * normals, axis=1)
+    lhs = (a * weight[:, None]).T @ a + 1e-6 * jnp.sum(weight) * jnp.eye(6) + 1e-12 * jnp.eye(6)
+    x = -jnp.linalg.solve(lhs, (a * weight[:, None]).T @ r)
+    omega, v = x[:3], x[3:]
+    angle = jnp.linalg.norm(omega)
+    rot = se3.rotation_about_axis(omega / jnp.maximum(angle, 1e-12), angle)
+    return rot, v
+
+
+def _icp(model: ShapeModel, scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S"], rot, trans,
+         iterations: int, trim_start: float, trim_end: float):
+    """Trimmed point-to-plane ICP from (rot, trans); the trim shrinks geometrically."""
+    ratio = (trim_end / trim_start) ** (1.0 / max(iterations - 1, 1))
+
+    def step(k, carry):
+        rot, trans = carry
+        placed = model.points @ rot.T + trans
+        normals = model.normals @ rot.T
+        idx, dist = _nearest(scene, placed, _facing(placed, normals, model.valid))
+        weight = (scene_ok & (dist < trim_start * ratio**k)).astype(jnp.float32)
+        d_rot, d_trans = _plane_step(placed[idx], normals[idx], scene, weight)
+        return d_rot @ rot, d_rot @ trans + d_trans
+
+    return jax.lax.fori_loop(0, iterations, step, (rot, trans))
+
+
+def fit_scores(
+    model: ShapeModel, pose: Float[Array, "4 4"], scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S"],
+    depth: Float[Array, "H W"], intr: camera.CameraIntrinsics, config: RegisterConfig,
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """(inliers, violation) of ``pose`` (see :class:`Registration`): a scene point is explained
+    when its nearest model point is within ``2 · trim_end`` and its distance to that point's
+    tangent plane within ``inlier_distance`` (a sampled surface is judged by its planes, not
+    its samples)."""
+    placed = se3.transform_points(pose, model.points)
+    normals = model.normals @ pose[:3, :3].T
+    idx, dist = _nearest(scene, placed, _facing(placed, normals, model.valid))
+    plane = jnp.abs(jnp.sum((scene - placed[idx]) * normals[idx], axis=1))
+    explained = scene_ok & (dist < 2.0 * config.trim_end) & (plane < config.inlier_distance)
+    inliers = jnp.sum(explained) / jnp.maximum(jnp.sum(scene_ok), 1)
+    return inliers, free_space_violation(placed, model.valid, depth, intr, config.free_space_tolerance)
+
+
+def register(
+    model: ShapeModel,
+    depth: Float[Array, "H W"],
+    mask: Bool[Array, "H W"],
+    intr: camera.CameraIntrinsics,
+    key: PRNGKeyArray,
+    config: RegisterConfig = RegisterConfig(),
+) -> Registration:
+    """Register ``model`` to the object under ``mask`` in the depth image (module docstring).
+
+    Each start rotation places the model's centroid on the masked points' centroid, pushed back
+    along the viewing ray by the model's RMS radius over two (the view sees the near side).
+    Pure and fixed-shape; ``ok`` is False when no fit passes (an empty mask included).
+    """
+    pts = camera.backproject(depth, intr, mask)
+    flat, ok = pts.points.reshape(-1, 3), pts.valid.reshape(-1)
+    n_ok = jnp.sum(ok)
+    pick = jax.random.choice(key, flat.shape[0], (config.scene_points,), p=ok / jnp.maximum(n_ok, 1))
+    scene, scene_ok = flat[pick], ok[pick] & (n_ok > 0)
+
+    w_model = model.valid.astype(jnp.float32)
+    c_model = (w_model @ model.points) / jnp.maximum(jnp.sum(w_model), 1.0)
+    radius = jnp.sqrt((w_model @ jnp.sum((model.points - c_model) ** 2, 1)) / jnp.maximum(jnp.sum(w_model), 1.0))
+    c_scene = (scene_ok.astype(jnp.float32) @ scene) / jnp.maximum(jnp.sum(scene_ok), 1)
+    ray = c_scene / jnp.maximum(jnp.linalg.norm(c_scene), 1e-9)
+    rots = jnp.asarray(start_rotations(config.starts))
+
+    step = max(1, model.points.shape[0] // config.coarse_points)
+    coarse = jax.tree.map(lambda a: a[::step], model)
+    mid = 0.5 * (config.trim_start + config.trim_end)
+
+    def attempt(m, rot, trans, iterations, trim_start, trim_end):
+        rot, trans = _icp(m, scene, scene_ok, rot, trans, iterations, trim_start, trim_end)
+        inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, depth, intr, config)
+        return rot, trans, inliers, violation, (1.0 - inliers) + config.violation_weight * violation
+
+    trans0 = c_scene + 0.5 * radius * ray - rots @ c_model
+    rot, trans, _, _, score = jax.vmap(lambda r, t: attempt(coarse, r, t, config.coarse_iterations, config.trim_start, mid))(rots, trans0)
+    _, top = jax.lax.top_k(-score, min(config.keep, config.starts))
+    rot, trans, inliers, violation, score = jax.vmap(lambda r, t: attempt(model, r, t, config.iterations, mid, config.trim_end))(rot[top], trans[top])
+    best = jnp.argmin(score)
+    accepted = (n_ok > 0) & jnp.any(model.valid) & (inliers[best] >= config.min_inliers) & (violation[best] <= config.max_violation)
+    return Registration(se3.pose(rot[best], trans[best]), inliers[best], violation[best], accepted)
+
+
+def inside_model(
+    model: ShapeModel, pose: Float[Array, "4 4"], points: Float[Array, "V 3"], chunk: int = 512
+) -> Bool[Array, "V"]:
+    """Whether each camera-frame point is inside the posed model: its winding number over the
+    oriented surface samples, ``w(x) = Σ a_i n_i·(p_i − x) / (4π ‖p_i − x‖³)``, exceeds ½
+    (Barill et al. 2018, the direct sum). 1 inside a closed surface, 0 outside, and robust
+    where a nearest-sample test is not: beyond a convex edge, across a thin wall, and inside
+    interpenetrating components (where it counts 2). The distance is floored at the radius of
+    a sample's own disc, so a point on the surface does not blow up the sum."""
+    placed = se3.transform_points(pose, model.points)
+    normals = model.normals @ pose[:3, :3].T
+    weight = jnp.where(model.valid, model.areas, 0.0) / (4.0 * jnp.pi)
+    floor = jnp.sqrt(jnp.maximum(model.areas, 1e-12) / jnp.pi)
+    n = points.shape[0]
+    pad = -n % chunk
+    blocks = jnp.pad(points, ((0, pad), (0, 0))).reshape(-1, chunk, 3)
+
+    def one(block):
+        d = placed[None, :, :] - block[:, None, :]  # (chunk, M, 3)
+        r = jnp.maximum(jnp.linalg.norm(d, axis=-1), floor[None, :])
+        return jnp.sum(weight[None, :] * jnp.sum(d * normals[None], axis=-1) / r**3, axis=1) > 0.5
+
+    return jax.lax.map(one, blocks).reshape(-1)[:n]
