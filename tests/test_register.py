@@ -127,3 +127,19 @@ def test_register_config_refuses_bad_values():
         reg.RegisterConfig(starts=0)
     with pytest.raises(InputError, match="trim_end"):
         reg.RegisterConfig(trim_start=0.01, trim_end=0.02)
+
+
+def test_shape_model_spreads_unit_normal_points_whose_areas_sum_to_the_mesh():
+    box = o3d.geometry.TriangleMesh.create_box(0.02, 0.03, 0.04)
+    model = shape_model(box, 600)
+    assert model.points.shape == (600, 3) and model.valid.all()
+    np.testing.assert_allclose(np.linalg.norm(model.normals, axis=1), 1.0, atol=1e-5)
+    assert np.isclose(model.areas.sum(), 2 * (0.02 * 0.03 + 0.02 * 0.04 + 0.03 * 0.04), rtol=1e-5)
+    # Every point on a face, its normal that face's outward axis.
+    lo, hi = np.zeros(3), np.array([0.02, 0.03, 0.04])
+    on_face = np.isclose(model.points, lo, atol=1e-6) | np.isclose(model.points, hi, atol=1e-6)
+    assert on_face.any(axis=1).all()
+    axis = np.abs(model.normals).argmax(1)
+    assert on_face[np.arange(600), axis].all()
+    with pytest.raises(InputError, match="count"):
+        shape_model(box, 0)

@@ -76,9 +76,9 @@ class RegisterConfig:
     violation_weight: score = (1 - inliers) + violation_weight · violation.
     """
 
-    starts: int = 384
+    starts: int = 768
     scene_points: int = 256
-    coarse_points: int = 512
+    coarse_points: int = 256
     coarse_iterations: int = 8
     keep: int = 8
     iterations: int = 24
@@ -255,9 +255,11 @@ def register(
         return rot, trans, inliers, violation, (1.0 - inliers) + config.violation_weight * violation
 
     trans0 = c_scene + 0.5 * radius * ray - rots @ c_model
-    rot, trans, _, _, score = jax.vmap(lambda r, t: attempt(coarse, r, t, config.coarse_iterations, config.trim_start, mid))(rots, trans0)
+    rot, trans, _, _, score = jax.vmap(
+        lambda r, t: attempt(coarse, r, t, config.coarse_iterations, config.trim_start, mid))(rots, trans0)
     _, top = jax.lax.top_k(-score, min(config.keep, config.starts))
-    rot, trans, inliers, violation, score = jax.vmap(lambda r, t: attempt(model, r, t, config.iterations, mid, config.trim_end))(rot[top], trans[top])
+    rot, trans, inliers, violation, score = jax.vmap(
+        lambda r, t: attempt(model, r, t, config.iterations, mid, config.trim_end))(rot[top], trans[top])
     best = jnp.argmin(score)
     accepted = (n_ok > 0) & jnp.any(model.valid) & (inliers[best] >= config.min_inliers) & (violation[best] <= config.max_violation)
     return Registration(se3.pose(rot[best], trans[best]), inliers[best], violation[best], accepted)
