@@ -14,28 +14,21 @@ from vimex_jax.sim import make_object, make_scene
 _register = jax.jit(reg.register, static_argnames=("config",))
 
 
-def _random_pose(rng):
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    rot = q * np.sign(np.diag(r))
-    if np.linalg.det(rot) < 0:
-        rot[:, 0] *= -1
-    return rot.astype(np.float32), rng.normal(size=3).astype(np.float32)
-
-
-def test_kabsch_recovers_a_rigid_motion_and_ignores_zero_weights():
-    rng = np.random.default_rng(0)
-    rot, t = _random_pose(rng)
-    src = rng.normal(size=(50, 3)).astype(np.float32)
-    dst = src @ rot.T + t
-    dst[:10] += rng.normal(size=(10, 3)).astype(np.float32)  # outliers, weighted out
-    w = np.r_[np.zeros(10), np.ones(40)].astype(np.float32)
-    r_hat, t_hat = reg.kabsch(jnp.asarray(src), jnp.asarray(dst), jnp.asarray(w))
+def test_point_to_plane_steps_recover_a_small_motion():
+    box = o3d.geometry.TriangleMesh.create_box(0.04, 0.05, 0.06)
+    model = shape_model(box, 800)
+    angle, axis = np.radians(3.0), np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rot = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+    t = np.array([0.002, -0.001, 0.003])
+    scene = jnp.asarray(model.points @ rot.T + t, jnp.float32)
+    r_hat, t_hat = jnp.eye(3), jnp.zeros(3)
+    for _ in range(4):  # Gauss-Newton on known pairs converges in a few steps
+        placed = jnp.asarray(model.points) @ r_hat.T + t_hat
+        d_rot, d_t = reg._plane_step(placed, jnp.asarray(model.normals) @ r_hat.T, scene, jnp.ones(800))
+        r_hat, t_hat = d_rot @ r_hat, d_rot @ t_hat + d_t
     np.testing.assert_allclose(r_hat, rot, atol=1e-4)
-    np.testing.assert_allclose(t_hat, t, atol=1e-4)
-    assert np.isclose(np.linalg.det(np.asarray(r_hat)), 1.0, atol=1e-5)
-    r0, t0 = reg.kabsch(jnp.asarray(src), jnp.asarray(dst), jnp.zeros(50))
-    np.testing.assert_array_equal(r0, np.eye(3))
-    np.testing.assert_array_equal(t0, np.zeros(3))
+    np.testing.assert_allclose(t_hat, t, atol=1e-5)
 
 
 def test_start_rotations_are_rotations_starting_at_the_identity():

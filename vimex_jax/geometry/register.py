@@ -5,12 +5,13 @@ scanned mesh (section A.3.1 builds the memory from it); registered to the scene,
 says which hidden voxels are solid and which are empty space, so a grasp's far finger can be
 tested against the far side it will actually meet.
 
-:func:`register` is multi-start ICP with fixed shapes: a fixed set of start rotations, each
-refined by trimmed point-to-point ICP (every scene point is matched to its nearest model point,
-since a view sees only part of the model; weighted Kabsch, Umeyama 1991), and scored by how
-well the scene points lie on the model and how few model points sit where the camera saw
-empty space (in front of the observed depth). Everything is batched over the start rotations;
-no host round trip, no data-dependent shapes.
+:func:`register` is multi-start ICP with fixed shapes. A fixed set of start rotations is each
+refined by trimmed point-to-plane ICP (Chen and Medioni 1992; the small-angle Gauss-Newton step
+of Low 2004): every scene point is matched to its nearest camera-facing model point, since a
+view sees only part of the model, first against a coarse subsample of the model, then, for the
+best few, against all of it. A fit is scored by how well the scene points lie on the model and
+how few model points sit where the camera saw empty space (in front of the observed depth).
+Everything is batched over the start rotations: no host round trip, no data-dependent shapes.
 """
 
 from __future__ import annotations
@@ -102,8 +103,9 @@ class RegisterConfig:
 
 
 def start_rotations(count: int, seed: int = 0) -> np.ndarray:
-    """(count, 3, 3) rotations spread over SO(3): a Sobol-free low-discrepancy set (uniform
-    quaternions from a fixed-seed generator, the identity first)."""
+    """(count, 3, 3) rotations spread over SO(3): uniform random unit quaternions (Shoemake's
+    method) from a fixed-seed generator, so the set is the same on every call; the identity
+    first."""
     rng = np.random.default_rng(seed)
     u1, u2, u3 = rng.random((3, count))
     q = np.stack(
@@ -118,22 +120,6 @@ def start_rotations(count: int, seed: int = 0) -> np.ndarray:
          2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1
     )
     return rot.reshape(count, 3, 3).astype(np.float32)
-
-
-def kabsch(
-    src: Float[Array, "N 3"], dst: Float[Array, "N 3"], weight: Float[Array, "N"]
-) -> tuple[Float[Array, "3 3"], Float[Array, "3"]]:
-    """The rotation R and translation t minimising ``Σ w ‖R src + t − dst‖²`` (no reflection).
-    All-zero weights give the identity."""
-    total = jnp.sum(weight)
-    w = weight / jnp.maximum(total, 1e-12)
-    mu_s, mu_d = w @ src, w @ dst
-    cov = ((dst - mu_d) * w[:, None]).T @ (src - mu_s)
-    u, _, vt = jnp.linalg.svd(cov)
-    d = jnp.sign(jnp.linalg.det(u @ vt))
-    rot = u @ jnp.diag(jnp.array([1.0, 1.0, 1.0]).at[2].set(jnp.where(d == 0, 1.0, d))) @ vt
-    rot = jnp.where(total > 1e-12, rot, jnp.eye(3))
-    return rot, jnp.where(total > 1e-12, mu_d - rot @ mu_s, 0.0)
 
 
 def _nearest(a: Float[Array, "N 3"], b: Float[Array, "M 3"], b_ok: Bool[Array, "M"]):
