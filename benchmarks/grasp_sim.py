@@ -29,7 +29,7 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
     python benchmarks/grasp_sim.py --ceilings      # what better ranking could reach
     python benchmarks/grasp_sim.py --no-shape-completion   # one-view fields only
 
-Shape completion (``EngineConfig.shape_completion``, on by default): the task keeps the
+Shape completion (``EngineConfig.shape_completion``, on here as in the demo): the task keeps the
 annotated instance's mesh, the engine registers it to each detection and, where the fit passes,
 fills in the field's hidden side, so the far finger is tested against the far side it will meet.
 The "scan fitted" column says where that happened; a second instance, another shape, is refused

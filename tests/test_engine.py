@@ -14,7 +14,7 @@ from vimex_jax import sim
 from vimex_jax.errors import InputError, MismatchError, VimexError
 from vimex_jax.features.classical import ClassicalFeaturizer
 from vimex_jax.geometry import voxels
-from vimex_jax.geometry.register import inside_model
+from vimex_jax.geometry.register import RegisterConfig, inside_model
 from vimex_jax.geometry.voxels import VoxelConfig
 from vimex_jax.grasp import GraspConfig
 from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories, shape_model
@@ -81,7 +81,7 @@ def setup():
     task, negatives = _build_task(f)
     config = E.EngineConfig.for_featurizer(
         f, image_size=(240, 320), max_proposals=4, max_objects=2, max_positives=3, max_parts=3,
-        max_memory=512, max_shape=1024, max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN,
+        max_memory=512, max_shape=1024, shape_completion=RegisterConfig(), max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN,
         voxels=VoxelConfig(shape=(16, 16, 16)), grasp=GraspConfig(num_particles=32, top_k=4),
         collision_points=64)
     engine = E.Engine(task, f, config, negatives=negatives)

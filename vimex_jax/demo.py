@@ -318,10 +318,12 @@ SIM_PROPOSER_SETTINGS = dict(min_height=0.003, colour_edge=2.0, depth_jump=0.05,
 
 def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: int | None = None,
                   max_memory: int = 512, **overrides):
-    """The :class:`~vimex_jax.engine.EngineConfig` the demo and the grasp benchmark run.
+    """The :class:`~vimex_jax.engine.EngineConfig` the demo and the grasp benchmark run (with
+    shape completion on: the demo's task keeps each instance's mesh).
 
     ``max_parts`` defaults to the most parts :func:`build_task` annotates on one instance."""
     from vimex_jax.engine import EngineConfig
+    from vimex_jax.geometry.register import RegisterConfig
     from vimex_jax.geometry.voxels import VoxelConfig
     from vimex_jax.grasp import GraspConfig
     from vimex_jax.proposals import DepthProposerConfig
@@ -333,7 +335,8 @@ def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: i
               max_positives=positives_per_object(config), max_user_negatives=1, max_excluded=1, max_parts=max_parts,
               max_memory=max_memory, metadata_dim=MEMORY_METADATA_DIM, max_k=max(config.k, 4),
               voxels=VoxelConfig(shape=config.voxels),
-              grasp=GraspConfig(num_particles=config.particles, top_k=min(16, config.particles)))
+              grasp=GraspConfig(num_particles=config.particles, top_k=min(16, config.particles)),
+              shape_completion=RegisterConfig())
     kw.update(overrides)
     return EngineConfig.for_featurizer(featurizer, **kw)
 

@@ -103,8 +103,11 @@ class EngineConfig:
     shape_completion: how each detection's scan is registered to it (``geometry.register``)
                      to fill in the hidden side of its field (``fields.complete_field``): the
                      far finger is then tested against the far side it will meet. ``None``
-                     turns it off; an object without a scan, or a fit that fails its
-                     thresholds (another instance, a bad mask), keeps the one-view field.
+                     (the default, the paper's one-view fields) turns it off; an object
+                     without a scan, or a fit that fails its thresholds (another instance, a
+                     bad mask), keeps the one-view field. ``RegisterConfig()`` turns it on: on
+                     the grasp benchmark it lifts the annotated instances' success by about 7
+                     points, and costs about 3 s per scene on two CPU cores (0.2 s without).
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
     collision_stride: pixel stride of the point image they are drawn from;
     collision_reach: metres around the object's box beyond which scene points are ignored.
@@ -140,7 +143,7 @@ class EngineConfig:
     metadata_scale: float = 100.0
     grasp: GraspConfig = GraspConfig()
     max_shape: int = 2048
-    shape_completion: RegisterConfig | None = RegisterConfig()
+    shape_completion: RegisterConfig | None = None
     collision_points: int = 256
     collision_stride: int = 4
     collision_reach: float = 0.12
