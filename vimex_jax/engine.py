@@ -576,10 +576,9 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, ma
     def complete(slot):
         model = _slice(arrays.task.shape, jnp.maximum(slots.object[slot], 0))
         fit = register(model, depth, masks[slots.proposal[slot]], intr, keys[slot], config.shape_completion)
-        fit = fit._replace(ok=fit.ok & slots.valid[slot])
         return complete_field(_slice(fields, slot), model, fit), fit
 
-    # Empty slots and objects without a scan skip the search (their fit is all zeros, not ok).
+    # Empty slots and objects without a scan skip the search (their fit is the identity, not ok).
     has_scan = jnp.any(arrays.task.shape.valid[jnp.maximum(slots.object, 0)], axis=1) & slots.valid
     return jax.lax.map(lambda i: jax.lax.cond(has_scan[i], complete, lambda j: (_slice(fields, j), _no_fit()), i),
                        jnp.arange(dn))
