@@ -201,14 +201,13 @@ def negative_store(featurizer, config: DemoConfig, progress: Callable | None = N
     return source, stats, labels, thumbs
 
 
-def _memory_records(featurizer, views, spatial, transforms, capacity: int):
-    """Memory records of the instance in ``views`` (A.3.1), compacted to ``capacity``."""
+def _memory_records(featurizer, views, mi, spatial, transforms, capacity: int):
+    """Memory records of the instance in ``views`` (A.3.1; ``mi`` its ``sim.memory_input``),
+    compacted to ``capacity``."""
     from vimex_jax import memory
     from vimex_jax.features.preprocess import CropTransform
     from vimex_jax.grasp.gripper import GripperConfig
-    from vimex_jax.sim import memory_input
 
-    mi = memory_input(views)
     posed = [
         memory.PosedView(spatial[k], CropTransform(transforms.offset[k], transforms.scale[k], transforms.valid[k]),
                          v.intrinsics.to_camera(), mi.object_to_camera[k].astype(np.float32), v.depth)
@@ -275,8 +274,8 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
             if not descs:
                 raise InputError(f"part {part!r} of {instance!r} is covered by no patch in any of {len(views)} views")
             task.add_part(name, scribbles.make_part(part, descs, stats))
-        task.set_memory(name, _memory_records(featurizer, views, spatial, tr, max_memory))
         scan = memory_input(views)
+        task.set_memory(name, _memory_records(featurizer, views, scan, spatial, tr, max_memory))
         task.set_shape(name, shape_model((scan.vertices, scan.triangles)))
         views_of[name] = views
         thumbs[name] = {n: visualize.thumbnail(v.rgb, v.mask(0)) for n, v in zip(image_names, views)}

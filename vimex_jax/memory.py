@@ -20,6 +20,7 @@ from jaxtyping import Array, Bool, Float, Int
 from vimex_jax.errors import InputError, MismatchError
 from vimex_jax.features import preprocess
 from vimex_jax.geometry import camera, se3
+from vimex_jax.geometry.register import ShapeModel
 
 
 class Memory(NamedTuple):
@@ -384,8 +385,6 @@ def shape_model(mesh: Any, count: int = 2048, seed: int = 0):
     """The scanned object's surface as a :class:`~vimex_jax.geometry.register.ShapeModel`:
     ``count`` points spread over the mesh by area with their faces' outward normals, for
     registering the scan to a scene (``geometry.register``) and completing the hidden side."""
-    from vimex_jax.geometry.register import ShapeModel
-
     legacy = _legacy_mesh(mesh)
     s = sample_surface(legacy, count, seed)
     area = float(legacy.get_surface_area())

@@ -63,7 +63,7 @@ class Registration(NamedTuple):
 class RegisterConfig:
     """Static settings of :func:`register` (metres).
 
-    starts:           start rotations (a fixed quasi-uniform set over SO(3)).
+    starts:           start rotations (:func:`start_rotations`: a fixed uniform random set).
     scene_points:     scene points drawn from the object's mask (with replacement).
     coarse_points, coarse_iterations: every start first runs this many ICP iterations against
                       about this many model points (an even subsample);
@@ -145,10 +145,19 @@ def free_space_violation(
     every depth reading within a pixel of their projection: the camera saw past them. (The
     nearest pixel alone would flag the model's own outline, which projects onto background
     half the time.)"""
-    uv, z = camera.project(intr, points)
-    h, w = depth.shape
+    return _violation(points, valid, nearest_readings(depth), intr, tolerance)
+
+
+def nearest_readings(depth: Float[Array, "H W"]) -> Float[Array, "H W"]:
+    """The nearest depth reading within one pixel of every pixel (+inf where there is none)."""
     readings = jnp.where(jnp.isfinite(depth) & (depth > 0), depth, jnp.inf)
-    nearest = jax.lax.reduce_window(readings, jnp.inf, jax.lax.min, (3, 3), (1, 1), "SAME")
+    return jax.lax.reduce_window(readings, jnp.inf, jax.lax.min, (3, 3), (1, 1), "SAME")
+
+
+def _violation(points, valid, nearest, intr, tolerance):
+    """:func:`free_space_violation` against a :func:`nearest_readings` image."""
+    uv, z = camera.project(intr, points)
+    h, w = nearest.shape
     col = jnp.floor(uv[:, 0]).astype(jnp.int32)
     row = jnp.floor(uv[:, 1]).astype(jnp.int32)
     inside = (z > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
@@ -189,19 +198,20 @@ def _icp(model: ShapeModel, scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S
 
 def fit_scores(
     model: ShapeModel, pose: Float[Array, "4 4"], scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S"],
-    depth: Float[Array, "H W"], intr: camera.CameraIntrinsics, config: RegisterConfig,
+    nearest: Float[Array, "H W"], intr: camera.CameraIntrinsics, config: RegisterConfig,
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
-    """(inliers, violation) of ``pose`` (see :class:`Registration`): a scene point is explained
-    when its nearest model point is within ``2 · trim_end`` and its distance to that point's
-    tangent plane within ``inlier_distance`` (a sampled surface is judged by its planes, not
-    its samples)."""
+    """(inliers, violation) of ``pose`` (see :class:`Registration`), with ``nearest`` the
+    view's :func:`nearest_readings` (computed once per registration, not per fit). A scene
+    point is explained when its nearest model point is within ``2 · trim_end`` and its distance
+    to that point's tangent plane within ``inlier_distance`` (a sampled surface is judged by
+    its planes, not its samples)."""
     placed = se3.transform_points(pose, model.points)
     normals = model.normals @ pose[:3, :3].T
     idx, dist = _nearest(scene, placed, _facing(placed, normals, model.valid))
     plane = jnp.abs(jnp.sum((scene - placed[idx]) * normals[idx], axis=1))
     explained = scene_ok & (dist < 2.0 * config.trim_end) & (plane < config.inlier_distance)
     inliers = jnp.sum(explained) / jnp.maximum(jnp.sum(scene_ok), 1)
-    return inliers, free_space_violation(placed, model.valid, depth, intr, config.free_space_tolerance)
+    return inliers, _violation(placed, model.valid, nearest, intr, config.free_space_tolerance)
 
 
 def register(
@@ -230,6 +240,7 @@ def register(
     c_scene = (scene_ok.astype(jnp.float32) @ scene) / jnp.maximum(jnp.sum(scene_ok), 1)
     ray = c_scene / jnp.maximum(jnp.linalg.norm(c_scene), 1e-9)
     rots = jnp.asarray(start_rotations(config.starts))
+    nearest = nearest_readings(depth)
 
     step = max(1, model.points.shape[0] // config.coarse_points)
     coarse = jax.tree.map(lambda a: a[::step], model)
@@ -237,7 +248,7 @@ def register(
 
     def attempt(m, rot, trans, iterations, trim_start, trim_end):
         rot, trans = _icp(m, scene, scene_ok, rot, trans, iterations, trim_start, trim_end)
-        inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, depth, intr, config)
+        inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, nearest, intr, config)
         return rot, trans, inliers, violation, (1.0 - inliers) + config.violation_weight * violation
 
     trans0 = c_scene + 0.5 * radius * ray - rots @ c_model

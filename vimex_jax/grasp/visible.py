@@ -27,9 +27,10 @@ Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 
                                                                (cavity_width)
   -inf unless: x_c is a surface voxel; R > 0 (metadata present) for the mode that explains
   the particle best; width ≤ max_opening and width - R at least a quarter of ``clearance``;
-  no gripper point in a SURFACE voxel, no point of the near
-  finger or the palm in an OCCLUDED one (no point at all on a completed field); no valid scene point within collision_radius of the
-  gripper; every gripper point support_clearance above the scene's support plane, if any.
+  no gripper point in a SURFACE voxel, no point of the near finger or the palm in an
+  OCCLUDED one (no point at all on a completed field); no valid scene point within
+  collision_radius of the gripper; every gripper point support_clearance above the scene's
+  support plane, if any.
 
 The first four are section 6's. The two after them are ours. The camera does not see the far
 contact, and the referee judges both fingers' friction cones: the slope of the antipodal
