@@ -299,6 +299,7 @@ def main(argv=None) -> int:
     print("failures by first failing stage: " + (", ".join(f"{k} {v}" for k, v in sorted(causes.items())) or "none"))
     print(f"describe {t_describe:.1f} s; engine per scene: first (compile) {infer_times[0]:.1f} s, then median {med:.2f} s")
     print(f"pictures in {args.out}")
+    os.makedirs(RESULTS, exist_ok=True)
     md_path = os.path.join(RESULTS, f"{args.name}.md")
     with open(md_path, "w") as f:
         f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n"

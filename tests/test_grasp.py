@@ -463,3 +463,45 @@ def test_completed_field_keeps_the_far_finger_out_of_the_hidden_side(field, tabl
     # The scan says the plate is empty space: admissible again, with the same weight as before.
     done = complete_field(plated, _box_scan(), _FIT)
     assert np.isclose(_ONE_VIS(done, ctx, g), _ONE_VIS(plated, ctx, g))
+
+
+def _wedge_scan(tilt_deg):
+    """The box with its hidden back face tilted by ``tilt_deg`` about y (camera frame): the
+    front face, all the camera sees, is the box's; the far finger meets the slope."""
+    import open3d as o3d
+
+    box = o3d.geometry.TriangleMesh.create_box(0.04, 0.056, DEPTH)
+    box.translate((-0.02, -0.028, 0.500))
+    v = np.asarray(box.vertices)
+    back = v[:, 2] > 0.52
+    v[back, 2] = 0.532 + np.tan(np.radians(tilt_deg)) * (v[back, 0] + 0.02)
+    box.vertices = o3d.utility.Vector3dVector(v)
+    m = jax.tree.map(jnp.asarray, shape_model(box, 4096))
+    return grasp.posed_surface(m.points, m.normals, m.valid, jnp.eye(4), jnp.bool_(True))
+
+
+def test_a_registered_scan_keeps_both_contacts_in_their_friction_cones(field, table):
+    from vimex_jax.grasp.contacts import pad_contacts
+
+    wedge = _wedge_scan(40.0)
+    limit = 1 / np.sqrt(1 + CFG_BIG.friction**2)
+
+    def best_cos(out):
+        b = int(out.best[0])
+        _, cos = pad_contacts(wedge, out.pose[b], out.width[b], CFG_BIG.gripper, CFG_BIG.scan_contact_depth)
+        return np.asarray(cos)
+
+    # One view: the best grasp closes through the front face, and its far finger meets the
+    # 40° slope it cannot see, outside the cone.
+    assert best_cos(infer_grasps(field, *table, 0, jax.random.key(0), CFG_BIG)).min() < limit - 0.1
+    # With the scan, the best grasp's two contacts both hold.
+    out = infer_grasps(field, *table, 0, jax.random.key(0), CFG_BIG, surface=wedge)
+    assert np.isfinite(np.asarray(out.log_weight)[int(out.best[0])])
+    assert best_cos(out).min() >= limit - 0.02
+    # The box's own scan changes nothing about a grasp through the front face: its far side is
+    # parallel, so the term is 0 and the weights stay what one view gives.
+    box = _box_scan()
+    flat = grasp.posed_surface(box.points, box.normals, box.valid, jnp.eye(4), jnp.bool_(True))
+    g = _hand_grasp([-0.012, 0.0, FRONT_Z], [0, 0, 1], [1, 0, 0], [0.0, 0.0, DEPTH / 2])
+    term = grasp.scan_contact_term(flat, g.pose[None], g.width[None], CFG_BIG)
+    np.testing.assert_allclose(np.asarray(term), 0.0, atol=1e-6)

@@ -91,7 +91,7 @@ def drill_view():
 
 def _fit(scene, intr, name):
     obj = make_object(name)
-    model = jax.tree.map(jnp.asarray, shape_model((obj.vertices, obj.triangles)))
+    model = jax.tree.map(jnp.asarray, shape_model((obj.vertices, obj.triangles), 2048))
     mask = jnp.asarray(scene.object_ids == 0)
     return jax.tree.map(np.asarray, _register(model, jnp.asarray(scene.depth, jnp.float32), mask, intr, jax.random.key(0)))
 
@@ -110,7 +110,7 @@ def test_register_refuses_a_scan_of_another_object(drill_view):
     fit = _fit(scene, intr, "pan_black")
     assert not fit.ok
     empty = jax.tree.map(np.asarray, _register(
-        jax.tree.map(jnp.asarray, shape_model((make_object("drill_red").vertices, make_object("drill_red").triangles))),
+        jax.tree.map(jnp.asarray, shape_model((make_object("drill_red").vertices, make_object("drill_red").triangles), 2048)),
         jnp.asarray(scene.depth, jnp.float32), jnp.zeros(scene.depth.shape, bool), intr, jax.random.key(0)))
     assert not empty.ok and np.all(np.isfinite(empty.pose))
 

@@ -50,8 +50,8 @@ from vimex_jax.features import preprocess
 from vimex_jax.features.base import Featurizer
 from vimex_jax.fields import FieldConfig, ObjectField, complete_field, object_field
 from vimex_jax.geometry import camera, voxels
-from vimex_jax.geometry.register import RegisterConfig, Registration, register
-from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps_all_parts
+from vimex_jax.geometry.register import RegisterConfig, Registration, register, subsample
+from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps_all_parts, posed_surface
 from vimex_jax.proposals import DepthProposerConfig, Proposals, fit_plane, from_sam, propose_masks
 from vimex_jax.recognition.distance import SinkhornConfig, d_ot, transport_bound
 
@@ -99,7 +99,8 @@ class EngineConfig:
                      drill barrel into successes (benchmarks/grasp_sim.py).
     grasp:           particles per detection (one set weighed for each of its parts) and the
                      grasp loss (GraspConfig).
-    max_shape:       S, points of an object's scanned surface (``TaskDescription.set_shape``).
+    max_shape:       S, points of an object's scanned surface (``TaskDescription.set_shape``;
+                     ``memory.shape_model`` takes 8192).
     shape_completion: how each detection's scan is registered to it (``geometry.register``)
                      to fill in the hidden side of its field (``fields.complete_field``): the
                      far finger is then tested against the far side it will meet. ``None``
@@ -142,7 +143,7 @@ class EngineConfig:
     surface_block: int = 1024
     metadata_scale: float = 100.0
     grasp: GraspConfig = GraspConfig()
-    max_shape: int = 2048
+    max_shape: int = 8192
     shape_completion: RegisterConfig | None = None
     collision_points: int = 256
     collision_stride: int = 4
@@ -576,7 +577,8 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, ma
     def complete(slot):
         model = _slice(arrays.task.shape, jnp.maximum(slots.object[slot], 0))
         fit = register(model, depth, masks[slots.proposal[slot]], intr, keys[slot], config.shape_completion)
-        return complete_field(_slice(fields, slot), model, fit), fit
+        inside = subsample(model, config.shape_completion.inside_points)
+        return complete_field(_slice(fields, slot), inside, fit), fit
 
     # Empty slots and objects without a scan skip the search (their fit is the identity, not ok).
     has_scan = jnp.any(arrays.task.shape.valid[jnp.maximum(slots.object, 0)], axis=1) & slots.valid
@@ -589,9 +591,10 @@ def _no_fit() -> Registration:
 
 
 def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.PointImage, masks, fields: ObjectField,
-                 slots: Slots, key) -> tuple[GraspParticles, Bool[Array, "Dn N"]]:
+                 slots: Slots, key, shapes: Registration | None = None) -> tuple[GraspParticles, Bool[Array, "Dn N"]]:
     """Grasp particles of every (detection slot, part); padded parts and empty slots get -inf
-    log-weights (and zeros elsewhere: they are never sampled)."""
+    log-weights (and zeros elsewhere: they are never sampled). A slot whose scan registered
+    (``shapes``, from :func:`stage_completion`) has both fingers' contacts weighed on it."""
     part_valid = arrays.task.parts.valid[jnp.maximum(slots.object, 0)] & slots.valid[:, None]
     dn = part_valid.shape[0]
     k_plane, key = jax.random.split(key)
@@ -603,8 +606,13 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
         scene_pts, scene_ok = _collision_points(config, points, masks[slots.proposal[slot]], field.grid)
         # One particle set per detection, weighed for each of its parts (the proposals and the
         # geometry do not depend on the part); an empty slot is skipped.
+        surface = None
+        if shapes is not None and config.shape_completion is not None:
+            model = _slice(arrays.task.shape, jnp.maximum(slots.object[slot], 0))
+            fit = _slice(shapes, slot)
+            surface = posed_surface(model.points, model.normals, model.valid, fit.pose, fit.ok)
         g = _only_where(slots.valid[slot], lambda: infer_grasps_all_parts(field, scene_pts, scene_ok, keys[slot],
-                                                                          config.grasp, support))
+                                                                          config.grasp, support, surface))
         return g._replace(log_weight=jnp.where(part_valid[slot][:, None], g.log_weight, -jnp.inf))
 
     return jax.lax.map(grasps_of, jnp.arange(dn)), part_valid
@@ -628,7 +636,7 @@ def _infer_scene(config: EngineConfig, arrays: EngineArrays, params, rgb, depth,
     fields = stage_fields(config, arrays, depth, intr, proposals.masks, spatial, crop_t, slots)
     k_shape = jax.random.fold_in(key, 2)  # the grasp key stays what it was before completion
     fields, shapes = stage_completion(config, arrays, depth, intr, proposals.masks, fields, slots, k_shape)
-    grasps, part_valid = stage_grasps(config, arrays, points, proposals.masks, fields, slots, k_grasp)
+    grasps, part_valid = stage_grasps(config, arrays, points, proposals.masks, fields, slots, k_grasp, shapes)
     return EngineOutput(proposals, crop_t, rec, assigned, slots.proposal, slots.object, slots.valid,
                         fields, grasps, part_valid, shapes)
 

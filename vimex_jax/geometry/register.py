@@ -75,6 +75,9 @@ class RegisterConfig:
     free_space_tolerance: a model point this far in front of the observed depth contradicts it.
     min_inliers, max_violation: the fit is accepted when both hold.
     violation_weight: score = (1 - inliers) + violation_weight · violation.
+    inside_points:    completing a field (:func:`inside_model` over its voxels) uses an even
+                      subsample of about this many of the model's points (:func:`subsample`);
+                      the winding number needs far fewer than the fit and the grasp contacts.
     """
 
     starts: int = 768
@@ -90,13 +93,15 @@ class RegisterConfig:
     min_inliers: float = 0.8
     max_violation: float = 0.03
     violation_weight: float = 2.0
+    inside_points: int = 2048
 
     def __post_init__(self):
-        counts = (self.starts, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep, self.iterations)
+        counts = (self.starts, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep, self.iterations,
+                  self.inside_points)
         if min(counts) < 1:
             raise InputError(
-                "RegisterConfig starts, scene_points, coarse_points, coarse_iterations, keep and iterations "
-                f"must be >= 1, got {counts}"
+                "RegisterConfig starts, scene_points, coarse_points, coarse_iterations, keep, iterations and "
+                f"inside_points must be >= 1, got {counts}"
             )
         if not 0 < self.trim_end <= self.trim_start:
             raise InputError(f"RegisterConfig needs 0 < trim_end <= trim_start, got {self.trim_end}, {self.trim_start}")
@@ -214,6 +219,16 @@ def fit_scores(
     return inliers, _violation(placed, model.valid, nearest, intr, config.free_space_tolerance)
 
 
+def subsample(model: ShapeModel, count: int) -> ShapeModel:
+    """Every k-th point of ``model``, k = ``M // count`` (static; at least 1), each standing for k
+    times the area. ``memory.shape_model``'s samples are stratified by area in order, so every
+    k-th one is an even subsample of the surface."""
+    step = max(1, model.points.shape[0] // int(count))
+    if step == 1:
+        return model
+    return ShapeModel(model.points[::step], model.normals[::step], model.areas[::step] * step, model.valid[::step])
+
+
 def register(
     model: ShapeModel,
     depth: Float[Array, "H W"],
@@ -242,8 +257,7 @@ def register(
     rots = jnp.asarray(start_rotations(config.starts))
     nearest = nearest_readings(depth)
 
-    step = max(1, model.points.shape[0] // config.coarse_points)
-    coarse = jax.tree.map(lambda a: a[::step], model)
+    coarse = subsample(model, config.coarse_points)
     mid = 0.5 * (config.trim_start + config.trim_end)
 
     def attempt(m, rot, trans, iterations, trim_start, trim_end):

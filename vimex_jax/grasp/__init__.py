@@ -19,6 +19,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from vimex_jax.errors import InputError
 from vimex_jax.fields import ObjectField
 from vimex_jax.grasp.affordance import Affordance, ParticleSet, check_field, draw, run_affordance, weigh
+from vimex_jax.grasp.contacts import ContactSurface, posed_surface, scan_contact_term
 from vimex_jax.grasp.gripper import GripperConfig, gripper_mesh, gripper_points
 from vimex_jax.grasp.occluded import OCCLUDED_GRASP, occluded_geometry, occluded_part_score
 from vimex_jax.grasp.particles import (
@@ -36,6 +37,7 @@ from vimex_jax.grasp.visible import VISIBLE_GRASP, surface_sums, visible_geometr
 
 __all__ = [
     "Affordance",
+    "ContactSurface",
     "GraspConfig",
     "GraspContext",
     "GraspParticles",
@@ -51,6 +53,8 @@ __all__ = [
     "gripper_points",
     "infer_grasps",
     "infer_grasps_all_parts",
+    "posed_surface",
+    "scan_contact_term",
     "run_affordance",
 ]
 
@@ -63,6 +67,7 @@ def infer_grasps(
     key: PRNGKeyArray,
     config: GraspConfig = GraspConfig(),
     support_plane: Float[Array, "4"] | None = None,
+    surface: ContactSurface | None = None,
 ) -> GraspParticles:
     """Visible and occluded grasp particles on ``part`` of one object, mixed and normalised.
 
@@ -77,6 +82,9 @@ def infer_grasps(
                   positive side, e.g. ``proposals.fit_plane``); no gripper point may come
                   within ``config.support_clearance`` of it or below, also where the object
                   hides it.
+    surface:      optional registered scan of the object (:func:`posed_surface`); every
+                  particle's two contacts on it are weighed against the friction cone
+                  (:func:`~vimex_jax.grasp.contacts.scan_contact_term`).
 
     Returns ``config.num_visible`` visible then ``config.num_occluded`` occluded particles, each
     routine's refined ``config.refine_rounds`` times (:func:`~vimex_jax.grasp.particles.refine`). A
@@ -84,14 +92,14 @@ def infer_grasps(
     log-weights (never NaN). Compiled once per config and array shapes. Raises InputError for
     inconsistent shapes, a part index out of range or metadata without the antipodal channel.
     """
-    scene = _checked_scene(field, scene_points, scene_valid, config, support_plane)
+    scene = _checked_scene(field, scene_points, scene_valid, config, support_plane, surface)
     n_parts = field.part_prob.shape[0]
     if isinstance(part, (int, np.integer)) and not 0 <= int(part) < n_parts:
         raise InputError(f"part must index one of the field's {n_parts} parts, got {part}")
     return _infer_grasps(field, scene, jnp.asarray(part, jnp.int32), key, config)
 
 
-def _checked_scene(field, scene_points, scene_valid, config, support_plane) -> SceneCollision:
+def _checked_scene(field, scene_points, scene_valid, config, support_plane, surface=None) -> SceneCollision:
     """The :class:`SceneCollision` of ``infer_grasps``'s arguments; InputError for bad ones."""
     check_field(field)
     if field.metadata.shape[-1] < 1:
@@ -108,7 +116,16 @@ def _checked_scene(field, scene_points, scene_valid, config, support_plane) -> S
         support_plane = jnp.asarray(support_plane, jnp.float32)
         if support_plane.shape != (4,):
             raise InputError(f"support_plane must be (4,): normal and offset, got shape {support_plane.shape}")
-    return SceneCollision(points, valid, support_plane)
+    if surface is not None:
+        if not isinstance(surface, ContactSurface):
+            raise InputError(f"surface must be a ContactSurface (grasp.posed_surface), got {type(surface).__name__}")
+        m = jnp.shape(surface.points)[:1]
+        if jnp.shape(surface.points) != (*m, 3) or jnp.shape(surface.normals) != (*m, 3) or jnp.shape(surface.valid) != m:
+            raise InputError(
+                "surface points and normals must be (M, 3) and valid (M,), got "
+                f"{jnp.shape(surface.points)}, {jnp.shape(surface.normals)}, {jnp.shape(surface.valid)}"
+            )
+    return SceneCollision(points, valid, support_plane, surface)
 
 
 def infer_grasps_all_parts(
@@ -118,6 +135,7 @@ def infer_grasps_all_parts(
     key: PRNGKeyArray,
     config: GraspConfig = GraspConfig(),
     support_plane: Float[Array, "4"] | None = None,
+    surface: ContactSurface | None = None,
 ) -> GraspParticles:
     """:func:`infer_grasps` for every part of ``field`` at once: a :class:`GraspParticles`
     whose arrays have a leading part axis N (``field.part_prob.shape[0]``).
@@ -131,8 +149,16 @@ def infer_grasps_all_parts(
     depends on the part, so each part runs :func:`infer_grasps` on its own key instead.
     Arguments and errors as :func:`infer_grasps`.
     """
-    scene = _checked_scene(field, scene_points, scene_valid, config, support_plane)
+    scene = _checked_scene(field, scene_points, scene_valid, config, support_plane, surface)
     return _infer_all_parts(field, scene, key, config)
+
+
+def _weigh(aff: Affordance, field: ObjectField, context: GraspContext, samples: GraspSample):
+    """``weigh`` plus, when the scene carries a registered scan, both contacts' friction cones."""
+    logw = weigh(aff, field, context, samples)
+    if context.scene.surface is None:
+        return logw
+    return logw + scan_contact_term(context.scene.surface, samples.pose, samples.width, context.config)
 
 
 @jax.jit
@@ -152,7 +178,7 @@ def _infer_all_parts(field, scene, key, config):
     ):
         if n:
             samples = draw(aff, field, context, k, n)
-            geo = weigh(Affordance(aff.sample, geometry, aff.name), field, context, samples)
+            geo = _weigh(Affordance(aff.sample, geometry, aff.name), field, context, samples)
             per_part = jax.vmap(
                 lambda a, score=score, samples=samples: jax.vmap(lambda p: score(field, sums, a, p, config))(samples)
             )(parts)
@@ -173,10 +199,10 @@ def _infer_grasps(field, scene, part, key, config):
             # The refinement's key is folded off the draw's, so the first draw does not depend
             # on whether refinement runs.
             samples = draw(aff, field, context, k, n)
-            logw = weigh(aff, field, context, samples)
+            logw = _weigh(aff, field, context, samples)
             if config.refine_rounds:
                 samples, logw = refine(
-                    jax.random.fold_in(k, 1), samples, logw, lambda s, aff=aff: weigh(aff, field, context, s), config
+                    jax.random.fold_in(k, 1), samples, logw, lambda s, aff=aff: _weigh(aff, field, context, s), config
                 )
             sets[routine] = (samples, logw)
     return mix(sets, part, config.top_k)

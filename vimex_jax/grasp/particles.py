@@ -7,7 +7,7 @@ log-weight, the routine that proposed it and the part it targets.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
+from typing import TYPE_CHECKING, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +17,9 @@ from vimex_jax.errors import InputError
 from vimex_jax.geometry import se3
 from vimex_jax.grasp.affordance import best_indices, normalize_log_weights
 from vimex_jax.grasp.gripper import GripperConfig
+
+if TYPE_CHECKING:
+    from vimex_jax.grasp.contacts import ContactSurface
 
 VISIBLE = 0
 OCCLUDED = 1
@@ -40,6 +43,9 @@ _TRACED = (
     "support_clearance",
     "slope_weight",
     "cavity_weight",
+    "friction",
+    "scan_contact_weight",
+    "scan_contact_depth",
 )
 _STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds")
 
@@ -105,6 +111,15 @@ class GraspConfig:
                          align_temperature`` with ``sin θ = finger_width / L``, ``L`` the
                          empty width in front of the contact
                          (:func:`~vimex_jax.grasp.visible.cavity_width`; 3; 0 turns it off).
+      friction:          the pads' friction coefficient μ: a contact holds when the closing
+                         direction is within atan(μ) of the inward normal (0.4).
+      scan_contact_weight: both routines, when the scene gives a registered scan
+                         (``SceneCollision.surface``): scale of the friction-cone term of both
+                         fingers' contacts on it, ``-Σ max(0, cos atan(μ) - cos θ) /
+                         align_temperature`` (:func:`~vimex_jax.grasp.contacts.scan_contact_term`;
+                         1; 0 turns it off).
+      scan_contact_depth: how far behind a pad's first touch the scan's samples still belong to
+                         its contact patch (2 mm; the samples are a few millimetres apart).
     """
 
     num_particles: int = 1024
@@ -130,6 +145,9 @@ class GraspConfig:
     support_clearance: float = 0.003
     slope_weight: float = 0.0
     cavity_weight: float = 3.0
+    friction: float = 0.4
+    scan_contact_weight: float = 1.0
+    scan_contact_depth: float = 0.002
 
     def __post_init__(self):
         if int(self.num_particles) != self.num_particles or self.num_particles < 1:
@@ -174,11 +192,15 @@ class SceneCollision(NamedTuple):
              gripper point must stay ``GraspConfig.support_clearance`` above it, including under
              the object, where the camera sees no table points. None: no plane test; a zero
              normal with a positive offset is a plane nothing is below.
+    surface: optional :class:`~vimex_jax.grasp.contacts.ContactSurface`, the object's registered
+             scan; both fingers' contacts on it are weighed (``GraspConfig.scan_contact_weight``).
+             None: no scan term.
     """
 
     points: Float[Array, "S 3"]
     valid: Bool[Array, "S"]
     support: Float[Array, "4"] | None = None
+    surface: "ContactSurface | None" = None
 
 
 def below_support(scene: SceneCollision, points: Float[Array, "3 P"], clearance) -> Bool[Array, ""]:

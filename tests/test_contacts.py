@@ -1,0 +1,110 @@
+"""Finger contacts on a registered scan (grasp.contacts): the pad model and its log-weight term."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import open3d as o3d
+import pytest
+
+from vimex_jax.geometry import se3
+from vimex_jax.grasp import GraspConfig, GripperConfig
+from vimex_jax.grasp.contacts import ContactSurface, pad_contacts, posed_surface, scan_contact_term
+from vimex_jax.memory import shape_model
+from vimex_jax.sim import GraspEvaluator, make_object, make_scene
+
+GRIPPER = GripperConfig()
+_contacts = jax.jit(jax.vmap(pad_contacts, in_axes=(None, 0, 0, None, None)))
+
+
+@pytest.fixture(scope="module")
+def slab():
+    """A 4 cm thick slab, 8 × 8 cm, centred on the origin, its thin axis along x."""
+    box = o3d.geometry.TriangleMesh.create_box(0.04, 0.08, 0.08).translate((-0.02, -0.04, -0.04))
+    m = shape_model(box, 6000)
+    return posed_surface(jnp.asarray(m.points), jnp.asarray(m.normals), jnp.asarray(m.valid),
+                         jnp.eye(4), jnp.bool_(True))
+
+
+def _about_z(deg, shift=(0.0, 0.0, 0.0)):
+    a = np.radians(deg)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    return np.asarray(se3.pose(jnp.asarray(rot, jnp.float32), jnp.asarray(shift, jnp.float32)))
+
+
+def test_pads_meet_the_slab_faces_at_the_closing_angle(slab):
+    poses = np.stack([_about_z(0), _about_z(35), _about_z(0, (0, 0.06, 0)), _about_z(0)])
+    widths = np.array([0.06, 0.08, 0.06, 0.03], np.float32)
+    found, cos = _contacts(slab, jnp.asarray(poses), jnp.asarray(widths), GRIPPER, 0.002)
+    found, cos = np.asarray(found), np.asarray(cos)
+    # Square on: both pads land flat on the faces.
+    assert found[0].all() and np.all(cos[0] > 0.99)
+    # Turned 35° about the approach axis: both pads meet their face 35° off its normal.
+    assert found[1].all()
+    np.testing.assert_allclose(cos[1], np.cos(np.radians(35)), atol=0.03)
+    # Moved 6 cm sideways, the 2 cm pads pass beside the slab; an opening narrower than the slab
+    # starts both fingers inside it, where they touch nothing.
+    for row in (2, 3):
+        assert not found[row].any() and np.all(cos[row] == -1.0)
+
+
+def test_scan_term_is_zero_inside_the_cone_and_grows_outside(slab):
+    config = GraspConfig()
+    poses = jnp.asarray(np.stack([_about_z(0), _about_z(15), _about_z(35), _about_z(50)]))
+    widths = jnp.full((4,), 0.07, jnp.float32)
+    term = np.asarray(scan_contact_term(slab, poses, widths, config))
+    # atan(0.4) = 21.8°: 0° and 15° are inside the cone, 35° and 50° outside, 50° worse.
+    np.testing.assert_allclose(term[:2], 0.0, atol=1e-6)
+    limit = 1 / np.sqrt(1 + 0.4**2)
+    np.testing.assert_allclose(term[2], -2 * (limit - np.cos(np.radians(35))) / config.align_temperature, rtol=0.15)
+    assert term[3] < term[2] < 0
+    # The weight scales it; an empty surface (a refused registration) weighs nothing.
+    half = np.asarray(scan_contact_term(slab, poses, widths, GraspConfig(scan_contact_weight=0.5)))
+    np.testing.assert_allclose(half, 0.5 * term, rtol=1e-5)
+    empty = slab._replace(valid=jnp.zeros_like(slab.valid))
+    np.testing.assert_array_equal(np.asarray(scan_contact_term(empty, poses, widths, config)), 0.0)
+
+
+def test_posed_surface_moves_the_samples_and_a_refused_fit_leaves_none(slab):
+    pose = _about_z(90, (0.1, 0.0, 0.5))
+    moved = posed_surface(slab.points, slab.normals, slab.valid, jnp.asarray(pose), jnp.bool_(True))
+    np.testing.assert_allclose(np.asarray(moved.points), np.asarray(slab.points) @ pose[:3, :3].T + pose[:3, 3], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(moved.normals), np.asarray(slab.normals) @ pose[:3, :3].T, atol=1e-6)
+    refused = posed_surface(slab.points, slab.normals, slab.valid, jnp.asarray(pose), jnp.bool_(False))
+    assert not np.asarray(refused.valid).any()
+
+
+def _grasps_around(obj_to_cam, points, rng, n):
+    """Grasps closing in random, roughly horizontal directions (object frame, z up), their
+    centres scattered about the object's middle; camera frame."""
+    x = np.concatenate([rng.normal(size=(n, 2)), rng.normal(0, 0.3, (n, 1))], 1)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    a = rng.normal(size=(n, 3))
+    z = a - np.sum(a * x, 1, keepdims=True) * x
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    y = np.cross(z, x)
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2] = x, y, z
+    poses[:, :3, 3] = points[rng.integers(0, len(points), n)] * 0.5 + points.mean(0) * 0.5
+    return obj_to_cam @ poses
+
+
+@pytest.mark.parametrize("name", ["mug_red", "drill_red"])
+def test_scan_contacts_agree_with_the_mesh_referee(name):
+    """On the object's own scan at its true pose, the antipodal verdict of the two pads agrees
+    with the referee's ray-cast one (sim.GraspEvaluator) on most grasps."""
+    scene = make_scene([name], seed=2)
+    placed = scene.objects[0]
+    model = shape_model((make_object(name).vertices, make_object(name).triangles), 2048)
+    surface = posed_surface(jnp.asarray(model.points), jnp.asarray(model.normals), jnp.asarray(model.valid),
+                            jnp.asarray(placed.object_to_camera, jnp.float32), jnp.bool_(True))
+    rng = np.random.default_rng(0)
+    poses = _grasps_around(placed.object_to_camera, np.asarray(model.points), rng, 400)
+    widths = np.full(len(poses), 0.08)
+    referee = GraspEvaluator(scene).evaluate(poses, widths, 0, make_object(name).part_names[0])
+    found, cos = _contacts(surface, jnp.asarray(poses, jnp.float32), jnp.asarray(widths, jnp.float32), GRIPPER, 0.002)
+    limit = 1 / np.sqrt(1 + 0.4**2)
+    ours = np.asarray(found).all(1) & (np.asarray(cos) >= limit).all(1)
+    theirs = np.asarray(referee.antipodal)
+    assert 0.15 < theirs.mean() < 0.85  # the grasps are a real mix of both verdicts
+    assert np.mean(ours == theirs) > 0.9
+    assert np.mean(ours[theirs]) > 0.8  # most of the referee's antipodal grasps are ours too
