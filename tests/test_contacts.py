@@ -108,3 +108,16 @@ def test_scan_contacts_agree_with_the_mesh_referee(name):
     assert 0.15 < theirs.mean() < 0.85  # the grasps are a real mix of both verdicts
     assert np.mean(ours == theirs) > 0.9
     assert np.mean(ours[theirs]) > 0.8  # most of the referee's antipodal grasps are ours too
+
+
+def test_a_bad_surface_is_refused_by_name(slab):
+    from test_grasp import box_field, table_points
+
+    from vimex_jax.errors import InputError
+    from vimex_jax.grasp import infer_grasps
+
+    field, (pts, ok) = box_field(), table_points()
+    with pytest.raises(InputError, match="surface must be a ContactSurface"):
+        infer_grasps(field, pts, ok, 0, jax.random.key(0), surface=(slab.points, slab.normals))
+    with pytest.raises(InputError, match="surface points and normals"):
+        infer_grasps(field, pts, ok, 0, jax.random.key(0), surface=slab._replace(normals=slab.normals[:10]))

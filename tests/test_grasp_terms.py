@@ -21,6 +21,7 @@ from test_grasp import (  # noqa: F401  (field and table are the box fixtures, s
     _camera_points,
     _hand_grasp,
     _states,
+    _wedge_scan,
     box_field,
     field,
     make_field,
@@ -573,3 +574,34 @@ def test_visible_weight_opens_past_the_clearance_only_to_the_gripper_limit(field
     g = _hand_grasp(contact, [0, 0, 1], [1, 0, 0], [0.0, 0.0, big_r / 2])
     assert np.isfinite(float(_vis(wide, ctx, g._replace(width=jnp.float32(0.08)))))
     assert float(_vis(wide, ctx, g._replace(width=jnp.float32(big_r + 0.003)))) == -np.inf
+
+
+def test_a_scan_adds_exactly_its_contact_term_to_both_routines():
+    """With a registered scan, every particle's weight is what weigh() gives it plus
+    scan_contact_term, before the joint normalisation: the same particles, re-ranked."""
+    from vimex_jax.grasp import infer_grasps_all_parts, scan_contact_term
+    from vimex_jax.grasp.affordance import normalize_log_weights
+
+    field = box_field()
+    pts, ok = table_points()
+    cfg = GraspConfig(num_particles=96, visible_fraction=0.5, top_k=8)
+    key = jax.random.key(3)
+    wedge = _wedge_scan(40.0)
+    out = infer_grasps_all_parts(field, pts, ok, key, cfg, surface=wedge)
+    plain = infer_grasps_all_parts(field, pts, ok, key, cfg)
+    np.testing.assert_allclose(out.pose, plain.pose, atol=1e-6)
+    k_vis, k_occ = jax.random.split(key)
+    ctx = GraspContext(SceneCollision(pts, ok), jnp.int32(0), cfg)
+    sets = [jax.jit(draw, static_argnums=(0, 4))(a, field, ctx, k, n) for a, k, n in
+            ((VISIBLE_GRASP, k_vis, cfg.num_visible), (OCCLUDED_GRASP, k_occ, cfg.num_occluded))]
+    weights = jnp.concatenate([weigh(a, field, ctx, s) for a, s in zip((VISIBLE_GRASP, OCCLUDED_GRASP), sets)])
+    term = scan_contact_term(wedge, out.pose[0], out.width[0], cfg)
+    assert np.any(np.asarray(term) < -1.0)  # the slope is outside the cone for some particles
+    want = np.asarray(normalize_log_weights(weights + term))
+    finite = np.isfinite(want)
+    assert finite.sum() >= 3
+    np.testing.assert_array_equal(np.isfinite(out.log_weight[0]), finite)
+    np.testing.assert_allclose(np.asarray(out.log_weight[0])[finite], want[finite], rtol=1e-4, atol=1e-4)
+    # A refused registration (no valid sample) gives the one-view weights back.
+    refused = infer_grasps_all_parts(field, pts, ok, key, cfg, surface=wedge._replace(valid=jnp.zeros_like(wedge.valid)))
+    np.testing.assert_allclose(np.asarray(refused.log_weight), np.asarray(plain.log_weight), rtol=1e-6, atol=1e-6)
