@@ -31,7 +31,9 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
 
 Shape completion (``EngineConfig.shape_completion``, on here as in the demo): the task keeps the
 annotated instance's mesh, the engine registers it to each detection and, where the fit passes,
-fills in the field's hidden side, so the far finger is tested against the far side it will meet.
+fills in the field's hidden side, so the far finger is tested against the far side it will meet,
+and weighs both fingers' contacts on the posed scan against the friction cone
+(``grasp.contacts``; ``--grasp scan_contact_weight=0`` turns that term off).
 The "scan fitted" column says where that happened; a second instance, another shape, is refused
 by the fit's thresholds and keeps the one-view field.
 

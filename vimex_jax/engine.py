@@ -103,7 +103,9 @@ class EngineConfig:
                      ``memory.shape_model`` takes 8192).
     shape_completion: how each detection's scan is registered to it (``geometry.register``)
                      to fill in the hidden side of its field (``fields.complete_field``): the
-                     far finger is then tested against the far side it will meet. ``None``
+                     far finger is then tested against the far side it will meet, and both
+                     contacts on the posed scan against the friction cone
+                     (``GraspConfig.scan_contact_weight``, ``grasp.contacts``). ``None``
                      (the default, the paper's one-view fields) turns it off; an object
                      without a scan, or a fit that fails its thresholds (another instance, a
                      bad mask), keeps the one-view field. ``RegisterConfig()`` turns it on: on

@@ -65,25 +65,40 @@ def pad_contacts(
     ``width``): ``found`` (2,) whether the pad's sweep meets a sample, and ``cos`` (2,) the cosine
     between the finger's closing direction and the inward normal at its contact (-1 where none).
     Finger 0 is the -x finger (closing along +x), finger 1 the +x finger."""
-    rot, trans = pose[:3, :3], pose[:3, 3]
-    local = (surface.points - trans) @ rot  # (M, 3) in the gripper frame
-    n_x = surface.normals @ rot[:, 0]  # (M,) normal component along the closing axis
+    found, cos = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth)
+    return found[0], cos[0]
+
+
+def _block_contacts(surface, poses, widths, gripper, depth):
+    """:func:`pad_contacts` of B grasps: found, cos (B, 2)."""
+    m = surface.points.shape[0]
+    # Every grasp's gripper-frame sample coordinates and normal component along its closing
+    # axis, as one (M, 7) @ (7, 4B) product: [p, 1, n] against [Rᵀ, -Rᵀt, 0] and [0, 0, x̂].
+    rows = jnp.concatenate([surface.points, jnp.ones((m, 1), surface.points.dtype), surface.normals], 1)
+    rot_t = jnp.swapaxes(poses[:, :3, :3], 1, 2)  # (B, 3, 3): the gripper axes as rows
+    offset = -jnp.einsum("bij,bj->bi", rot_t, poses[:, :3, 3])
+    to_local = jnp.concatenate([rot_t, offset[..., None], jnp.zeros_like(rot_t)], 2)  # (B, 3, 7)
+    to_nx = jnp.concatenate([jnp.zeros((rot_t.shape[0], 1, 4), rot_t.dtype), rot_t[:, :1]], 2)  # (B, 1, 7)
+    local = jnp.einsum("mk,bck->bcm", rows, jnp.concatenate([to_local, to_nx], 1))  # (B, 4, M)
+    lx, ly, lz, n_x = local[:, 0], local[:, 1], local[:, 2], local[:, 3]
     in_pad = (
         surface.valid
-        & (jnp.abs(local[:, 1]) <= 0.5 * gripper.finger_width)
-        & (local[:, 2] >= gripper.tip_extent - gripper.finger_length)
-        & (local[:, 2] <= gripper.tip_extent)
+        & (jnp.abs(ly) <= 0.5 * gripper.finger_width)
+        & (lz >= gripper.tip_extent - gripper.finger_length)
+        & (lz <= gripper.tip_extent)
     )
-    sign = jnp.array([-1.0, 1.0])
-    # Travel of each finger to each sample: from x = sign·width/2 towards the other finger.
-    travel = 0.5 * width - sign[:, None] * local[None, :, 0]  # (2, M)
-    reach = in_pad[None] & (travel >= 0) & (travel <= width)
-    first = jnp.min(jnp.where(reach, travel, jnp.inf), axis=1)  # (2,)
-    found = jnp.isfinite(first)
-    patch = reach & (travel <= first[:, None] + depth)
-    # Inward normal -n against closing direction -sign·x: cos = sign · n_x.
-    cos = jnp.max(jnp.where(patch, sign[:, None] * n_x[None], -1.0), axis=1)
-    return found, jnp.where(found, cos, -1.0)
+    found, cos = [], []
+    for sign in (-1.0, 1.0):
+        # Travel of the finger at x = sign·width/2 to each sample, towards the other finger.
+        travel = 0.5 * widths[:, None] - sign * lx
+        reach = in_pad & (travel >= 0) & (travel <= widths[:, None])
+        first = jnp.min(jnp.where(reach, travel, jnp.inf), axis=1)
+        patch = reach & (travel <= first[:, None] + depth)
+        # Inward normal -n against the closing direction -sign·x̂: cos = sign · n_x.
+        hit = jnp.isfinite(first)
+        found.append(hit)
+        cos.append(jnp.where(hit, jnp.max(jnp.where(patch, sign * n_x, -1.0), axis=1), -1.0))
+    return jnp.stack(found, 1), jnp.stack(cos, 1)
 
 
 def scan_contact_term(
@@ -92,11 +107,17 @@ def scan_contact_term(
     """Log-weight term per grasp, ``-w Σ_fingers max(0, cos atan(μ) - cos θ_f) / align_temperature``
     with w = ``config.scan_contact_weight`` and μ = ``config.friction``; 0 for every grasp when
     ``surface`` has no valid sample."""
-    # A block of grasps at a time keeps the (grasps, fingers, samples) intermediates in cache.
+    n = poses.shape[0]
+    blocks = -(-n // _BLOCK)
+    pad = blocks * _BLOCK - n
+    poses_b = jnp.concatenate([poses, jnp.broadcast_to(jnp.eye(4, dtype=poses.dtype), (pad, 4, 4))])
+    widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
+    # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
     _, cos = jax.lax.map(
-        lambda a: pad_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth),
-        (poses, widths), batch_size=_BLOCK,
+        lambda a: _block_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth),
+        (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
     )  # a finger that meets nothing has cos = -1, the worst angle
+    cos = cos.reshape(-1, 2)[:n]
     limit = 1.0 / jnp.sqrt(1.0 + jnp.square(config.friction))
     term = -config.scan_contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
     return jnp.where(jnp.any(surface.valid), term, 0.0)
