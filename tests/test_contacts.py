@@ -94,7 +94,7 @@ def test_scan_contacts_agree_with_the_mesh_referee(name):
     with the referee's ray-cast one (sim.GraspEvaluator) on most grasps."""
     scene = make_scene([name], seed=2)
     placed = scene.objects[0]
-    model = shape_model((make_object(name).vertices, make_object(name).triangles), 2048)
+    model = shape_model((make_object(name).vertices, make_object(name).triangles))
     surface = posed_surface(jnp.asarray(model.points), jnp.asarray(model.normals), jnp.asarray(model.valid),
                             jnp.asarray(placed.object_to_camera, jnp.float32), jnp.bool_(True))
     rng = np.random.default_rng(0)

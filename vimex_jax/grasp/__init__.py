@@ -54,8 +54,8 @@ __all__ = [
     "infer_grasps",
     "infer_grasps_all_parts",
     "posed_surface",
-    "scan_contact_term",
     "run_affordance",
+    "scan_contact_term",
 ]
 
 
