@@ -109,8 +109,9 @@ class EngineConfig:
                      (the default, the paper's one-view fields) turns it off; an object
                      without a scan, or a fit that fails its thresholds (another instance, a
                      bad mask), keeps the one-view field. ``RegisterConfig()`` turns it on: on
-                     the grasp benchmark it lifts the annotated instances' success by about 7
-                     points, and costs about 3 s per scene on two CPU cores (0.2 s without).
+                     the grasp benchmark it lifts the annotated instances' success from 75 %
+                     to 85 % (seed 0, 4 keys), and costs about 5 s per scene on two CPU cores
+                     (0.2 s without).
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
     collision_stride: pixel stride of the point image they are drawn from;
     collision_reach: metres around the object's box beyond which scene points are ignored.

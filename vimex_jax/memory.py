@@ -388,7 +388,7 @@ def shape_model(mesh: Any, count: int = 8192, seed: int = 0):
     finding the grasp's finger contacts on it (``grasp.contacts``). The contacts want them
     dense: a pad's first touch on a 1 cm handle falls between samples 5 mm apart, and on the
     grasp benchmark 8192 rather than 2048 samples lift the annotated instances' success from
-    71 % to 88 % (seed 0)."""
+    71 % to 88 % (seed 0, key 0)."""
     legacy = _legacy_mesh(mesh)
     s = sample_surface(legacy, count, seed)
     area = float(legacy.get_surface_area())
