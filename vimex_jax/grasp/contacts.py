@@ -112,12 +112,16 @@ def scan_contact_term(
     pad = blocks * _BLOCK - n
     poses_b = jnp.concatenate([poses, jnp.broadcast_to(jnp.eye(4, dtype=poses.dtype), (pad, 4, 4))])
     widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
-    # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
-    _, cos = jax.lax.map(
-        lambda a: _block_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth),
-        (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
-    )  # a finger that meets nothing has cos = -1, the worst angle
-    cos = cos.reshape(-1, 2)[:n]
-    limit = 1.0 / jnp.sqrt(1.0 + jnp.square(config.friction))
-    term = -config.scan_contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
-    return jnp.where(jnp.any(surface.valid), term, 0.0)
+
+    def term():
+        # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
+        _, cos = jax.lax.map(
+            lambda a: _block_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth),
+            (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
+        )  # a finger that meets nothing has cos = -1, the worst angle
+        cos = cos.reshape(-1, 2)[:n]
+        limit = 1.0 / jnp.sqrt(1.0 + jnp.square(config.friction))
+        return -config.scan_contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
+
+    # A refused registration (no valid sample) skips the work (under vmap both sides run).
+    return jax.lax.cond(jnp.any(surface.valid), term, lambda: jnp.zeros((n,), poses.dtype))
