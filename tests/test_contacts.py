@@ -8,7 +8,7 @@ import pytest
 
 from vimex_jax.geometry import se3
 from vimex_jax.grasp import GraspConfig, GripperConfig
-from vimex_jax.grasp.contacts import ContactSurface, pad_contacts, posed_surface, scan_contact_term
+from vimex_jax.grasp.contacts import pad_contacts, posed_surface, scan_contact_term
 from vimex_jax.memory import shape_model
 from vimex_jax.sim import GraspEvaluator, make_object, make_scene
 

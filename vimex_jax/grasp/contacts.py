@@ -108,12 +108,12 @@ def scan_contact_term(
     with w = ``config.scan_contact_weight`` and μ = ``config.friction``; 0 for every grasp when
     ``surface`` has no valid sample."""
     n = poses.shape[0]
-    blocks = -(-n // _BLOCK)
-    pad = blocks * _BLOCK - n
-    poses_b = jnp.concatenate([poses, jnp.broadcast_to(jnp.eye(4, dtype=poses.dtype), (pad, 4, 4))])
-    widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
 
     def term():
+        blocks = -(-n // _BLOCK)
+        pad = blocks * _BLOCK - n
+        poses_b = jnp.concatenate([poses, jnp.broadcast_to(jnp.eye(4, dtype=poses.dtype), (pad, 4, 4))])
+        widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
         # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
         _, cos = jax.lax.map(
             lambda a: _block_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth),
