@@ -139,6 +139,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=os.path.join(RESULTS, "grasp_sim"), help="folder for the per-scene pictures")
     ap.add_argument("--grasp", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a GraspConfig number, e.g. --grasp mass_weight=4 (repeatable)")
+    ap.add_argument("--register", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a RegisterConfig number of the shape completion, e.g. --register "
+                         "scale_range=0.3 (repeatable)")
     ap.add_argument("--classical", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a ClassicalConfig number of the featurizer, e.g. --classical "
                          "weight_thickness=2 (repeatable)")
@@ -157,6 +160,7 @@ def main(argv=None) -> int:
     # The overrides first, so a mistyped one fails before anything is built.
     from vimex_jax.errors import InputError
     from vimex_jax.features.classical import ClassicalConfig, ClassicalFeaturizer
+    from vimex_jax.geometry.register import RegisterConfig
     from vimex_jax.grasp import GraspConfig
 
     def overridden(base, options, flag):
@@ -172,6 +176,7 @@ def main(argv=None) -> int:
             ap.error(f"{flag} takes FIELD=VALUE with a {type(base).__name__} number field ({err})")
 
     grasp = overridden(GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)), args.grasp, "--grasp")
+    register = overridden(RegisterConfig(), args.register, "--register")
     try:  # without overrides, the default classical featurizer
         featurizer = ClassicalFeaturizer(overridden(ClassicalConfig(), args.classical, "--classical"))
     except InputError as err:
@@ -194,7 +199,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     described = demo.build_task(featurizer, config, max_memory=args.memory)
     t_describe = time.perf_counter() - t0
-    completion = {"shape_completion": None} if args.no_shape_completion else {}
+    completion = {"shape_completion": None if args.no_shape_completion else register}
     engine_config = demo.engine_config(featurizer, config, len(instances), max_memory=args.memory, grasp=grasp,
                                        **completion)
     engine = Engine(described.task, featurizer, engine_config)
@@ -307,7 +312,7 @@ def main(argv=None) -> int:
         f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n"
                 + (ceiling_table + "\n\n" if ceiling_table else "") + table + "\n")
     path = write_json(args.name, {
-        "config": {"grasp_overrides": args.grasp, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings, "shape_completion": not args.no_shape_completion,
+        "config": {"grasp_overrides": args.grasp, "register_overrides": args.register, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings, "shape_completion": not args.no_shape_completion,
                    "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
         "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
         "mean_rates_over_keys": {"first_instance": mean_rates[0], "second_instance": mean_rates[1] if n2 else None,

@@ -73,6 +73,23 @@ def test_posed_surface_moves_the_samples_and_a_refused_fit_leaves_none(slab):
     assert not np.asarray(refused.valid).any()
 
 
+def test_a_stretched_fit_stretches_the_samples_and_keeps_normals_on_the_surface():
+    # A sphere stretched to an ellipsoid: each placed sample lies on it, and its normal is the
+    # ellipsoid's (the gradient of Σ (x/a)², not the sphere's normal stretched).
+    sphere = shape_model(o3d.geometry.TriangleMesh.create_sphere(0.05, 40), 1500)
+    scale = np.array([1.3, 0.8, 1.1], np.float32)
+    pose = _about_z(30, (0.0, 0.1, 0.6))
+    placed = posed_surface(jnp.asarray(sphere.points), jnp.asarray(sphere.normals), jnp.asarray(sphere.valid),
+                           jnp.asarray(pose), jnp.bool_(True), jnp.asarray(scale))
+    local = (np.asarray(placed.points) - pose[:3, 3]) @ pose[:3, :3]
+    np.testing.assert_allclose(local, sphere.points * scale, atol=1e-6)
+    gradient = local / (0.05 * scale) ** 2
+    want = gradient / np.linalg.norm(gradient, axis=1, keepdims=True)
+    got = np.asarray(placed.normals) @ pose[:3, :3]
+    assert np.mean(np.sum(got * want, axis=1)) > 0.999  # a polygonised sphere: facets tilt a little
+    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-5)
+
+
 def _grasps_around(obj_to_cam, points, rng, n):
     """Grasps closing in random, roughly horizontal directions (object frame, z up), their
     centres scattered about the object's middle; camera frame."""

@@ -25,9 +25,26 @@ def test_point_to_plane_steps_recover_a_small_motion():
     r_hat, t_hat = jnp.eye(3), jnp.zeros(3)
     for _ in range(4):  # Gauss-Newton on known pairs converges in a few steps
         placed = jnp.asarray(model.points) @ r_hat.T + t_hat
-        d_rot, d_t = reg._plane_step(placed, jnp.asarray(model.normals) @ r_hat.T, scene, jnp.ones(800))
+        d_rot, d_t, _ = reg._plane_step(placed, jnp.asarray(model.normals) @ r_hat.T, scene, jnp.ones(800))
         r_hat, t_hat = d_rot @ r_hat, d_rot @ t_hat + d_t
     np.testing.assert_allclose(r_hat, rot, atol=1e-4)
+    np.testing.assert_allclose(t_hat, t, atol=1e-5)
+
+
+def test_point_to_plane_steps_recover_a_small_stretch():
+    box = o3d.geometry.TriangleMesh.create_box(0.04, 0.05, 0.06).translate((-0.02, -0.025, -0.03))
+    model = jax.tree.map(jnp.asarray, shape_model(box, 800))
+    scale = np.array([1.06, 0.95, 1.1])
+    t = np.array([0.003, -0.002, 0.5])
+    scene = jnp.asarray(np.asarray(model.points) * scale + t, jnp.float32)
+    r_hat, t_hat, s_hat = jnp.eye(3), jnp.array([0.0, 0.0, 0.5]), jnp.ones(3)
+    for _ in range(5):
+        placed, normals = reg.place(model, reg.se3.pose(r_hat, t_hat), s_hat)
+        stretch = (model.points * s_hat) * (normals @ r_hat)
+        d_rot, d_t, d_log = reg._plane_step(placed, normals, scene, jnp.ones(800), stretch)
+        r_hat, t_hat, s_hat = d_rot @ r_hat, d_rot @ t_hat + d_t, s_hat * jnp.exp(d_log)
+    np.testing.assert_allclose(s_hat, scale, atol=1e-4)
+    np.testing.assert_allclose(r_hat, np.eye(3), atol=1e-4)
     np.testing.assert_allclose(t_hat, t, atol=1e-5)
 
 
@@ -81,6 +98,14 @@ def test_inside_model_agrees_with_mesh_occupancy():
     assert (got == truth).mean() > 0.97
     empty = model._replace(valid=np.zeros_like(model.valid))
     assert not np.any(np.asarray(reg.inside_model(jax.tree.map(jnp.asarray, empty), jnp.asarray(pose), jnp.asarray(pts))))
+    # A stretched fit: the unstretched samples judge the stretched mesh's inside.
+    scale = np.array([1.25, 0.85, 1.1], np.float32)
+    stretched = np.asarray(reg.inside_model(jax.tree.map(jnp.asarray, model), jnp.asarray(pose),
+                                            jnp.asarray(pts * scale + pose[:3, 3]), scale=jnp.asarray(scale)))
+    np.testing.assert_array_equal(stretched, got)  # the same points, stretched with the mesh
+    wide = np.asarray(reg.inside_model(jax.tree.map(jnp.asarray, model), jnp.asarray(pose),
+                                       jnp.asarray(pts + pose[:3, 3]), scale=jnp.asarray(scale)))
+    assert (wide != truth).mean() > 0.05  # and not the unstretched mesh's
 
 
 @pytest.fixture(scope="module")
@@ -89,20 +114,41 @@ def drill_view():
     return scene, scene.intrinsics.to_camera()
 
 
-def _fit(scene, intr, name):
+def _fit(scene, intr, name, stretch=(1.0, 1.0, 1.0), config=reg.RegisterConfig()):
+    """Register ``name``'s scan, its mesh shrunk by ``stretch`` (so the fit must stretch it back)."""
     obj = make_object(name)
-    model = jax.tree.map(jnp.asarray, shape_model((obj.vertices, obj.triangles), 2048))
+    model = jax.tree.map(jnp.asarray, shape_model((obj.vertices / np.asarray(stretch), obj.triangles), 2048))
     mask = jnp.asarray(scene.object_ids == 0)
-    return jax.tree.map(np.asarray, _register(model, jnp.asarray(scene.depth, jnp.float32), mask, intr, jax.random.key(0)))
+    return jax.tree.map(np.asarray, _register(model, jnp.asarray(scene.depth, jnp.float32), mask, intr,
+                                              jax.random.key(0), config))
+
+
+def _angle(a, b):
+    return np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1, 1)))
 
 
 def test_register_recovers_the_pose_of_the_scanned_object(drill_view):
     scene, intr = drill_view
     fit = _fit(scene, intr, "drill_red")
     truth = scene.objects[0].object_to_camera
-    angle = np.degrees(np.arccos(np.clip((np.trace(fit.pose[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
     assert fit.ok and fit.inliers > 0.9 and fit.violation < 0.01
-    assert angle < 3.0 and np.linalg.norm(fit.pose[:3, 3] - truth[:3, 3]) < 0.005
+    assert _angle(fit.pose, truth) < 3.0 and np.linalg.norm(fit.pose[:3, 3] - truth[:3, 3]) < 0.005
+    np.testing.assert_array_equal(fit.scale, 1.0)  # rigid by default
+
+
+def test_a_scale_range_fits_a_scan_of_other_proportions(drill_view):
+    """The scan is the drill shrunk by 12 % along its length and grown by 8 % in height: a
+    rigid fit refuses it, a stretched one recovers the pose and the stretch."""
+    scene, intr = drill_view
+    stretch = (1.12, 1.0, 0.92)
+    assert not _fit(scene, intr, "drill_red", stretch).ok
+    fit = _fit(scene, intr, "drill_red", stretch, reg.RegisterConfig(scale_range=0.25))
+    truth = scene.objects[0].object_to_camera
+    assert fit.ok and fit.inliers > 0.9 and fit.violation < 0.01
+    assert _angle(fit.pose, truth) < 3.0 and np.linalg.norm(fit.pose[:3, 3] - truth[:3, 3]) < 0.005
+    np.testing.assert_allclose(fit.scale, stretch, atol=0.03)
+    # The range bounds the stretch: 5 % cannot reach 12 %.
+    assert np.all(_fit(scene, intr, "drill_red", stretch, reg.RegisterConfig(scale_range=0.05)).scale <= 1.05 + 1e-5)
 
 
 def test_register_refuses_a_scan_of_another_object(drill_view):
@@ -120,6 +166,9 @@ def test_register_config_refuses_bad_values():
         reg.RegisterConfig(starts=0)
     with pytest.raises(InputError, match="trim_end"):
         reg.RegisterConfig(trim_start=0.01, trim_end=0.02)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(InputError, match="scale_range"):
+            reg.RegisterConfig(scale_range=bad)
 
 
 def test_shape_model_spreads_unit_normal_points_whose_areas_sum_to_the_mesh():

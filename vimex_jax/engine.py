@@ -590,7 +590,7 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, ma
 
 
 def _no_fit() -> Registration:
-    return Registration(jnp.eye(4), jnp.zeros(()), jnp.zeros(()), jnp.zeros((), bool))
+    return Registration(jnp.eye(4), jnp.zeros(()), jnp.zeros(()), jnp.zeros((), bool), jnp.ones(3))
 
 
 def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.PointImage, masks, fields: ObjectField,
@@ -613,7 +613,7 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
         if shapes is not None and config.shape_completion is not None:
             model = _slice(arrays.task.shape, jnp.maximum(slots.object[slot], 0))
             fit = _slice(shapes, slot)
-            surface = posed_surface(model.points, model.normals, model.valid, fit.pose, fit.ok)
+            surface = posed_surface(model.points, model.normals, model.valid, fit.pose, fit.ok, fit.scale)
         g = _only_where(slots.valid[slot], lambda: infer_grasps_all_parts(field, scene_pts, scene_ok, keys[slot],
                                                                           config.grasp, support, surface))
         return g._replace(log_weight=jnp.where(part_valid[slot][:, None], g.log_weight, -jnp.inf))

@@ -288,7 +288,7 @@ def complete_field(field: ObjectField, model: ShapeModel, registration: Registra
     are 0, as on any NULL voxel."""
     shape = field.state.shape
     centres = voxels.voxel_centers(field.grid, shape).reshape(-1, 3)
-    solid = register.inside_model(model, registration.pose, centres).reshape(shape)
+    solid = register.inside_model(model, registration.pose, centres, scale=registration.scale).reshape(shape)
     use = registration.ok & field.valid
     emptied = use & (field.state == voxels.OCCLUDED) & ~solid
     part_prob = jnp.where(emptied[None], 0.0, field.part_prob)

@@ -44,19 +44,23 @@ class ShapeModel(NamedTuple):
 
 
 class Registration(NamedTuple):
-    """The best start's result.
+    """The best start's result. The model → camera map is ``x ↦ R (scale ⊙ m) + t``
+    (:func:`place`): the scan stretched along its own axes, then moved by ``pose``.
 
-    pose:      (4, 4) model → camera.
+    pose:      (4, 4) rigid model → camera (R, t).
     inliers:   () share of the scene points within ``RegisterConfig.inlier_distance`` of the model.
     violation: () share of the model points the camera would have seen in front of the observed
                depth (they contradict the view).
     ok:        () whether the fit passes both thresholds; a failed fit must not be used.
+    scale:     (3,) the scan's stretch along its own x, y, z axes; all 1 for a rigid fit
+               (``RegisterConfig.scale_range`` 0).
     """
 
     pose: Float[Array, "4 4"]
     inliers: Float[Array, ""]
     violation: Float[Array, ""]
     ok: Bool[Array, ""]
+    scale: Float[Array, "3"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +82,11 @@ class RegisterConfig:
     inside_points:    completing a field (:func:`inside_model` over its voxels) uses an even
                       subsample of about this many of the model's points (:func:`subsample`);
                       the winding number needs far fewer than the fit and the grasp contacts.
+    scale_range:      0 fits the scan rigidly: it is the object itself. r > 0 also fits a stretch
+                      of the scan along each of its own axes, within [1/(1+r), 1+r], so one
+                      instance's scan can stand for another of other proportions (a taller
+                      mug, a wider pan). The thresholds judge the stretched fit as they judge
+                      a rigid one.
     """
 
     starts: int = 768
@@ -94,6 +103,7 @@ class RegisterConfig:
     max_violation: float = 0.03
     violation_weight: float = 2.0
     inside_points: int = 2048
+    scale_range: float = 0.0
 
     def __post_init__(self):
         counts = (self.starts, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep, self.iterations,
@@ -103,6 +113,8 @@ class RegisterConfig:
                 "RegisterConfig starts, scene_points, coarse_points, coarse_iterations, keep, iterations and "
                 f"inside_points must be >= 1, got {counts}"
             )
+        if not 0 <= self.scale_range <= 1:
+            raise InputError(f"RegisterConfig scale_range must lie in [0, 1], got {self.scale_range}")
         if not 0 < self.trim_end <= self.trim_start:
             raise InputError(f"RegisterConfig needs 0 < trim_end <= trim_start, got {self.trim_end}, {self.trim_start}")
 
@@ -171,47 +183,71 @@ def _violation(points, valid, nearest, intr, tolerance):
     return jnp.sum(bad) / jnp.maximum(jnp.sum(valid), 1)
 
 
-def _plane_step(placed, normals, scene, weight):
+def place(model: ShapeModel, pose: Float[Array, "4 4"], scale: Float[Array, "3"] | None = None):
+    """The model's points and outward unit normals in the camera frame: ``R (scale ⊙ m) + t``
+    (normals by the inverse transpose, ``R (n / scale)`` normalised)."""
+    rot, trans = pose[:3, :3], pose[:3, 3]
+    if scale is None:
+        return model.points @ rot.T + trans, model.normals @ rot.T
+    normals = (model.normals / scale) @ rot.T
+    normals = normals / jnp.maximum(jnp.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return (model.points * scale) @ rot.T + trans, normals
+
+
+def _plane_step(placed, normals, scene, weight, stretch=None):
     """One damped Gauss-Newton step of point-to-plane ICP: the small motion (ω, v) of the
-    placed model minimising ``Σ w ((p + ω × p + v − q) · n)²`` over the matched pairs."""
-    a = jnp.concatenate([jnp.cross(placed, normals), normals], axis=1)  # (S, 6)
+    placed model, and with ``stretch`` (S, 3) (each pair's ∂p/∂ log scale, projected on the
+    normal) its log-scale change σ, minimising ``Σ w ((p + ω × p + v + stretch·σ − q) · n)²``
+    over the matched pairs."""
+    a = jnp.concatenate([jnp.cross(placed, normals), normals] + ([] if stretch is None else [stretch]), axis=1)
     r = jnp.sum((placed - scene) * normals, axis=1)
-    lhs = (a * weight[:, None]).T @ a + 1e-6 * jnp.sum(weight) * jnp.eye(6) + 1e-12 * jnp.eye(6)
+    k = a.shape[1]
+    lhs = (a * weight[:, None]).T @ a + 1e-6 * jnp.sum(weight) * jnp.eye(k) + 1e-12 * jnp.eye(k)
     x = -jnp.linalg.solve(lhs, (a * weight[:, None]).T @ r)
-    omega, v = x[:3], x[3:]
+    omega, v = x[:3], x[3:6]
     angle = jnp.linalg.norm(omega)
     rot = se3.rotation_about_axis(omega / jnp.maximum(angle, 1e-12), angle)
-    return rot, v
+    return rot, v, x[6:]
 
 
-def _icp(model: ShapeModel, scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S"], rot, trans,
-         iterations: int, trim_start: float, trim_end: float):
-    """Trimmed point-to-plane ICP from (rot, trans); the trim shrinks geometrically."""
+def _icp(model: ShapeModel, scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S"], rot, trans, log_scale,
+         iterations: int, trim_start: float, trim_end: float, scale_range: float):
+    """Trimmed point-to-plane ICP from (rot, trans, log_scale); the trim shrinks geometrically.
+    The scale moves only when ``scale_range`` > 0 and stays within ``[1/(1+r), 1+r]`` per axis;
+    it stretches ``model`` about its own origin (the caller centres it)."""
     ratio = (trim_end / trim_start) ** (1.0 / max(iterations - 1, 1))
+    limit = float(np.log1p(scale_range))
 
     def step(k, carry):
-        rot, trans = carry
-        placed = model.points @ rot.T + trans
-        normals = model.normals @ rot.T
+        rot, trans, log_scale = carry
+        scale = jnp.exp(log_scale)
+        placed, normals = place(model, se3.pose(rot, trans), scale if scale_range > 0 else None)
         idx, dist = _nearest(scene, placed, _facing(placed, normals, model.valid))
         weight = (scene_ok & (dist < trim_start * ratio**k)).astype(jnp.float32)
-        d_rot, d_trans = _plane_step(placed[idx], normals[idx], scene, weight)
-        return d_rot @ rot, d_rot @ trans + d_trans
+        # p = R (s ⊙ m) + t: ∂p/∂ log s_j = R_j s_j m_j, and its normal component is
+        # s_j m_j (Rᵀ n)_j.
+        stretch = None
+        if scale_range > 0:
+            stretch = (model.points[idx] * scale) * (normals[idx] @ rot)
+        d_rot, d_trans, d_log = _plane_step(placed[idx], normals[idx], scene, weight, stretch)
+        if scale_range > 0:
+            log_scale = jnp.clip(log_scale + d_log, -limit, limit)
+        return d_rot @ rot, d_rot @ trans + d_trans, log_scale
 
-    return jax.lax.fori_loop(0, iterations, step, (rot, trans))
+    return jax.lax.fori_loop(0, iterations, step, (rot, trans, log_scale))
 
 
 def fit_scores(
     model: ShapeModel, pose: Float[Array, "4 4"], scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S"],
     nearest: Float[Array, "H W"], intr: camera.CameraIntrinsics, config: RegisterConfig,
+    scale: Float[Array, "3"] | None = None,
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
-    """(inliers, violation) of ``pose`` (see :class:`Registration`), with ``nearest`` the
-    view's :func:`nearest_readings` (computed once per registration, not per fit). A scene
-    point is explained when its nearest model point is within ``2 · trim_end`` and its distance
-    to that point's tangent plane within ``inlier_distance`` (a sampled surface is judged by
-    its planes, not its samples)."""
-    placed = se3.transform_points(pose, model.points)
-    normals = model.normals @ pose[:3, :3].T
+    """(inliers, violation) of ``pose`` and ``scale`` (see :class:`Registration`), with
+    ``nearest`` the view's :func:`nearest_readings` (computed once per registration, not per
+    fit). A scene point is explained when its nearest model point is within ``2 · trim_end``
+    and its distance to that point's tangent plane within ``inlier_distance`` (a sampled
+    surface is judged by its planes, not its samples)."""
+    placed, normals = place(model, pose, scale)
     idx, dist = _nearest(scene, placed, _facing(placed, normals, model.valid))
     plane = jnp.abs(jnp.sum((scene - placed[idx]) * normals[idx], axis=1))
     explained = scene_ok & (dist < 2.0 * config.trim_end) & (plane < config.inlier_distance)
@@ -257,34 +293,51 @@ def register(
     rots = jnp.asarray(start_rotations(config.starts))
     nearest = nearest_readings(depth)
 
-    coarse = subsample(model, config.coarse_points)
+    # The fit runs on the model centred on its centroid, so a stretch keeps the centroid in
+    # place; the result is moved back to the model's own frame.
+    centred = model._replace(points=model.points - c_model)
+    coarse = subsample(centred, config.coarse_points)
     mid = 0.5 * (config.trim_start + config.trim_end)
+    stretched = config.scale_range > 0
 
-    def attempt(m, rot, trans, iterations, trim_start, trim_end):
-        rot, trans = _icp(m, scene, scene_ok, rot, trans, iterations, trim_start, trim_end)
-        inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, nearest, intr, config)
-        return rot, trans, inliers, violation, (1.0 - inliers) + config.violation_weight * violation
+    def attempt(m, rot, trans, log_scale, iterations, trim_start, trim_end):
+        rot, trans, log_scale = _icp(m, scene, scene_ok, rot, trans, log_scale, iterations, trim_start, trim_end,
+                                     config.scale_range)
+        inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, nearest, intr, config,
+                                        jnp.exp(log_scale) if stretched else None)
+        return rot, trans, log_scale, inliers, violation, (1.0 - inliers) + config.violation_weight * violation
 
-    trans0 = c_scene + 0.5 * radius * ray - rots @ c_model
-    rot, trans, _, _, score = jax.vmap(
-        lambda r, t: attempt(coarse, r, t, config.coarse_iterations, config.trim_start, mid))(rots, trans0)
+    trans0 = jnp.broadcast_to(c_scene + 0.5 * radius * ray, (config.starts, 3))
+    log0 = jnp.zeros((config.starts, 3))
+    rot, trans, log_scale, _, _, score = jax.vmap(
+        lambda r, t, s: attempt(coarse, r, t, s, config.coarse_iterations, config.trim_start, mid))(rots, trans0, log0)
     _, top = jax.lax.top_k(-score, min(config.keep, config.starts))
-    rot, trans, inliers, violation, score = jax.vmap(
-        lambda r, t: attempt(model, r, t, config.iterations, mid, config.trim_end))(rot[top], trans[top])
+    rot, trans, log_scale, inliers, violation, score = jax.vmap(
+        lambda r, t, s: attempt(centred, r, t, s, config.iterations, mid, config.trim_end))(
+            rot[top], trans[top], log_scale[top])
     best = jnp.argmin(score)
+    scale = jnp.exp(log_scale[best])
     accepted = (n_ok > 0) & jnp.any(model.valid) & (inliers[best] >= config.min_inliers) & (violation[best] <= config.max_violation)
-    return Registration(se3.pose(rot[best], trans[best]), inliers[best], violation[best], accepted)
+    # R (s ⊙ (m − c)) + t = R (s ⊙ m) + (t − R (s ⊙ c)).
+    pose = se3.pose(rot[best], trans[best] - rot[best] @ (scale * c_model))
+    return Registration(pose, inliers[best], violation[best], accepted, scale)
 
 
 def inside_model(
-    model: ShapeModel, pose: Float[Array, "4 4"], points: Float[Array, "V 3"], chunk: int = 512
+    model: ShapeModel, pose: Float[Array, "4 4"], points: Float[Array, "V 3"], chunk: int = 512,
+    scale: Float[Array, "3"] | None = None,
 ) -> Bool[Array, "V"]:
     """Whether each camera-frame point is inside the posed model: its winding number over the
     oriented surface samples, ``w(x) = Σ a_i n_i·(p_i − x) / (4π ‖p_i − x‖³)``, exceeds ½
     (Barill et al. 2018, the direct sum). 1 inside a closed surface, 0 outside, and robust
     where a nearest-sample test is not: beyond a convex edge, across a thin wall, and inside
     interpenetrating components (where it counts 2). The distance is floored at the radius of
-    a sample's own disc, so a point on the surface does not blow up the sum."""
+    a sample's own disc, so a point on the surface does not blow up the sum. A stretched fit
+    (``scale``) is tested in the model's frame: inside and outside survive any invertible
+    linear map, so the points are mapped back, ``(Rᵀ (x − t)) / scale``, not the samples."""
+    if scale is not None:
+        points = ((points - pose[:3, 3]) @ pose[:3, :3]) / scale
+        pose = jnp.eye(4, dtype=points.dtype)
     placed = se3.transform_points(pose, model.points)
     normals = model.normals @ pose[:3, :3].T
     weight = jnp.where(model.valid, model.areas, 0.0) / (4.0 * jnp.pi)

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from vimex_jax.geometry.register import ShapeModel, place
 from vimex_jax.grasp.gripper import GripperConfig
 from vimex_jax.grasp.particles import GraspConfig
 
@@ -47,11 +48,13 @@ class ContactSurface(NamedTuple):
     valid: Bool[Array, "M"]
 
 
-def posed_surface(points, normals, valid, pose, ok) -> ContactSurface:
-    """The model-frame samples ``points``/``normals`` moved by the 4×4 ``pose`` (model → camera);
-    ``ok`` False (a refused registration) leaves no valid sample."""
-    rot, trans = pose[:3, :3], pose[:3, 3]
-    return ContactSurface(points @ rot.T + trans, normals @ rot.T, valid & ok)
+def posed_surface(points, normals, valid, pose, ok, scale=None) -> ContactSurface:
+    """The model-frame samples ``points``/``normals`` placed by a registration
+    (:func:`~vimex_jax.geometry.register.place`: stretched by ``scale`` along the model's axes
+    when given, then moved by the 4×4 ``pose``, model → camera); ``ok`` False (a refused
+    registration) leaves no valid sample."""
+    placed, turned = place(ShapeModel(points, normals, jnp.zeros(points.shape[:1]), valid), pose, scale)
+    return ContactSurface(placed, turned, valid & ok)
 
 
 def pad_contacts(
