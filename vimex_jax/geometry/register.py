@@ -1,4 +1,4 @@
-"""Rigid registration of a scanned object's surface model to one RGB-D view (shape completion).
+"""Registration of a scanned object's surface model to one RGB-D view (shape completion).
 
 One view shows an object's near side only. The task description already holds the object's
 scanned mesh (section A.3.1 builds the memory from it); registered to the scene, its surface
@@ -12,7 +12,12 @@ view sees only part of the model, first against a coarse subsample of the model,
 best few, against all of it. A fit is scored by how well the scene points lie on the model and
 how few model points sit where the camera saw empty space (in front of the observed depth).
 Everything is batched over the start rotations: no host round trip, no data-dependent shapes.
-"""
+
+The fit is rigid by default: the scan is the object. ``RegisterConfig.scale_range`` also lets
+it stretch the scan along the scan's own three axes (three more unknowns in the same
+Gauss-Newton step), so the scan of one instance can be fitted to another instance of other
+proportions, and its hidden side and contacts used there as far as its shape resembles it.
+""""""
 
 from __future__ import annotations
 
@@ -298,22 +303,32 @@ def register(
     centred = model._replace(points=model.points - c_model)
     coarse = subsample(centred, config.coarse_points)
     mid = 0.5 * (config.trim_start + config.trim_end)
-    stretched = config.scale_range > 0
 
-    def attempt(m, rot, trans, log_scale, iterations, trim_start, trim_end):
+    def attempt(m, rot, trans, log_scale, iterations, trim_start, trim_end, scale_range):
         rot, trans, log_scale = _icp(m, scene, scene_ok, rot, trans, log_scale, iterations, trim_start, trim_end,
-                                     config.scale_range)
+                                     scale_range)
         inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, nearest, intr, config,
-                                        jnp.exp(log_scale) if stretched else None)
+                                        jnp.exp(log_scale) if scale_range > 0 else None)
         return rot, trans, log_scale, inliers, violation, (1.0 - inliers) + config.violation_weight * violation
 
     trans0 = jnp.broadcast_to(c_scene + 0.5 * radius * ray, (config.starts, 3))
     log0 = jnp.zeros((config.starts, 3))
-    rot, trans, log_scale, _, _, score = jax.vmap(
-        lambda r, t, s: attempt(coarse, r, t, s, config.coarse_iterations, config.trim_start, mid))(rots, trans0, log0)
-    _, top = jax.lax.top_k(-score, min(config.keep, config.starts))
+
+    def coarse_fits(scale_range):
+        return jax.vmap(lambda r, t, s: attempt(coarse, r, t, s, config.coarse_iterations, config.trim_start, mid,
+                                                scale_range))(rots, trans0, log0)
+
+    rot, trans, log_scale, _, _, score = coarse_fits(0.0)
+    if config.scale_range > 0:
+        # Every start is also tried stretched, and the best few of both sets go on. A scan of
+        # another size needs the stretch to find its orientation at all; the scanned object
+        # itself is found best rigidly (a free stretch lets a wrong start score nearly as well).
+        rot, trans, log_scale, score = jax.tree.map(
+            lambda a, b: jnp.concatenate([a, b]), (rot, trans, log_scale, score),
+            tuple(coarse_fits(config.scale_range)[i] for i in (0, 1, 2, 5)))
+    _, top = jax.lax.top_k(-score, min(config.keep, score.shape[0]))
     rot, trans, log_scale, inliers, violation, score = jax.vmap(
-        lambda r, t, s: attempt(centred, r, t, s, config.iterations, mid, config.trim_end))(
+        lambda r, t, s: attempt(centred, r, t, s, config.iterations, mid, config.trim_end, config.scale_range))(
             rot[top], trans[top], log_scale[top])
     best = jnp.argmin(score)
     scale = jnp.exp(log_scale[best])
