@@ -17,7 +17,7 @@ The fit is rigid by default: the scan is the object. ``RegisterConfig.scale_rang
 it stretch the scan along the scan's own three axes (three more unknowns in the same
 Gauss-Newton step), so the scan of one instance can be fitted to another instance of other
 proportions, and its hidden side and contacts used there as far as its shape resembles it.
-""""""
+"""
 
 from __future__ import annotations
 
