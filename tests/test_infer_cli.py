@@ -71,6 +71,7 @@ def run(capsys, d, **over):
     ({"--task": "dinov2.task", "--backbone": "classical"}, "the task was built with featurizer 'dinov2_vits14'"),
     ({"--task": "dinov2.task"}, "no converted weights for dinov2_vits14"),
     ({"--depth-scale": "-1"}, "--depth-scale must be a positive number"),
+    ({"--scale-range": "2"}, "--scale-range: RegisterConfig scale_range must lie in [0, 1], got 2.0"),
 ])
 def test_user_mistakes_end_with_one_line(capsys, files, over, message):
     over = {k: (files / v if k in ("--rgb", "--depth", "--intrinsics", "--task", "--masks") else v)
@@ -117,7 +118,7 @@ def test_infer_on_a_generated_scene_written_to_png(tmp_path, capsys):
                "--out", str(tmp_path / "out"), "--particles", "128", "--max-proposals", "4"])
     text = capsys.readouterr().out
     assert rc == 0
-    assert "detection 0: mug" in text
+    assert "detection 0: mug" in text and "scan fitted" in text  # the demo task keeps the mug's scan
     grasps = outputs.read_grasps_json(tmp_path / "out" / "scene_grasps.json")
     assert grasps and {g.part for g in grasps} <= {"body", "handle"}
     arr = np.load(tmp_path / "out" / "scene_graspnet.npy")

@@ -26,6 +26,13 @@ heatmaps), STEM_grasps.png (best grasps drawn), STEM_grasps.json (4x4 gripper->c
 width, score, part, routine), STEM_graspnet.npy (graspnetAPI GraspGroup rows, 17 columns) and
 STEM_scene.ply (point cloud and gripper meshes).
 
+When the task keeps an object's scanned mesh (`vimex describe --memory`), every detection of
+that object has the scan registered to it, and where the fit passes, the hidden side of its
+field is filled in and the grasps' finger contacts are weighed on the scan (about 5 s more per
+frame on two CPU cores). --scale-range R lets the fit stretch the scan by up to 1+R along its
+own axes, for an instance of other proportions than the scanned one; --no-shape-completion
+keeps the one-view fields.
+
 The featurizer is the one the task was built with (DINOv2 tasks need --weights, or converted
 weights in the cache); --backbone picks another one explicitly and is refused when the task
 was built with a different featurizer.
@@ -57,6 +64,10 @@ def register(subparsers) -> None:
     p.add_argument("--top", type=int, default=5, help="best grasps per part written and drawn (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the proposer and grasp sampling (default 0)")
     p.add_argument("--no-ply", action="store_true", help="skip the .ply point cloud")
+    p.add_argument("--no-shape-completion", action="store_true",
+                   help="do not register the task's scanned meshes to the detections")
+    p.add_argument("--scale-range", type=float, default=0.0, metavar="R",
+                   help="let the scan stretch by up to 1+R along each of its axes (default 0: rigid)")
     p.set_defaults(func=run)
 
 
@@ -67,6 +78,7 @@ def capacity_config(task, featurizer, image_size, **overrides):
 
     objs = list(task.objects.values())
     mems = [o.memory for o in objs if o.memory is not None]
+    scans = [o.shape for o in objs if o.shape is not None]
     kw = dict(
         image_size=tuple(image_size),
         max_objects=max(len(objs), 1),
@@ -77,6 +89,7 @@ def capacity_config(task, featurizer, image_size, **overrides):
         max_memory=max([len(m.valid) for m in mems] + [1]),
         metadata_dim=max([int(m.metadata.shape[1]) for m in mems] + [1]),
         max_k=max([o.k for o in objs] + [1]),
+        max_shape=max([len(s.valid) for s in scans] + [1]),
     )
     kw.update(overrides)
     return EngineConfig.for_featurizer(featurizer, **kw)
@@ -154,6 +167,12 @@ def run(args) -> int:
 
     if args.particles < 2 or args.max_proposals < 1 or args.top < 1:
         raise InputError("--particles must be >= 2, --max-proposals and --top >= 1")
+    from vimex_jax.geometry.register import RegisterConfig
+
+    try:
+        register_config = RegisterConfig(scale_range=args.scale_range)
+    except InputError as err:
+        raise InputError(f"--scale-range: {err}") from None
     if args.depth_scale is not None and not args.depth_scale > 0:
         raise InputError(f"--depth-scale must be a positive number of metres per unit, got {args.depth_scale}")
     out = Path(args.out)
@@ -179,8 +198,11 @@ def run(args) -> int:
     from vimex_jax import demo
     from vimex_jax.engine import Engine
 
+    scanned = any(o.shape is not None for o in task.objects.values())
+    completion = register_config if scanned and not args.no_shape_completion else None
     config = capacity_config(task, featurizer, rgb.shape[:2], max_proposals=args.max_proposals,
-                             grasp=GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)))
+                             grasp=GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)),
+                             shape_completion=completion)
     engine = Engine(task, featurizer, config)
     print(f"running the engine on {args.rgb} (compiles once per image size)", file=sys.stderr)
     result = engine.infer(rgb, depth, intr, masks=masks, key=args.seed)
@@ -192,7 +214,10 @@ def run(args) -> int:
     for i, det in enumerate(result):
         near = ", ".join(f"{n.kind} {n.id} ({n.distance:+.3f})" for n in det.neighbours[:3])
         print(f"detection {i}: {det.object}, {det.rank} of K={det.k} negatives nearer than the nearest positive"
-              f"{'' if det.exact else ' (inexact: grow the working set)'}; nearest: {near or 'none'}")
+              f"{'' if det.exact else ' (inexact: grow the working set)'}; nearest: {near or 'none'}"
+              + ("" if completion is None or task.objects[det.object].shape is None else
+                 f"; scan {'fitted' if det.shape.ok else 'not fitted'}"
+                 + (f" (stretched {np.round(det.shape.scale, 2).tolist()})" if det.shape.ok and completion.scale_range else "")))
         for part in det.part_names:
             best = det.best_grasps.get(part, [])
             if best:
