@@ -28,14 +28,17 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
     python benchmarks/grasp_sim.py --voxels 48 --memory 2048   # finer grids, more records
     python benchmarks/grasp_sim.py --ceilings      # what better ranking could reach
     python benchmarks/grasp_sim.py --no-shape-completion   # one-view fields only
+    python benchmarks/grasp_sim.py --register scale_range=0   # rigid scan fits
 
 Shape completion (``EngineConfig.shape_completion``, on here as in the demo): the task keeps the
 annotated instance's mesh, the engine registers it to each detection and, where the fit passes,
 fills in the field's hidden side, so the far finger is tested against the far side it will meet,
 and weighs both fingers' contacts on the posed scan against the friction cone
-(``grasp.contacts``; ``--grasp scan_contact_weight=0`` turns that term off).
-The "scan fitted" column says where that happened; a second instance, another shape, is refused
-by the fit's thresholds and keeps the one-view field.
+(``grasp.contacts``; ``--grasp scan_contact_weight=0`` turns that term off). The fit may stretch
+the scan by up to 20 % along each of its axes (``RegisterConfig.scale_range``, the demo's
+``DEMO_SCALE_RANGE``), so a second instance of other proportions can be fitted too;
+``--register scale_range=0`` keeps it rigid. The "scan fitted" column says where a fit passed;
+elsewhere the detection keeps the one-view field.
 
 ``--ceilings`` asks where the misses come from. For the first key it judges every particle with a
 finite weight, heaviest first, and reports three rates besides the real one:
@@ -141,7 +144,7 @@ def main(argv=None) -> int:
                     help="override a GraspConfig number, e.g. --grasp mass_weight=4 (repeatable)")
     ap.add_argument("--register", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a RegisterConfig number of the shape completion, e.g. --register "
-                         "scale_range=0.3 (repeatable)")
+                         "scale_range=0 for rigid fits (repeatable)")
     ap.add_argument("--classical", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a ClassicalConfig number of the featurizer, e.g. --classical "
                          "weight_thickness=2 (repeatable)")
@@ -176,7 +179,9 @@ def main(argv=None) -> int:
             ap.error(f"{flag} takes FIELD=VALUE with a {type(base).__name__} number field ({err})")
 
     grasp = overridden(GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)), args.grasp, "--grasp")
-    register = overridden(RegisterConfig(), args.register, "--register")
+    from vimex_jax.demo import DEMO_SCALE_RANGE
+
+    register = overridden(RegisterConfig(scale_range=DEMO_SCALE_RANGE), args.register, "--register")
     try:  # without overrides, the default classical featurizer
         featurizer = ClassicalFeaturizer(overridden(ClassicalConfig(), args.classical, "--classical"))
     except InputError as err:

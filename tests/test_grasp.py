@@ -433,7 +433,7 @@ def _box_scan():
     return jax.tree.map(jnp.asarray, shape_model(box, 3000))
 
 
-_FIT = Registration(jnp.eye(4), jnp.float32(1.0), jnp.float32(0.0), jnp.bool_(True))
+_FIT = Registration(jnp.eye(4), jnp.float32(1.0), jnp.float32(0.0), jnp.bool_(True), jnp.ones(3))
 
 
 def test_complete_field_empties_hidden_voxels_outside_the_scan(field):
@@ -450,6 +450,24 @@ def test_complete_field_empties_hidden_voxels_outside_the_scan(field):
     refused = complete_field(plated, _box_scan(), _FIT._replace(ok=jnp.bool_(False)))
     assert not bool(refused.completed)
     np.testing.assert_array_equal(refused.state, plated.state)
+
+
+def test_a_stretched_fit_completes_the_field_as_the_object_itself_would(field):
+    """A scan of half the box's depth, centred on its own origin, registered stretched ×2 in
+    depth: the field is completed as with the box's own scan."""
+    import open3d as o3d
+
+    plated, _, plate = _with_hidden_plate(field)
+    half = o3d.geometry.TriangleMesh.create_box(0.04, 0.056, DEPTH / 2).translate((-0.02, -0.028, -DEPTH / 4))
+    pose = jnp.eye(4).at[2, 3].set(0.500 + DEPTH / 2)
+    fit = _FIT._replace(pose=pose, scale=jnp.array([1.0, 1.0, 2.0]))
+    stretched = complete_field(plated, jax.tree.map(jnp.asarray, shape_model(half, 3000)), fit)
+    own = complete_field(plated, _box_scan(), _FIT)
+    assert np.all(np.asarray(stretched.state)[plate] == voxels.NULL)
+    assert (np.asarray(stretched.state) == np.asarray(own.state)).mean() > 0.995
+    unstretched = complete_field(plated, jax.tree.map(jnp.asarray, shape_model(half, 3000)), fit._replace(scale=jnp.ones(3)))
+    hidden = np.asarray(field.state) == voxels.OCCLUDED
+    assert (np.asarray(unstretched.state)[hidden] == voxels.NULL).mean() > 0.2  # half the box would be emptied
 
 
 def test_completed_field_keeps_the_far_finger_out_of_the_hidden_side(field, table):

@@ -315,10 +315,16 @@ MEMORY_METADATA_DIM = 1 + 4 * len(ANTIPODAL_EDGES)
 SIM_PROPOSER_SETTINGS = dict(min_height=0.003, colour_edge=2.0, depth_jump=0.05, merge_distance=0.01)
 
 
+#: How far the demo's shape completion may stretch a scan (``RegisterConfig.scale_range``).
+DEMO_SCALE_RANGE = 0.2
+
+
 def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: int | None = None,
                   max_memory: int = 512, **overrides):
     """The :class:`~vimex_jax.engine.EngineConfig` the demo and the grasp benchmark run (with
-    shape completion on: the demo's task keeps each instance's mesh).
+    shape completion on: the demo's task keeps each annotated instance's mesh; the fit may
+    stretch it by up to 20 % along its axes, so the second instance of a category, of other
+    proportions, is fitted too).
 
     ``max_parts`` defaults to the most parts :func:`build_task` annotates on one instance."""
     from vimex_jax.engine import EngineConfig
@@ -335,7 +341,7 @@ def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: i
               max_memory=max_memory, metadata_dim=MEMORY_METADATA_DIM, max_k=max(config.k, 4),
               voxels=VoxelConfig(shape=config.voxels),
               grasp=GraspConfig(num_particles=config.particles, top_k=min(16, config.particles)),
-              shape_completion=RegisterConfig())
+              shape_completion=RegisterConfig(scale_range=DEMO_SCALE_RANGE))
     kw.update(overrides)
     return EngineConfig.for_featurizer(featurizer, **kw)
 

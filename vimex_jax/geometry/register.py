@@ -318,14 +318,12 @@ def register(
         return jax.vmap(lambda r, t, s: attempt(coarse, r, t, s, config.coarse_iterations, config.trim_start, mid,
                                                 scale_range))(rots, trans0, log0)
 
-    rot, trans, log_scale, _, _, score = coarse_fits(0.0)
-    if config.scale_range > 0:
-        # Every start is also tried stretched, and the best few of both sets go on. A scan of
-        # another size needs the stretch to find its orientation at all; the scanned object
-        # itself is found best rigidly (a free stretch lets a wrong start score nearly as well).
-        rot, trans, log_scale, score = jax.tree.map(
-            lambda a, b: jnp.concatenate([a, b]), (rot, trans, log_scale, score),
-            tuple(coarse_fits(config.scale_range)[i] for i in (0, 1, 2, 5)))
+    # With a scale range every start is tried both rigid and stretched, and the best few of
+    # both sets go on. A scan of another size needs the stretch to find its orientation at all;
+    # the scanned object itself is found best rigidly (a free stretch lets a wrong start score
+    # nearly as well).
+    fits = [coarse_fits(0.0)] + ([coarse_fits(config.scale_range)] if config.scale_range > 0 else [])
+    rot, trans, log_scale, _, _, score = (jnp.concatenate(parts) for parts in zip(*fits))
     _, top = jax.lax.top_k(-score, min(config.keep, score.shape[0]))
     rot, trans, log_scale, inliers, violation, score = jax.vmap(
         lambda r, t, s: attempt(centred, r, t, s, config.iterations, mid, config.trim_end, config.scale_range))(
