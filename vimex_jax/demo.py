@@ -323,8 +323,8 @@ def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: i
                   max_memory: int = 512, **overrides):
     """The :class:`~vimex_jax.engine.EngineConfig` the demo and the grasp benchmark run (with
     shape completion on: the demo's task keeps each annotated instance's mesh; the fit may
-    stretch it by up to 20 % along its axes, so the second instance of a category, of other
-    proportions, is fitted too).
+    stretch it by up to ``DEMO_SCALE_RANGE`` along its axes, so the second instance of a
+    category, of other proportions, is fitted too).
 
     ``max_parts`` defaults to the most parts :func:`build_task` annotates on one instance."""
     from vimex_jax.engine import EngineConfig

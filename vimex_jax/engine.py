@@ -111,7 +111,8 @@ class EngineConfig:
                      bad mask), keeps the one-view field. ``RegisterConfig()`` turns it on: on
                      the grasp benchmark it lifts the annotated instances' success from 75 %
                      to 85 % (seed 0, 4 keys), and costs about 5 s per scene on two CPU cores
-                     (0.2 s without).
+                     (0.2 s without). ``RegisterConfig(scale_range=r)`` also fits instances of
+                     other proportions than the scan's (about 7 s per scene).
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
     collision_stride: pixel stride of the point image they are drawn from;
     collision_reach: metres around the object's box beyond which scene points are ignored.

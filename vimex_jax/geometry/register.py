@@ -225,17 +225,15 @@ def _icp(model: ShapeModel, scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S
 
     def step(k, carry):
         rot, trans, log_scale = carry
-        scale = jnp.exp(log_scale)
-        placed, normals = place(model, se3.pose(rot, trans), scale if scale_range > 0 else None)
+        scale = jnp.exp(log_scale) if scale_range > 0 else None
+        placed, normals = place(model, se3.pose(rot, trans), scale)
         idx, dist = _nearest(scene, placed, _facing(placed, normals, model.valid))
         weight = (scene_ok & (dist < trim_start * ratio**k)).astype(jnp.float32)
         # p = R (s ⊙ m) + t: ∂p/∂ log s_j = R_j s_j m_j, and its normal component is
         # s_j m_j (Rᵀ n)_j.
-        stretch = None
-        if scale_range > 0:
-            stretch = (model.points[idx] * scale) * (normals[idx] @ rot)
+        stretch = None if scale is None else (model.points[idx] * scale) * (normals[idx] @ rot)
         d_rot, d_trans, d_log = _plane_step(placed[idx], normals[idx], scene, weight, stretch)
-        if scale_range > 0:
+        if scale is not None:
             log_scale = jnp.clip(log_scale + d_log, -limit, limit)
         return d_rot @ rot, d_rot @ trans + d_trans, log_scale
 
