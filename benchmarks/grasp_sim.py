@@ -29,6 +29,7 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
     python benchmarks/grasp_sim.py --ceilings      # what better ranking could reach
     python benchmarks/grasp_sim.py --no-shape-completion   # one-view fields only
     python benchmarks/grasp_sim.py --register scale_range=0   # rigid scan fits
+    python benchmarks/grasp_sim.py --engine scan_part_weight=0   # no parts read on the scan
 
 Shape completion (``EngineConfig.shape_completion``, on here as in the demo): the task keeps the
 annotated instance's mesh, the engine registers it to each detection and, where the fit passes,
@@ -148,6 +149,9 @@ def main(argv=None) -> int:
     ap.add_argument("--classical", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a ClassicalConfig number of the featurizer, e.g. --classical "
                          "weight_thickness=2 (repeatable)")
+    ap.add_argument("--engine", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override an EngineConfig number, e.g. --engine scan_part_weight=0 to leave the "
+                         "part fields to the view alone (repeatable)")
     ap.add_argument("--no-shape-completion", action="store_true",
                     help="grasp from the one-view fields alone: do not register the annotated "
                          "instance's scan to the detections (EngineConfig.shape_completion = None)")
@@ -182,6 +186,18 @@ def main(argv=None) -> int:
     from vimex_jax.demo import DEMO_SCALE_RANGE
 
     register = overridden(RegisterConfig(scale_range=DEMO_SCALE_RANGE), args.register, "--register")
+    from vimex_jax.engine import EngineConfig
+
+    numbers = {f.name: type(f.default) for f in dataclasses.fields(EngineConfig) if type(f.default) in (int, float)}
+    try:
+        engine_overrides = {k: numbers[k](float(v)) for k, v in (o.split("=", 1) for o in args.engine)}
+        EngineConfig(**engine_overrides)  # a value the config refuses fails here
+    except InputError as err:
+        ap.error(f"--engine: {err}")
+    except KeyError as err:
+        ap.error(f"--engine names {err}, not an EngineConfig number field ({', '.join(sorted(numbers))})")
+    except ValueError as err:
+        ap.error(f"--engine takes FIELD=VALUE with a number ({err})")
     try:  # without overrides, the default classical featurizer
         featurizer = ClassicalFeaturizer(overridden(ClassicalConfig(), args.classical, "--classical"))
     except InputError as err:
@@ -206,7 +222,7 @@ def main(argv=None) -> int:
     t_describe = time.perf_counter() - t0
     completion = {"shape_completion": None if args.no_shape_completion else register}
     engine_config = demo.engine_config(featurizer, config, len(instances), max_memory=args.memory, grasp=grasp,
-                                       **completion)
+                                       **completion, **engine_overrides)
     engine = Engine(described.task, featurizer, engine_config)
 
     os.makedirs(args.out, exist_ok=True)
@@ -317,7 +333,7 @@ def main(argv=None) -> int:
         f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n"
                 + (ceiling_table + "\n\n" if ceiling_table else "") + table + "\n")
     path = write_json(args.name, {
-        "config": {"grasp_overrides": args.grasp, "register_overrides": args.register, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings, "shape_completion": not args.no_shape_completion,
+        "config": {"grasp_overrides": args.grasp, "register_overrides": args.register, "engine_overrides": args.engine, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings, "shape_completion": not args.no_shape_completion,
                    "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
         "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
         "mean_rates_over_keys": {"first_instance": mean_rates[0], "second_instance": mean_rates[1] if n2 else None,

@@ -237,5 +237,12 @@ def test_describe_with_memory_from_a_scanned_mesh(folders, tmp_path, capsys):
     want = memory.memory_from_mesh(o3d.io.read_triangle_mesh(str(mesh_path)), [view])
     np.testing.assert_array_equal(valid, np.asarray(want.valid))
     np.testing.assert_allclose(mem.descriptors, np.asarray(want.descriptors), atol=1e-6)
+    # The scan's samples carry the same view's descriptors (the far half is unseen).
+    obj = TaskDescription.load(out).objects["mug"]
+    scan = memory.vertex_descriptors(obj.shape.points, [view])
+    assert 0.2 < obj.shape_seen.mean() < 0.8
+    np.testing.assert_array_equal(obj.shape_seen, np.asarray(scan.visible))
+    np.testing.assert_allclose(obj.shape_descriptors, np.asarray(scan.descriptors), atol=1e-6)
     rc, stdout, _ = run(capsys, "--show", out)
     assert f"memory: {valid.sum()} record(s) of 1 metadata value(s)" in stdout
+    assert f", {int(obj.shape_seen.sum())} with descriptors" in stdout

@@ -17,7 +17,8 @@ from vimex_jax.geometry import voxels
 from vimex_jax.geometry.register import RegisterConfig, inside_model
 from vimex_jax.geometry.voxels import VoxelConfig
 from vimex_jax.grasp import GraspConfig
-from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories, shape_model
+from vimex_jax.fields import PartSet, part_softmax
+from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories, shape_model, vertex_descriptors
 from vimex_jax.recognition import stats as nstats
 from vimex_jax.recognition.distance import SinkhornConfig
 from vimex_jax.recognition.source import ArraySource
@@ -68,7 +69,8 @@ def _build_task(f):
                            v.objects[0].object_to_camera, v.depth) for i, v in enumerate(views[name])]
         task.set_memory(name, pool_memories([memory_from_mesh((obj.vertices, obj.triangles), posed)], capacity=512))
         if name == SCANNED:
-            task.set_shape(name, shape_model((obj.vertices, obj.triangles), 1024))
+            scan = shape_model((obj.vertices, obj.triangles), 1024)
+            task.set_shape(name, scan, vertex_descriptors(scan.points, posed))
         others = [n for n in desc if n != name]
         negatives[name] = ArraySource(np.concatenate([desc[n][0] for n in others]),
                                       np.concatenate([flat(desc[n][1]) for n in others]), name=f"negatives of {name}")
@@ -141,9 +143,21 @@ def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_
     assert hidden.sum() > 20 and np.all(np.asarray(inside_model(scan, jnp.asarray(mug.shape.pose), centres[hidden])))
     behind = np.cumsum(state == voxels.SURFACE, axis=2) > 0  # deeper than a seen voxel in its column
     assert np.any(behind & (state == voxels.NULL) & (np.cumsum(hidden[:, :, ::-1], axis=2)[:, :, ::-1] > 0))
+    # The scan's parts reach the hidden side. One view gives every hidden voxel the c_A prior;
+    # where the fitted scan's samples are near, their photos' descriptors move it.
+    def prior(name):
+        parts = list(engine.task.objects[name].parts.values())
+        c_a = jnp.asarray([p.c_A for p in parts], jnp.float32)
+        return np.asarray(part_softmax(c_a, PartSet(jnp.zeros((len(parts), 1)), c_a, jnp.ones(len(parts), bool)),
+                                       jnp.float32(engine.task.c_mean)))
+
+    moved = np.abs(np.stack(list(mug.part_prob.values()))[:, hidden] - prior(SCANNED)[:, None]).max(0) > 1e-3
+    assert moved.mean() > 0.3
     for det in result:
         if det.object != SCANNED:
             assert not det.shape.ok and not bool(det.field.completed)
+            other = np.stack(list(det.part_prob.values()))[:, det.field.state == voxels.OCCLUDED]
+            np.testing.assert_allclose(other, np.broadcast_to(prior(det.object)[:, None], other.shape), atol=1e-6)
 
 
 @pytest.mark.parametrize("objects", [OBJECTS, ("drill_blue", "mug_red")])

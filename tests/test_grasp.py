@@ -7,7 +7,7 @@ import pytest
 
 import vimex_jax.grasp as grasp
 from vimex_jax.errors import InputError
-from vimex_jax.fields import ObjectField, complete_field
+from vimex_jax.fields import ObjectField, complete_field, scan_parts
 from vimex_jax.geometry.register import Registration
 from vimex_jax.memory import shape_model
 from vimex_jax.geometry import voxels
@@ -468,6 +468,79 @@ def test_a_stretched_fit_completes_the_field_as_the_object_itself_would(field):
     unstretched = complete_field(plated, jax.tree.map(jnp.asarray, shape_model(half, 3000)), fit._replace(scale=jnp.ones(3)))
     hidden = np.asarray(field.state) == voxels.OCCLUDED
     assert (np.asarray(unstretched.state)[hidden] == voxels.NULL).mean() > 0.2  # half the box would be emptied
+
+
+def _scan_reading_reference(field, points, prob, seen, radius, weight):
+    """scan_parts in NumPy: samples binned to voxels, each voxel reads the samples of the voxels
+    whose centres lie within ``radius`` of its own, and multiplies that mean into its parts."""
+    shape = np.array(field.state.shape)
+    size = np.asarray(field.grid.voxel_size)
+    idx = np.floor((points - np.asarray(field.grid.origin)) / size).astype(int)
+    keep = seen & np.all((idx >= 0) & (idx < shape), axis=1)
+    outcomes = np.concatenate([prob, 1 - prob.sum(1, keepdims=True)], 1)
+    mass = np.zeros((*shape, outcomes.shape[1]))
+    count = np.zeros(shape)
+    np.add.at(mass, tuple(idx[keep].T), outcomes[keep])
+    np.add.at(count, tuple(idx[keep].T), 1.0)
+    reach = [int(np.floor(radius / h + 1e-6)) for h in size]
+    near_mass, near = np.zeros_like(mass), np.zeros_like(count)
+    for dx in range(-reach[0], reach[0] + 1):
+        for dy in range(-reach[1], reach[1] + 1):
+            for dz in range(-reach[2], reach[2] + 1):
+                near_mass += _shifted(mass, (dx, dy, dz))
+                near += _shifted(count, (dx, dy, dz))
+    pf = np.moveaxis(np.asarray(field.part_prob, np.float64), 0, -1)
+    pf = np.concatenate([pf, 1 - pf.sum(-1, keepdims=True)], -1)
+    fused = pf * (near_mass / np.maximum(near, 1e-12)[..., None]) ** weight
+    fused = fused / fused.sum(-1, keepdims=True).clip(1e-30)
+    use = (near > 0.5) & (np.asarray(field.state) != voxels.NULL)
+    return np.moveaxis(np.where(use[..., None], fused, pf)[..., :-1], -1, 0), use
+
+
+def _shifted(a, offset):
+    """``out[i] = a[i + offset]`` (zero past the edges) over the first three axes."""
+    out = np.zeros_like(a)
+    src = tuple(slice(max(o, 0), a.shape[k] + min(o, 0)) for k, o in enumerate(offset))
+    dst = tuple(slice(max(-o, 0), a.shape[k] + min(-o, 0)) for k, o in enumerate(offset))
+    out[dst] = a[src]
+    return out
+
+
+def test_a_fitted_scan_multiplies_its_parts_into_the_field(field):
+    """The box's scan says part 0 is the strip x < -5 mm (0.9) and not the rest (0.1); a
+    padded second part stays 0; the samples at y > 2 cm were seen by no photo."""
+    two = make_field(field.state, field.normals, np.stack([np.asarray(field.part_prob)[0], np.zeros(field.state.shape)]),
+                     field.metadata)
+    scan = _box_scan()
+    pts = np.asarray(scan.points)
+    prob = np.stack([np.where(pts[:, 0] < -0.005, 0.9, 0.1), np.zeros(len(pts))], 1).astype(np.float32)
+    seen = pts[:, 1] < 0.02
+    out = scan_parts(two, scan, jnp.asarray(prob), jnp.asarray(seen), _FIT, radius=0.005, weight=1.0)
+    want, reads = _scan_reading_reference(two, pts, prob, seen, 0.005, 1.0)
+    got = np.asarray(out.part_prob)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    assert np.all(got[1] == 0.0)  # the padded part
+    np.testing.assert_allclose(np.asarray(out.part_sat)[0, -1, -1, -1], got[0].sum() * VOXEL**3, rtol=1e-5)
+    # Where it reads the scan: the hidden side too, and not the unseen band or empty space.
+    state = np.asarray(field.state)
+    c = np.asarray(voxels.voxel_centers(field.grid, state.shape))
+    hidden = state == voxels.OCCLUDED
+    back = hidden & (c[..., 2] > 0.528) & (c[..., 1] < 0.012)
+    assert back.sum() > 50 and reads[back].all()
+    strip = c[..., 0] < -0.008
+    assert np.all(got[0][back & strip] > 0.3 + 0.1) and np.all(got[0][back & ~strip & (c[..., 0] > -0.002)] < 0.3 - 0.1)
+    band = c[..., 1] > 0.026
+    assert not reads[band].any()
+    np.testing.assert_array_equal(got[0][~reads], np.asarray(two.part_prob)[0][~reads])
+    # A failed fit, and weight 0, leave the field's parts as they were.
+    refused = scan_parts(two, scan, jnp.asarray(prob), jnp.asarray(seen), _FIT._replace(ok=jnp.bool_(False)))
+    np.testing.assert_array_equal(refused.part_prob, two.part_prob)
+    ignored = scan_parts(two, scan, jnp.asarray(prob), jnp.asarray(seen), _FIT, weight=0.0)
+    np.testing.assert_allclose(ignored.part_prob, two.part_prob, atol=1e-6)
+    # The reading follows the fit's placement: the scan moved 2 cm along x labels other voxels.
+    moved = scan_parts(two, scan, jnp.asarray(prob), jnp.asarray(seen), _FIT._replace(pose=jnp.eye(4).at[0, 3].set(0.02)))
+    shifted, _ = _scan_reading_reference(two, pts + [0.02, 0, 0], prob, seen, 0.005, 1.0)
+    np.testing.assert_allclose(np.asarray(moved.part_prob), shifted, atol=1e-5)
 
 
 def test_completed_field_keeps_the_far_finger_out_of_the_hidden_side(field, table):

@@ -16,7 +16,7 @@ import pytest
 from vimex_jax import task as task_mod
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.geometry.register import ShapeModel
-from vimex_jax.memory import Memory
+from vimex_jax.memory import Memory, VertexDescriptors
 from vimex_jax.scribbles import Part
 from vimex_jax.task import NegativeRef, TaskCapacity, TaskDescription
 
@@ -47,7 +47,9 @@ def build(seed=0):
                                np.array([1, 1, 1, 0, 1, 1], bool)))
     normals = rng.normal(size=(5, 3)).astype(np.float32)
     t.set_shape("cup", ShapeModel(rng.normal(size=(5, 3)).astype(np.float32), normals / np.linalg.norm(normals, axis=1, keepdims=True),
-                                  np.full(5, 1e-3, np.float32), np.array([1, 1, 1, 1, 0], bool)))
+                                  np.full(5, 1e-3, np.float32), np.array([1, 1, 1, 1, 0], bool)),
+                VertexDescriptors(rng.normal(size=(5, 8)).astype(np.float32), np.array([1, 0, 1, 1, 1], bool),
+                                  np.zeros(5, np.int32)))
     t.add_object("pan")  # no store, no parts, no memory: empty arrays must survive a save
     t.add_positive("pan", *descs(rng, 1), ["p.png"])
     return t
@@ -74,6 +76,10 @@ def assert_same(a: TaskDescription, b: TaskDescription):
         assert (oa.shape is None) == (ob.shape is None)
         if oa.shape is not None:
             chex.assert_trees_all_equal(oa.shape, ob.shape)
+        for f in ("shape_descriptors", "shape_seen"):
+            assert (getattr(oa, f) is None) == (getattr(ob, f) is None)
+            if getattr(oa, f) is not None:
+                np.testing.assert_array_equal(getattr(oa, f), getattr(ob, f))
     chex.assert_trees_all_equal(a.arrays(), b.arrays())
 
 
@@ -163,17 +169,37 @@ def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
     ):
         with pytest.raises(InputError, match=match):
             t.set_shape("cup", bad)
-    assert "scanned shape: 4 surface point(s)" in t.summary()
-    # A task saved before scans were kept (no "shape" in its manifest) loads without one.
+    assert "scanned shape: 4 surface point(s), 4 with descriptors" in t.summary()
+    # The samples' descriptors: padded with the points, zero where no photo saw the sample.
+    cup = t.objects["cup"]
+    np.testing.assert_array_equal(a.shape_seen, [[1, 0, 1, 1, 1, 0, 0, 0], [0] * 8])
+    assert a.shape_descriptors.shape == (2, 8, 8) and not a.shape_descriptors[0, 1].any()
+    np.testing.assert_array_equal(a.shape_descriptors[0, [0, 2, 3, 4]], cup.shape_descriptors[[0, 2, 3, 4]])
+    plain = cup.shape_descriptors + 1.0
+    t.set_shape("cup", good, plain)  # a plain (S, D) array: every sample seen
+    assert t.objects["cup"].shape_seen.all() and np.array_equal(t.objects["cup"].shape_descriptors, plain)
+    for bad in (plain[:4], plain[:, :7], np.full_like(plain, np.inf)):
+        with pytest.raises(InputError, match="'cup' shape descriptors"):
+            t.set_shape("cup", good, bad)
+    assert np.array_equal(t.objects["cup"].shape_descriptors, plain)  # a refused call changes nothing
+    t.set_shape("cup", good)  # a new scan without descriptors drops the old ones
+    assert t.objects["cup"].shape_descriptors is None and not t.arrays().shape_seen.any()
+    t.set_shape("cup", good, plain)
+    # A task saved before scans were kept (no "shape" in its manifest) loads without one, and
+    # one saved before their descriptors were kept loads the scan alone.
     t.save(tmp_path / "cup.task")
     manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
-    assert manifest["objects"][0]["shape"] == {"points": 5} and manifest["objects"][1]["shape"] is None
+    assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True} and manifest["objects"][1]["shape"] is None
+    del manifest["objects"][0]["shape"]["descriptors"]
+    (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
+    older = TaskDescription.load(tmp_path / "cup.task").objects["cup"]
+    assert older.shape is not None and older.shape_descriptors is None and older.shape_seen is None
     for o in manifest["objects"]:
         del o["shape"]
     (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
     assert TaskDescription.load(tmp_path / "cup.task").objects["cup"].shape is None
     t.set_shape("cup", None)
-    assert t.objects["cup"].shape is None
+    assert t.objects["cup"].shape is None and t.objects["cup"].shape_descriptors is None
 
 
 def test_capacity_fixes_shapes_and_the_engine_does_not_retrace():

@@ -201,18 +201,25 @@ def negative_store(featurizer, config: DemoConfig, progress: Callable | None = N
     return source, stats, labels, thumbs
 
 
-def _memory_records(featurizer, views, mi, spatial, transforms, capacity: int):
-    """Memory records of the instance in ``views`` (A.3.1; ``mi`` its ``sim.memory_input``),
-    compacted to ``capacity``."""
+def _posed_views(views, mi, spatial, transforms):
+    """The exemplar ``views`` as ``memory.PosedView`` of their instance's mesh (``mi``, its
+    ``sim.memory_input``), with the descriptors ``spatial`` and crop ``transforms``."""
     from vimex_jax import memory
     from vimex_jax.features.preprocess import CropTransform
-    from vimex_jax.grasp.gripper import GripperConfig
 
-    posed = [
+    return [
         memory.PosedView(spatial[k], CropTransform(transforms.offset[k], transforms.scale[k], transforms.valid[k]),
                          v.intrinsics.to_camera(), mi.object_to_camera[k].astype(np.float32), v.depth)
         for k, v in enumerate(views)
     ]
+
+
+def _memory_records(featurizer, posed, mi, capacity: int):
+    """Memory records of the instance seen in the ``posed`` views (A.3.1; ``mi`` its
+    ``sim.memory_input``), compacted to ``capacity``."""
+    from vimex_jax import memory
+    from vimex_jax.grasp.gripper import GripperConfig
+
     mem = memory.memory_from_mesh((mi.vertices, mi.triangles), posed, featurizer.patch_size, featurizer.stride,
                                   max_width=GripperConfig().max_opening, triangle_parts=mi.triangle_parts,
                                   samples=4 * capacity, modes=memory.ANTIPODAL_EDGES)
@@ -240,7 +247,7 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
     (one unit per instance and per negative instance).
     """
     from vimex_jax import scribbles, visualize
-    from vimex_jax.memory import shape_model
+    from vimex_jax.memory import shape_model, vertex_descriptors
     from vimex_jax.sim import exemplar_views, memory_input, scribbles_from_parts
     from vimex_jax.task import TaskDescription
 
@@ -275,8 +282,10 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
                 raise InputError(f"part {part!r} of {instance!r} is covered by no patch in any of {len(views)} views")
             task.add_part(name, scribbles.make_part(part, descs, stats))
         scan = memory_input(views)
-        task.set_memory(name, _memory_records(featurizer, views, scan, spatial, tr, max_memory))
-        task.set_shape(name, shape_model((scan.vertices, scan.triangles)))
+        posed = _posed_views(views, scan, spatial, tr)
+        task.set_memory(name, _memory_records(featurizer, posed, scan, max_memory))
+        surface = shape_model((scan.vertices, scan.triangles))
+        task.set_shape(name, surface, vertex_descriptors(surface.points, posed, featurizer.patch_size, featurizer.stride))
         views_of[name] = views
         thumbs[name] = {n: visualize.thumbnail(v.rgb, v.mask(0)) for n, v in zip(image_names, views)}
         if progress:

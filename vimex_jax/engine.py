@@ -48,7 +48,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.features import preprocess
 from vimex_jax.features.base import Featurizer
-from vimex_jax.fields import FieldConfig, ObjectField, complete_field, object_field
+from vimex_jax.fields import FieldConfig, ObjectField, complete_field, object_field, part_softmax, scan_parts
 from vimex_jax.geometry import camera, voxels
 from vimex_jax.geometry.register import RegisterConfig, Registration, register, subsample
 from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps_all_parts, posed_surface
@@ -113,6 +113,11 @@ class EngineConfig:
                      to 85 % (seed 0, 4 keys), and costs about 5 s per scene on two CPU cores
                      (0.2 s without). ``RegisterConfig(scale_range=r)`` also fits instances of
                      other proportions than the scan's (about 7 s per scene).
+    scan_part_weight: how far a fitted scan's own part readings count (``fields.scan_parts``):
+                     where the task gives the scan's samples descriptors (``set_shape``), each
+                     voxel's part probabilities are multiplied by the scan's near it, raised to
+                     this power; 0 leaves the fields to the view alone.
+    scan_part_radius: metres; the reach of a voxel's reading on the scan (a cube).
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
     collision_stride: pixel stride of the point image they are drawn from;
     collision_reach: metres around the object's box beyond which scene points are ignored.
@@ -149,6 +154,8 @@ class EngineConfig:
     grasp: GraspConfig = GraspConfig()
     max_shape: int = 8192
     shape_completion: RegisterConfig | None = None
+    scan_part_weight: float = 1.0
+    scan_part_radius: float = 0.005
     collision_points: int = 256
     collision_stride: int = 4
     collision_reach: float = 0.12
@@ -176,6 +183,10 @@ class EngineConfig:
                              f"{self.negatives_dtype!r}")
         if not self.metadata_scale > 0:
             raise InputError(f"EngineConfig.metadata_scale must be > 0, got {self.metadata_scale}")
+        if not self.scan_part_weight >= 0:
+            raise InputError(f"EngineConfig.scan_part_weight must be >= 0, got {self.scan_part_weight}")
+        if not self.scan_part_radius > 0:
+            raise InputError(f"EngineConfig.scan_part_radius must be > 0 metres, got {self.scan_part_radius}")
         if not self.slack >= 0:
             raise InputError(f"EngineConfig.slack must be >= 0, got {self.slack}")
         if self.proposer.max_proposals != self.max_proposals:
@@ -578,11 +589,20 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, ma
         return fields, jax.tree.map(lambda a: jnp.broadcast_to(a, (dn,) + a.shape), _no_fit())
     keys = jax.random.split(key, dn)
 
+    t = arrays.task
+
     def complete(slot):
-        model = _slice(arrays.task.shape, jnp.maximum(slots.object[slot], 0))
+        o = jnp.maximum(slots.object[slot], 0)
+        model = _slice(t.shape, o)
         fit = register(model, depth, masks[slots.proposal[slot]], intr, keys[slot], config.shape_completion)
         inside = subsample(model, config.shape_completion.inside_points)
-        return complete_field(_slice(fields, slot), inside, fit), fit
+        field = complete_field(_slice(fields, slot), inside, fit)
+        if config.scan_part_weight > 0:  # the scan's parts, where its samples carry descriptors
+            parts = _slice(t.parts, o)
+            sample_prob = part_softmax(t.shape_descriptors[o] @ parts.means.T, parts, t.c_mean)
+            field = scan_parts(field, model, sample_prob, t.shape_seen[o], fit, config.scan_part_radius,
+                               config.scan_part_weight)
+        return field, fit
 
     # Empty slots and objects without a scan skip the search (their fit is the identity, not ok).
     has_scan = jnp.any(arrays.task.shape.valid[jnp.maximum(slots.object, 0)], axis=1) & slots.valid

@@ -298,3 +298,64 @@ def complete_field(field: ObjectField, model: ShapeModel, registration: Registra
         part_sat=jax.vmap(voxels.summed_area_table)(part_prob * jnp.prod(field.grid.voxel_size)),
         completed=use,
     )
+
+
+def scan_parts(
+    field: ObjectField,
+    model: ShapeModel,
+    sample_prob: Float[Array, "S N"],
+    seen: Bool[Array, "S"],
+    registration: Registration,
+    radius: float = 0.005,
+    weight: float = 1.0,
+) -> ObjectField:
+    """The field's part probabilities with the registered scan's parts multiplied in.
+
+    ``sample_prob`` are the scan samples' ``p[A = A_n]`` (:func:`part_softmax` of the
+    descriptors the scan's posed photos gave them, ``TaskDescription.set_shape``); the
+    remainder ``1 − Σ_n p_n`` is "none of the parts". ``seen`` marks the samples a photo saw.
+    Each voxel not NULL reads the scan as the mean over the posed samples within ``radius``
+    (a cube) of its centre, and takes the product of both readings, normalised over the parts
+    and "none": ``p_n ∝ p_field,n · p_scan,n^weight``. On SURFACE voxels these are two
+    observations of one place (the scene's descriptors and the exemplars'); on OCCLUDED voxels
+    the field's reading is the ``c_A`` prior, so the scan's labels fill in the hidden side. A
+    voxel with no seen sample in reach, or a failed registration (``ok`` False), keeps its
+    probabilities. ``part_sat`` is rebuilt. ``radius`` (metres): 5 mm reaches the voxels a few
+    millimetres off the surface and leaves the far side of a 1 cm gap alone; ``weight`` 1
+    weighs the scan as the view, 0 leaves the field as it was.
+
+    This matters most for an instance coloured otherwise than the exemplars: its own
+    descriptors match the parts' means badly, while the fitted scan still says which part is
+    where.
+    """
+    shape = field.state.shape
+    n_vox = field.state.size
+    grid = field.grid
+    placed, _ = register.place(model, registration.pose, registration.scale)
+    idx = jnp.floor((placed - grid.origin) / grid.voxel_size).astype(jnp.int32)
+    dims = jnp.asarray(shape)
+    counted = (seen & model.valid & jnp.all((idx >= 0) & (idx < dims), axis=1)).astype(jnp.float32)
+    flat = jnp.ravel_multi_index(tuple(jnp.clip(idx, 0, dims - 1).T), shape, mode="clip")
+    outcomes = jnp.concatenate([sample_prob, 1.0 - jnp.sum(sample_prob, axis=1, keepdims=True)], axis=1)
+    mass = jnp.zeros((n_vox, outcomes.shape[1])).at[flat].add(outcomes * counted[:, None])
+    count = jnp.zeros(n_vox).at[flat].add(counted)
+    mass_sat = jax.vmap(voxels.summed_area_table)(jnp.moveaxis(mass, -1, 0).reshape(-1, *shape))
+    count_sat = voxels.summed_area_table(count.reshape(shape))
+    half = jnp.full((3,), radius, jnp.float32)
+    centres = voxels.voxel_centers(grid, shape).reshape(-1, 3)
+    near = jax.vmap(lambda c: voxels.box_sum(count_sat, grid, c, half))(centres)
+    near_mass = jax.vmap(lambda c: jax.vmap(lambda t: voxels.box_sum(t, grid, c, half))(mass_sat))(centres)
+    p_scan = near_mass / jnp.maximum(near, 1e-12)[:, None]
+
+    p_field = jnp.moveaxis(field.part_prob, 0, -1).reshape(n_vox, -1)
+    p_field = jnp.concatenate([p_field, 1.0 - jnp.sum(p_field, axis=1, keepdims=True)], axis=1)
+    fused = p_field * jnp.maximum(p_scan, 0.0) ** weight
+    total = jnp.sum(fused, axis=1, keepdims=True)
+    use = (registration.ok & field.valid & (near > 0.5) & (field.state.reshape(-1) != voxels.NULL)
+           & (total[:, 0] > 0))
+    prob = jnp.where(use[:, None], fused[:, :-1] / jnp.maximum(total, 1e-30), p_field[:, :-1])
+    part_prob = jnp.moveaxis(prob.reshape(*shape, -1), -1, 0)
+    return field._replace(
+        part_prob=part_prob,
+        part_sat=jax.vmap(voxels.summed_area_table)(part_prob * jnp.prod(grid.voxel_size)),
+    )

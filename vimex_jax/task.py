@@ -90,6 +90,8 @@ class ObjectDescription:
     parts: dict[str, Part] = dataclasses.field(default_factory=dict)
     memory: Memory | None = None
     shape: ShapeModel | None = None
+    shape_descriptors: np.ndarray | None = None  # (S, D), zero where no photo saw the sample
+    shape_seen: np.ndarray | None = None  # (S,)
 
     @property
     def excluded(self) -> list[int]:
@@ -136,6 +138,8 @@ class TaskArrays(NamedTuple):
     parts: PartSet  # means (O, N, D), c_A (O, N), valid (O, N)
     memory: Memory  # descriptors (O, M, D), metadata (O, M, R), valid (O, M)
     shape: ShapeModel  # points (O, S, 3), normals (O, S, 3), valid (O, S); all invalid: no scan
+    shape_descriptors: Float[Array, "O S D"]  # each scan sample's descriptor (zero where unseen)
+    shape_seen: Bool[Array, "O S"]  # a posed photo saw the sample: its descriptor says its part
 
 
 def _as_batch(x, trailing: int, what: str) -> np.ndarray:
@@ -335,14 +339,21 @@ class TaskDescription:
             )
         obj.memory = Memory(d, m, v)
 
-    def set_shape(self, name: str, shape: ShapeModel | None) -> None:
+    def set_shape(self, name: str, shape: ShapeModel | None, descriptors=None) -> None:
         """The object's scanned surface (``memory.shape_model``): points (S, 3) and outward unit
         normals (S, 3) in the scan's frame, metres, the area each point stands for (S,) m², and
         valid (S,). The engine registers it to each
-        detection to fill in the hidden side (``geometry.register``); None removes it."""
+        detection to fill in the hidden side (``geometry.register``); None removes it.
+
+        ``descriptors`` (optional) are the samples' spatial descriptors from the scan's posed
+        photos: a :class:`~vimex_jax.memory.VertexDescriptors` (``memory.vertex_descriptors(
+        shape.points, views)``: descriptors (S, D) and which samples a photo saw) or a plain
+        (S, D) array (all seen). With them the engine reads the object's parts on the fitted
+        scan too (``fields.scan_parts``): the hidden side, and an instance coloured otherwise
+        than the exemplars, take the parts the photos showed there."""
         obj = self._object(name)
         if shape is None:
-            obj.shape = None
+            obj.shape = obj.shape_descriptors = obj.shape_seen = None
             return
         pts = np.asarray(shape.points, dtype=np.float32)
         nrm = np.asarray(shape.normals, dtype=np.float32)
@@ -361,7 +372,27 @@ class TaskDescription:
         lengths = np.linalg.norm(nrm[ok], axis=1)
         if lengths.size and np.max(np.abs(lengths - 1.0)) > 1e-3:
             raise InputError(f"object {name!r} shape: normals must have unit length (one has {lengths[np.argmax(np.abs(lengths - 1))]:.4f})")
+        desc = seen = None
+        if descriptors is not None:
+            desc, seen = self._shape_descriptors(name, descriptors, len(pts))
         obj.shape = ShapeModel(pts, nrm, areas, ok)
+        obj.shape_descriptors, obj.shape_seen = desc, seen
+
+    def _shape_descriptors(self, name: str, descriptors, count: int) -> tuple[np.ndarray, np.ndarray]:
+        if hasattr(descriptors, "descriptors") and hasattr(descriptors, "visible"):
+            desc = np.asarray(descriptors.descriptors, dtype=np.float32)
+            seen = np.asarray(descriptors.visible, dtype=bool)
+        else:
+            desc = np.asarray(descriptors, dtype=np.float32)
+            seen = np.ones(desc.shape[:1], bool)
+        if desc.shape != (count, self.dim) or seen.shape != (count,):
+            raise InputError(
+                f"object {name!r} shape descriptors: ({count}, {self.dim}) expected (one per shape point, "
+                f"the task's descriptor size), got {desc.shape}"
+            )
+        if not np.all(np.isfinite(desc)):
+            raise InputError(f"object {name!r} shape descriptors must be finite")
+        return np.where(seen[:, None], desc, 0.0).astype(np.float32), seen
 
     # -- the engine's view ---------------------------------------------------------------------
     def arrays(self, capacity: TaskCapacity = TaskCapacity()) -> TaskArrays:
@@ -412,12 +443,15 @@ class TaskDescription:
             if o is None:
                 rows.append((False, 1, z(np_n, d), z(np_n, p, d), valid(0, np_n), z(nn_n, d), z(nn_n, p, d), valid(0, nn_n),
                              np.zeros(e_n, np.int32), valid(0, e_n), z(n_n, d), z(n_n), valid(0, n_n),
-                             z(m_n, d), z(m_n, r_n), valid(0, m_n), z(s_n, 3), z(s_n, 3), z(s_n), valid(0, s_n)))
+                             z(m_n, d), z(m_n, r_n), valid(0, m_n), z(s_n, 3), z(s_n, 3), z(s_n), valid(0, s_n),
+                             z(s_n, d), valid(0, s_n)))
                 continue
             parts = list(o.parts.values())
             means = np.stack([pt.mean for pt in parts]) if parts else z(0, d)
             mem = o.memory or Memory(z(0, d), z(0, r_n), np.zeros(0, bool))
             shp = o.shape or ShapeModel(z(0, 3), z(0, 3), z(0), np.zeros(0, bool))
+            shp_desc = z(0, d) if o.shape_descriptors is None else o.shape_descriptors
+            shp_seen = np.zeros(0, bool) if o.shape_seen is None else o.shape_seen
             rows.append((
                 True, o.k,
                 pad(o.glb, np_n), pad(o.spatial, np_n), valid(len(o.image_names), np_n),
@@ -428,6 +462,7 @@ class TaskDescription:
                 pad(np.asarray(mem.valid), m_n, bool),
                 pad(np.asarray(shp.points), s_n), pad(np.asarray(shp.normals), s_n), pad(np.asarray(shp.areas), s_n),
                 pad(np.asarray(shp.valid), s_n, bool),
+                pad(shp_desc, s_n), pad(shp_seen, s_n, bool),
             ))
         cols = [np.stack(c) for c in zip(*rows)]
         return TaskArrays(
@@ -440,6 +475,7 @@ class TaskDescription:
             parts=PartSet(means=cols[10], c_A=cols[11], valid=cols[12]),
             memory=Memory(descriptors=cols[13], metadata=cols[14], valid=cols[15]),
             shape=ShapeModel(points=cols[16], normals=cols[17], areas=cols[18], valid=cols[19]),
+            shape_descriptors=cols[20], shape_seen=cols[21].astype(bool),
         )
 
     def object_names(self) -> list[str]:
@@ -479,7 +515,8 @@ class TaskDescription:
             else:
                 lines.append("  memory: none")
             if o.shape is not None:
-                lines.append(f"  scanned shape: {int(np.sum(o.shape.valid))} surface point(s)")
+                seen = "" if o.shape_seen is None else f", {int(np.sum(o.shape_seen))} with descriptors"
+                lines.append(f"  scanned shape: {int(np.sum(o.shape.valid))} surface point(s){seen}")
         return "\n".join(lines)
 
     # -- saving and loading --------------------------------------------------------------------
@@ -498,6 +535,8 @@ class TaskDescription:
             if o.shape is not None:
                 for field in ShapeModel._fields:
                     flat[f"{pre}.shape.{field}"] = np.asarray(getattr(o.shape, field))
+            if o.shape_descriptors is not None:
+                flat[f"{pre}.shape_descriptors"], flat[f"{pre}.shape_seen"] = o.shape_descriptors, o.shape_seen
         return {k: np.ascontiguousarray(v) for k, v in flat.items()}
 
     def _manifest(self, arrays: dict[str, np.ndarray]) -> dict:
@@ -513,7 +552,8 @@ class TaskDescription:
                 "added_negatives": list(o.negative_names),
                 "parts": [{"name": p.name, "num_descriptors": int(len(p.descriptors)), "c_A": float(p.c_A)} for p in o.parts.values()],
                 "memory": None if o.memory is None else {"records": int(len(o.memory.valid)), "metadata_dim": int(o.memory.metadata.shape[1])},
-                "shape": None if o.shape is None else {"points": int(len(o.shape.valid))},
+                "shape": None if o.shape is None else {"points": int(len(o.shape.valid)),
+                                                        "descriptors": o.shape_descriptors is not None},
             })
         from vimex_jax import __version__
 
@@ -630,6 +670,9 @@ class TaskDescription:
                     obj.memory = Memory(*(flat[f"{pre}.memory.{f}"] for f in Memory._fields))
                 if om.get("shape") is not None:  # absent from tasks saved before scans were kept
                     obj.shape = ShapeModel(*(flat[f"{pre}.shape.{f}"] for f in ShapeModel._fields))
+                    if om["shape"].get("descriptors"):  # absent from tasks saved before they were kept
+                        obj.shape_descriptors = flat[f"{pre}.shape_descriptors"]
+                        obj.shape_seen = flat[f"{pre}.shape_seen"].astype(bool)
                 task.objects[obj.name] = obj
         except (KeyError, TypeError, ValueError) as err:
             raise FileFormatError(f"{mpath}: incomplete task manifest ({type(err).__name__}: {err})") from None

@@ -195,9 +195,9 @@ def build(args) -> None:
         task.add_part(name, scribbles.make_part(part, descs, stats))
 
     if args.memory:
-        records, scan = _memory(featurizer, Path(args.memory), Path(args.views))
+        records, scan, scan_descriptors = _memory(featurizer, Path(args.memory), Path(args.views))
         task.set_memory(name, records)
-        task.set_shape(name, scan)
+        task.set_shape(name, scan, scan_descriptors)
 
     task.save(out)
     obj = task.objects[name]
@@ -208,8 +208,9 @@ def build(args) -> None:
 
 
 def _memory(featurizer, mesh_path: Path, views_dir: Path):
-    """Memory records of a scanned mesh from posed photos (A.3.1), and the mesh's surface for
-    completing the hidden side at grasp time; layout in --help."""
+    """Memory records of a scanned mesh from posed photos (A.3.1), the mesh's surface for
+    completing the hidden side at grasp time, and its samples' descriptors from the same photos
+    (the parts on the fitted scan); layout in --help."""
     import json
 
     import numpy as np
@@ -245,4 +246,6 @@ def _memory(featurizer, mesh_path: Path, views_dir: Path):
             raise FileFormatError(f"{cams}: view {k} needs image, depth, world_to_camera and intrinsics ({err})") from None
         desc, tr = featurizer.describe(image[None], mask[None])
         views.append(memory.PosedView(np.asarray(desc.spatial[0]), type(tr)(*(x[0] for x in tr)), intr, pose, depth))
-    return memory.memory_from_mesh(mesh, views, featurizer.patch_size, featurizer.stride), memory.shape_model(mesh)
+    scan = memory.shape_model(mesh)
+    return (memory.memory_from_mesh(mesh, views, featurizer.patch_size, featurizer.stride), scan,
+            memory.vertex_descriptors(scan.points, views, featurizer.patch_size, featurizer.stride))
