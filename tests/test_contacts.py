@@ -105,6 +105,39 @@ def _grasps_around(obj_to_cam, points, rng, n):
     return obj_to_cam @ poses
 
 
+def _patch_angle(radius, half_width, depth):
+    """Degrees: the squarest normal a flat pad meets inside a cylinder of ``radius`` when its
+    contact patch reaches ``depth`` behind its corners' first touch."""
+    first = np.sqrt(radius**2 - half_width**2)
+    return np.degrees(np.arcsin(np.sqrt(max(radius**2 - (first + depth) ** 2, 0.0)) / radius))
+
+
+def test_a_pad_inside_a_concave_wall_touches_with_its_corners():
+    """Pinching a cup's wall: the inner pad is flat and the wall curves towards it, so the pad's
+    corners touch first, where the wall's normal is asin(w / 2r) off the closing direction
+    (30° for a 2 cm pad in a 2 cm radius), outside the friction cone (21.8°). The default
+    patch is shallow, as a ray cast from the pad finds the contact; a 2 mm patch reaches the
+    pad's middle and calls the pinch square."""
+    from vimex_jax.sim.objects import lathe
+
+    r_in, wall = 0.02, 0.005
+    cup = lathe([(0, 0), (r_in + wall, 0), (r_in + wall, 0.06), (r_in, 0.06), (r_in, 0.005), (0, 0.005)], 256)
+    m = shape_model((cup.vertices, cup.triangles), 20000)
+    surface = posed_surface(jnp.asarray(m.points), jnp.asarray(m.normals), jnp.asarray(m.valid), jnp.eye(4),
+                            jnp.bool_(True))
+    # Closing along +x through the wall at x = 2.25 cm, approaching from above (gripper z = -z).
+    pose = np.eye(4, dtype=np.float32)
+    pose[:3, :3] = np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]], np.float32).T
+    pose[:3, 3] = (r_in + wall / 2, 0.0, 0.045)
+    half = 0.5 * GRIPPER.finger_width
+    for depth, square in ((GraspConfig().scan_contact_depth, False), (0.002, True)):
+        found, cos = _contacts(surface, jnp.asarray(pose[None]), jnp.asarray([0.03]), GRIPPER, depth)
+        angle = np.degrees(np.arccos(np.clip(np.asarray(cos[0]), -1, 1)))
+        assert np.asarray(found[0]).all() and angle[1] < 3.0  # the outer pad meets the convex side squarely
+        assert abs(angle[0] - _patch_angle(r_in, half, depth)) < 3.0, (depth, angle)
+        assert (angle[0] < np.degrees(np.arctan(0.4))) == square
+
+
 @pytest.mark.parametrize("name", ["mug_red", "drill_red"])
 def test_scan_contacts_agree_with_the_mesh_referee(name):
     """On the object's own scan at its true pose, the antipodal verdict of the two pads agrees

@@ -178,7 +178,7 @@ def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
     plain = cup.shape_descriptors + 1.0
     t.set_shape("cup", good, plain)  # a plain (S, D) array: every sample seen
     assert t.objects["cup"].shape_seen.all() and np.array_equal(t.objects["cup"].shape_descriptors, plain)
-    for bad in (plain[:4], plain[:, :7], np.full_like(plain, np.inf)):
+    for bad in (plain[:4], plain[:, :7], np.full_like(plain, np.inf), "not an array"):
         with pytest.raises(InputError, match="'cup' shape descriptors"):
             t.set_shape("cup", good, bad)
     assert np.array_equal(t.objects["cup"].shape_descriptors, plain)  # a refused call changes nothing

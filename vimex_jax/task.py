@@ -379,12 +379,15 @@ class TaskDescription:
         obj.shape_descriptors, obj.shape_seen = desc, seen
 
     def _shape_descriptors(self, name: str, descriptors, count: int) -> tuple[np.ndarray, np.ndarray]:
-        if hasattr(descriptors, "descriptors") and hasattr(descriptors, "visible"):
-            desc = np.asarray(descriptors.descriptors, dtype=np.float32)
-            seen = np.asarray(descriptors.visible, dtype=bool)
-        else:
-            desc = np.asarray(descriptors, dtype=np.float32)
-            seen = np.ones(desc.shape[:1], bool)
+        try:
+            if hasattr(descriptors, "descriptors") and hasattr(descriptors, "visible"):
+                desc = np.asarray(descriptors.descriptors, dtype=np.float32)
+                seen = np.asarray(descriptors.visible, dtype=bool)
+            else:
+                desc = np.asarray(descriptors, dtype=np.float32)
+                seen = np.ones(desc.shape[:1], bool)
+        except (TypeError, ValueError) as err:
+            raise InputError(f"object {name!r} shape descriptors must be an (S, D) float array ({err})") from None
         if desc.shape != (count, self.dim) or seen.shape != (count,):
             raise InputError(
                 f"object {name!r} shape descriptors: ({count}, {self.dim}) expected (one per shape point, "
