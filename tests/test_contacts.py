@@ -151,7 +151,8 @@ def test_scan_contacts_agree_with_the_mesh_referee(name):
     poses = _grasps_around(placed.object_to_camera, np.asarray(model.points), rng, 400)
     widths = np.full(len(poses), 0.08)
     referee = GraspEvaluator(scene).evaluate(poses, widths, 0, make_object(name).part_names[0])
-    found, cos = _contacts(surface, jnp.asarray(poses, jnp.float32), jnp.asarray(widths, jnp.float32), GRIPPER, 0.002)
+    found, cos = _contacts(surface, jnp.asarray(poses, jnp.float32), jnp.asarray(widths, jnp.float32), GRIPPER,
+                          GraspConfig().scan_contact_depth)
     limit = 1 / np.sqrt(1 + 0.4**2)
     ours = np.asarray(found).all(1) & (np.asarray(cos) >= limit).all(1)
     theirs = np.asarray(referee.antipodal)

@@ -119,7 +119,11 @@ class GraspConfig:
                          align_temperature`` (:func:`~vimex_jax.grasp.contacts.scan_contact_term`;
                          1; 0 turns it off).
       scan_contact_depth: how far behind a pad's first touch the scan's samples still belong to
-                         its contact patch (2 mm; the samples are a few millimetres apart).
+                         its contact patch (0.5 mm). A flat pad inside a concave wall touches
+                         with its corners first, where the wall turns away from the closing
+                         direction; a deeper patch reaches the pad's middle and calls a mug's
+                         wall pinch square (2 mm did, and the grasp benchmark's best grasps
+                         were such pinches, outside the referee's cone).
     """
 
     num_particles: int = 1024
@@ -147,7 +151,7 @@ class GraspConfig:
     cavity_weight: float = 3.0
     friction: float = 0.4
     scan_contact_weight: float = 1.0
-    scan_contact_depth: float = 0.002
+    scan_contact_depth: float = 0.0005
 
     def __post_init__(self):
         if int(self.num_particles) != self.num_particles or self.num_particles < 1:
