@@ -605,7 +605,7 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, ma
         return field, fit
 
     # Empty slots and objects without a scan skip the search (their fit is the identity, not ok).
-    has_scan = jnp.any(arrays.task.shape.valid[jnp.maximum(slots.object, 0)], axis=1) & slots.valid
+    has_scan = jnp.any(t.shape.valid[jnp.maximum(slots.object, 0)], axis=1) & slots.valid
     return jax.lax.map(lambda i: jax.lax.cond(has_scan[i], complete, lambda j: (_slice(fields, j), _no_fit()), i),
                        jnp.arange(dn))
 

@@ -338,13 +338,11 @@ def scan_parts(
     flat = jnp.ravel_multi_index(tuple(jnp.clip(idx, 0, dims - 1).T), shape, mode="clip")
     outcomes = jnp.concatenate([sample_prob, 1.0 - jnp.sum(sample_prob, axis=1, keepdims=True)], axis=1)
     mass = jnp.zeros((n_vox, outcomes.shape[1])).at[flat].add(outcomes * counted[:, None])
-    count = jnp.zeros(n_vox).at[flat].add(counted)
     mass_sat = jax.vmap(voxels.summed_area_table)(jnp.moveaxis(mass, -1, 0).reshape(-1, *shape))
-    count_sat = voxels.summed_area_table(count.reshape(shape))
     half = jnp.full((3,), radius, jnp.float32)
     centres = voxels.voxel_centers(grid, shape).reshape(-1, 3)
-    near = jax.vmap(lambda c: voxels.box_sum(count_sat, grid, c, half))(centres)
     near_mass = jax.vmap(lambda c: jax.vmap(lambda t: voxels.box_sum(t, grid, c, half))(mass_sat))(centres)
+    near = jnp.sum(near_mass, axis=1)  # each sample's outcomes sum to 1: the samples in reach
     p_scan = near_mass / jnp.maximum(near, 1e-12)[:, None]
 
     p_field = jnp.moveaxis(field.part_prob, 0, -1).reshape(n_vox, -1)
