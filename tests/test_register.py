@@ -151,6 +151,46 @@ def test_a_scale_range_fits_a_scan_of_other_proportions(drill_view):
     assert np.all(_fit(scene, intr, "drill_red", stretch, reg.RegisterConfig(scale_range=0.05)).scale <= 1.05 + 1e-5)
 
 
+def _table_plane(scene):
+    """The scene's table as a camera-frame plane (n, offset), camera on the positive side."""
+    world_from_camera = np.linalg.inv(scene.camera_pose)
+    return jnp.asarray(world_from_camera[2], jnp.float32)
+
+
+def test_the_support_plane_holds_a_stretched_fit_on_the_table():
+    """The red mug's scan fitted to the blue mug, 21 % taller: seen from above, its rim and inner
+    wall alone let a stretched fit settle short of the table; with the table given, the fit
+    stands on it at the blue mug's height. A plane the object does not reach changes nothing."""
+    scene = make_scene(["mug_blue"], seed=1)
+    intr = scene.intrinsics.to_camera()
+    red = make_object("mug_red")
+    model = jax.tree.map(jnp.asarray, shape_model((red.vertices, red.triangles), 4096))
+    depth, mask = jnp.asarray(scene.depth, jnp.float32), jnp.asarray(scene.object_ids == 0)
+    config = reg.RegisterConfig(scale_range=0.2)
+    plane = _table_plane(scene)
+    fit = jax.tree.map(np.asarray, _register(model, depth, mask, intr, jax.random.key(0), config, plane))
+    truth = scene.objects[0].object_to_camera
+    assert fit.ok
+    placed, _ = reg.place(model, jnp.asarray(fit.pose), jnp.asarray(fit.scale))
+    foot = np.min(scene.table_height(np.asarray(placed)))
+    assert abs(foot) < 0.004, f"the fit's foot is {foot * 1000:.1f} mm off the table"
+    assert fit.scale[2] > 1.15  # the height stretched towards 0.115 / 0.095
+    assert np.linalg.norm(fit.pose[:3, 3] - truth[:3, 3]) < 0.008
+    # The same plane 5 cm lower: the object does not stand on it, and the fit is the plain one
+    # (to the float noise of a solve with zero-weight rows added; held to it, it would move 5 cm).
+    lower = plane.at[3].add(0.05)
+    far = jax.tree.map(np.asarray, _register(model, depth, mask, intr, jax.random.key(0), config, lower))
+    plain = jax.tree.map(np.asarray, _register(model, depth, mask, intr, jax.random.key(0), config))
+    plain_foot = np.min(scene.table_height(np.asarray(reg.place(model, jnp.asarray(plain.pose), jnp.asarray(plain.scale))[0])))
+    assert plain_foot > 0.02  # without the table, this fit floats above it (the short one)
+    np.testing.assert_allclose(far.pose, plain.pose, atol=3e-3)
+    np.testing.assert_allclose(far.scale, plain.scale, atol=3e-3)
+    # No plane at all (a zero normal) is the plain fit too.
+    none = jax.tree.map(np.asarray, _register(model, depth, mask, intr, jax.random.key(0), config,
+                                              jnp.array([0.0, 0.0, 0.0, 1.0])))
+    np.testing.assert_allclose(none.pose, plain.pose, atol=3e-3)
+
+
 def test_register_refuses_a_scan_of_another_object(drill_view):
     scene, intr = drill_view
     fit = _fit(scene, intr, "pan_black")
@@ -169,6 +209,10 @@ def test_register_config_refuses_bad_values():
     for bad in (-0.1, 1.5):
         with pytest.raises(InputError, match="scale_range"):
             reg.RegisterConfig(scale_range=bad)
+    with pytest.raises(InputError, match="support_weight"):
+        reg.RegisterConfig(support_weight=-1.0)
+    with pytest.raises(InputError, match="support_points"):
+        reg.RegisterConfig(support_points=0)
 
 
 def test_shape_model_spreads_unit_normal_points_whose_areas_sum_to_the_mesh():

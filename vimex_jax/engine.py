@@ -587,14 +587,17 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, ma
     dn = slots.valid.shape[0]
     if config.shape_completion is None:
         return fields, jax.tree.map(lambda a: jnp.broadcast_to(a, (dn,) + a.shape), _no_fit())
+    k_plane, key = jax.random.split(key)
     keys = jax.random.split(key, dn)
+    # The objects stand on the table: a fit is held to touch it (RegisterConfig.support_weight).
+    support = _support_plane(config, camera.backproject(depth, intr), masks, k_plane)
 
     t = arrays.task
 
     def complete(slot):
         o = jnp.maximum(slots.object[slot], 0)
         model = _slice(t.shape, o)
-        fit = register(model, depth, masks[slots.proposal[slot]], intr, keys[slot], config.shape_completion)
+        fit = register(model, depth, masks[slots.proposal[slot]], intr, keys[slot], config.shape_completion, support)
         inside = subsample(model, config.shape_completion.inside_points)
         field = complete_field(_slice(fields, slot), inside, fit)
         if config.scan_part_weight > 0:  # the scan's parts, where its samples carry descriptors

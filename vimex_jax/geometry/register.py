@@ -92,6 +92,16 @@ class RegisterConfig:
                       instance's scan can stand for another of other proportions (a taller
                       mug, a wider pan). The thresholds judge the stretched fit as they judge
                       a rigid one.
+    support_points, support_weight, support_reach: an object standing on the ``support``
+                      plane given to :func:`register` (its lowest seen point within
+                      ``support_reach`` of it) touches it: the ``support_points`` lowest model
+                      points are pulled onto the plane by pairs that carry ``support_weight``
+                      of the scene pairs' weight together, and a fit whose lowest point is off
+                      the plane by g > ``inlier_distance`` scores ``support_weight · (g −
+                      inlier_distance) / trim_end`` worse. A view seen from above shows a tall
+                      object's rim and inner wall better than its foot, and a stretched scan
+                      fitted to them alone settles short of the table; the contact holds it
+                      down. ``support_weight`` 0 leaves the plane out.
     """
 
     starts: int = 768
@@ -109,17 +119,23 @@ class RegisterConfig:
     violation_weight: float = 2.0
     inside_points: int = 2048
     scale_range: float = 0.0
+    support_points: int = 16
+    support_weight: float = 0.25
+    support_reach: float = 0.02
 
     def __post_init__(self):
         counts = (self.starts, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep, self.iterations,
-                  self.inside_points)
+                  self.inside_points, self.support_points)
         if min(counts) < 1:
             raise InputError(
-                "RegisterConfig starts, scene_points, coarse_points, coarse_iterations, keep, iterations and "
-                f"inside_points must be >= 1, got {counts}"
+                "RegisterConfig starts, scene_points, coarse_points, coarse_iterations, keep, iterations, "
+                f"inside_points and support_points must be >= 1, got {counts}"
             )
         if not 0 <= self.scale_range <= 1:
             raise InputError(f"RegisterConfig scale_range must lie in [0, 1], got {self.scale_range}")
+        if not (self.support_weight >= 0 and self.support_reach >= 0):
+            raise InputError("RegisterConfig support_weight and support_reach must be >= 0, got "
+                             f"{self.support_weight}, {self.support_reach}")
         if not 0 < self.trim_end <= self.trim_start:
             raise InputError(f"RegisterConfig needs 0 < trim_end <= trim_start, got {self.trim_end}, {self.trim_start}")
 
@@ -215,11 +231,21 @@ def _plane_step(placed, normals, scene, weight, stretch=None):
     return rot, v, x[6:]
 
 
+def _lowest(placed: Float[Array, "M 3"], valid: Bool[Array, "M"], plane: Float[Array, "4"], count: int):
+    """Indices and heights above ``plane`` of the ``count`` lowest valid placed points."""
+    height = jnp.where(valid, placed @ plane[:3] + plane[3], jnp.inf)
+    neg, idx = jax.lax.top_k(-height, min(count, placed.shape[0]))
+    return idx, -neg
+
+
 def _icp(model: ShapeModel, scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S"], rot, trans, log_scale,
-         iterations: int, trim_start: float, trim_end: float, scale_range: float):
+         iterations: int, trim_start: float, trim_end: float, scale_range: float,
+         plane: Float[Array, "4"] | None = None, support_points: int = 16, support_weight=0.0):
     """Trimmed point-to-plane ICP from (rot, trans, log_scale); the trim shrinks geometrically.
     The scale moves only when ``scale_range`` > 0 and stays within ``[1/(1+r), 1+r]`` per axis;
-    it stretches ``model`` about its own origin (the caller centres it)."""
+    it stretches ``model`` about its own origin (the caller centres it). With a support
+    ``plane`` (and ``support_weight`` > 0) the ``support_points`` lowest model points are also
+    paired with their feet on it."""
     ratio = (trim_end / trim_start) ** (1.0 / max(iterations - 1, 1))
     limit = float(np.log1p(scale_range))
 
@@ -232,7 +258,20 @@ def _icp(model: ShapeModel, scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S
         # p = R (s ⊙ m) + t: ∂p/∂ log s_j = R_j s_j m_j, and its normal component is
         # s_j m_j (Rᵀ n)_j.
         stretch = None if scale is None else (model.points[idx] * scale) * (normals[idx] @ rot)
-        d_rot, d_trans, d_log = _plane_step(placed[idx], normals[idx], scene, weight, stretch)
+        src, nrm, dst = placed[idx], normals[idx], scene
+        if plane is not None:  # a zero support_weight pairs nothing
+            low, height = _lowest(placed, model.valid, plane, support_points)
+            found = jnp.isfinite(height)
+            height = jnp.where(found, height, 0.0)
+            n_plane = jnp.broadcast_to(plane[:3], (low.shape[0], 3))
+            src = jnp.concatenate([src, placed[low]])
+            nrm = jnp.concatenate([nrm, n_plane])
+            dst = jnp.concatenate([dst, placed[low] - height[:, None] * n_plane])
+            pull = support_weight * jnp.sum(weight) / low.shape[0] * found
+            weight = jnp.concatenate([weight, pull.astype(weight.dtype)])
+            if stretch is not None:
+                stretch = jnp.concatenate([stretch, (model.points[low] * scale) * (n_plane @ rot)])
+        d_rot, d_trans, d_log = _plane_step(src, nrm, dst, weight, stretch)
         if scale is not None:
             log_scale = jnp.clip(log_scale + d_log, -limit, limit)
         return d_rot @ rot, d_rot @ trans + d_trans, log_scale
@@ -275,11 +314,15 @@ def register(
     intr: camera.CameraIntrinsics,
     key: PRNGKeyArray,
     config: RegisterConfig = RegisterConfig(),
+    support: Float[Array, "4"] | None = None,
 ) -> Registration:
     """Register ``model`` to the object under ``mask`` in the depth image (module docstring).
 
     Each start rotation places the model's centroid on the masked points' centroid, pushed back
     along the viewing ray by the model's RMS radius over two (the view sees the near side).
+    ``support``: optional (4,) plane ``(n, offset)`` the objects stand on, camera on its positive
+    side (a zero normal is no plane); an object whose lowest seen point comes within
+    ``config.support_reach`` of it is fitted touching it (:class:`RegisterConfig`).
     Pure and fixed-shape; ``ok`` is False when no fit passes (an empty mask included).
     """
     pts = camera.backproject(depth, intr, mask)
@@ -302,12 +345,25 @@ def register(
     coarse = subsample(centred, config.coarse_points)
     mid = 0.5 * (config.trim_start + config.trim_end)
 
+    plane, support_weight = None, 0.0
+    if support is not None and config.support_weight > 0:
+        plane = jnp.asarray(support, jnp.float32)
+        seen_low = jnp.min(jnp.where(scene_ok, scene @ plane[:3] + plane[3], jnp.inf))
+        rests = (jnp.linalg.norm(plane[:3]) > 0) & (seen_low <= config.support_reach)
+        support_weight = jnp.where(rests, config.support_weight, 0.0)
+
     def attempt(m, rot, trans, log_scale, iterations, trim_start, trim_end, scale_range):
         rot, trans, log_scale = _icp(m, scene, scene_ok, rot, trans, log_scale, iterations, trim_start, trim_end,
-                                     scale_range)
-        inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, nearest, intr, config,
-                                        jnp.exp(log_scale) if scale_range > 0 else None)
-        return rot, trans, log_scale, inliers, violation, (1.0 - inliers) + config.violation_weight * violation
+                                     scale_range, plane, config.support_points, support_weight)
+        scale = jnp.exp(log_scale) if scale_range > 0 else None
+        inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, nearest, intr, config, scale)
+        score = (1.0 - inliers) + config.violation_weight * violation
+        if plane is not None:
+            placed, _ = place(m, se3.pose(rot, trans), scale)
+            _, height = _lowest(placed, m.valid, plane, 1)
+            gap = jnp.where(jnp.isfinite(height[0]), jnp.abs(height[0]), 0.0)
+            score = score + support_weight * jnp.maximum(gap - config.inlier_distance, 0.0) / config.trim_end
+        return rot, trans, log_scale, inliers, violation, score
 
     trans0 = jnp.broadcast_to(c_scene + 0.5 * radius * ray, (config.starts, 3))
     log0 = jnp.zeros((config.starts, 3))
