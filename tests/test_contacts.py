@@ -64,6 +64,26 @@ def test_scan_term_is_zero_inside_the_cone_and_grows_outside(slab):
     np.testing.assert_array_equal(np.asarray(scan_contact_term(empty, poses, widths, config)), 0.0)
 
 
+def test_the_cone_margin_and_the_pad_margin_make_the_scan_term_stricter(slab):
+    """A margin on the cone weighs a contact 20° off (inside atan 0.4 = 21.8°) when 2° are kept
+    in hand; a margin on the pad's width finds a face 1 mm beside the pad, which the bare pad
+    misses (a finger that meets nothing counts as the worst angle)."""
+    widths = jnp.full((1,), 0.07, jnp.float32)
+    turned = jnp.asarray(_about_z(20)[None])
+    np.testing.assert_allclose(np.asarray(scan_contact_term(slab, turned, widths, GraspConfig())), 0.0, atol=1e-6)
+    kept = np.asarray(scan_contact_term(slab, turned, widths, GraspConfig(scan_cone_margin=np.radians(2.0))))
+    expected = -2 * (np.cos(np.arctan(0.4) - np.radians(2.0)) - np.cos(np.radians(20))) / GraspConfig().align_temperature
+    np.testing.assert_allclose(kept, expected, rtol=0.3)
+    assert kept[0] < 0
+    # The slab's edge at y = -0.04 sits 1 mm beyond the pad's edge at y = -0.01.
+    beside = jnp.asarray(_about_z(0, (0.0, 0.051, 0.0))[None])
+    bare = np.asarray(scan_contact_term(slab, beside, widths, GraspConfig()))
+    wide = np.asarray(scan_contact_term(slab, beside, widths, GraspConfig(scan_pad_margin=0.0015)))
+    limit = 1 / np.sqrt(1 + 0.4**2)
+    np.testing.assert_allclose(bare, -2 * (limit + 1) / GraspConfig().align_temperature, rtol=1e-4)
+    assert wide[0] > bare[0] + 10
+
+
 def test_posed_surface_moves_the_samples_and_a_refused_fit_leaves_none(slab):
     pose = _about_z(90, (0.1, 0.0, 0.5))
     moved = posed_surface(slab.points, slab.normals, slab.valid, jnp.asarray(pose), jnp.bool_(True))

@@ -72,7 +72,7 @@ def pad_contacts(
     return found[0], cos[0]
 
 
-def _block_contacts(surface, poses, widths, gripper, depth):
+def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
     """:func:`pad_contacts` of B grasps: found, cos (B, 2)."""
     m = surface.points.shape[0]
     # Every grasp's gripper-frame sample coordinates and normal component along its closing
@@ -86,7 +86,7 @@ def _block_contacts(surface, poses, widths, gripper, depth):
     lx, ly, lz, n_x = local[:, 0], local[:, 1], local[:, 2], local[:, 3]
     in_pad = (
         surface.valid
-        & (jnp.abs(ly) <= 0.5 * gripper.finger_width)
+        & (jnp.abs(ly) <= 0.5 * gripper.finger_width + margin)
         & (lz >= gripper.tip_extent - gripper.finger_length)
         & (lz <= gripper.tip_extent)
     )
@@ -107,9 +107,10 @@ def _block_contacts(surface, poses, widths, gripper, depth):
 def scan_contact_term(
     surface: ContactSurface, poses: Float[Array, "P 4 4"], widths: Float[Array, "P"], config: GraspConfig
 ) -> Float[Array, "P"]:
-    """Log-weight term per grasp, ``-w Σ_fingers max(0, cos atan(μ) - cos θ_f) / align_temperature``
-    with w = ``config.scan_contact_weight`` and μ = ``config.friction``; 0 for every grasp when
-    ``surface`` has no valid sample."""
+    """Log-weight term per grasp, ``-w Σ_fingers max(0, cos(atan(μ) - m) - cos θ_f) / align_temperature``
+    with w = ``config.scan_contact_weight``, μ = ``config.friction`` and m =
+    ``config.scan_cone_margin``, each pad widened by ``config.scan_pad_margin``; 0 for every grasp
+    when ``surface`` has no valid sample."""
     n = poses.shape[0]
 
     def term():
@@ -119,11 +120,12 @@ def scan_contact_term(
         widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
         # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
         _, cos = jax.lax.map(
-            lambda a: _block_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth),
+            lambda a: _block_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth,
+                                      config.scan_pad_margin),
             (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
         )  # a finger that meets nothing has cos = -1, the worst angle
         cos = cos.reshape(-1, 2)[:n]
-        limit = 1.0 / jnp.sqrt(1.0 + jnp.square(config.friction))
+        limit = jnp.cos(jnp.maximum(jnp.arctan(config.friction) - config.scan_cone_margin, 0.0))
         return -config.scan_contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
 
     # A refused registration (no valid sample) skips the work (under vmap both sides run).
