@@ -1,5 +1,7 @@
 """Finger contacts on a registered scan (grasp.contacts): the pad model and its log-weight term."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,8 +49,11 @@ def test_pads_meet_the_slab_faces_at_the_closing_angle(slab):
         assert not found[row].any() and np.all(cos[row] == -1.0)
 
 
+BARE = GraspConfig(scan_cone_margin=0.0, scan_pad_margin=0.0)  # the cone and the pad as they are
+
+
 def test_scan_term_is_zero_inside_the_cone_and_grows_outside(slab):
-    config = GraspConfig()
+    config = BARE
     poses = jnp.asarray(np.stack([_about_z(0), _about_z(15), _about_z(35), _about_z(50)]))
     widths = jnp.full((4,), 0.07, jnp.float32)
     term = np.asarray(scan_contact_term(slab, poses, widths, config))
@@ -58,7 +63,7 @@ def test_scan_term_is_zero_inside_the_cone_and_grows_outside(slab):
     np.testing.assert_allclose(term[2], -2 * (limit - np.cos(np.radians(35))) / config.align_temperature, rtol=0.15)
     assert term[3] < term[2] < 0
     # The weight scales it; an empty surface (a refused registration) weighs nothing.
-    half = np.asarray(scan_contact_term(slab, poses, widths, GraspConfig(scan_contact_weight=0.5)))
+    half = np.asarray(scan_contact_term(slab, poses, widths, dataclasses.replace(BARE, scan_contact_weight=0.5)))
     np.testing.assert_allclose(half, 0.5 * term, rtol=1e-5)
     empty = slab._replace(valid=jnp.zeros_like(slab.valid))
     np.testing.assert_array_equal(np.asarray(scan_contact_term(empty, poses, widths, config)), 0.0)
@@ -70,15 +75,15 @@ def test_the_cone_margin_and_the_pad_margin_make_the_scan_term_stricter(slab):
     misses (a finger that meets nothing counts as the worst angle)."""
     widths = jnp.full((1,), 0.07, jnp.float32)
     turned = jnp.asarray(_about_z(20)[None])
-    np.testing.assert_allclose(np.asarray(scan_contact_term(slab, turned, widths, GraspConfig())), 0.0, atol=1e-6)
-    kept = np.asarray(scan_contact_term(slab, turned, widths, GraspConfig(scan_cone_margin=np.radians(2.0))))
+    np.testing.assert_allclose(np.asarray(scan_contact_term(slab, turned, widths, BARE)), 0.0, atol=1e-6)
+    kept = np.asarray(scan_contact_term(slab, turned, widths, dataclasses.replace(BARE, scan_cone_margin=np.radians(2.0))))
     expected = -2 * (np.cos(np.arctan(0.4) - np.radians(2.0)) - np.cos(np.radians(20))) / GraspConfig().align_temperature
     np.testing.assert_allclose(kept, expected, rtol=0.3)
     assert kept[0] < 0
     # The slab's edge at y = -0.04 sits 1 mm beyond the pad's edge at y = -0.01.
     beside = jnp.asarray(_about_z(0, (0.0, 0.051, 0.0))[None])
-    bare = np.asarray(scan_contact_term(slab, beside, widths, GraspConfig()))
-    wide = np.asarray(scan_contact_term(slab, beside, widths, GraspConfig(scan_pad_margin=0.0015)))
+    bare = np.asarray(scan_contact_term(slab, beside, widths, BARE))
+    wide = np.asarray(scan_contact_term(slab, beside, widths, dataclasses.replace(BARE, scan_pad_margin=0.0015)))
     limit = 1 / np.sqrt(1 + 0.4**2)
     np.testing.assert_allclose(bare, -2 * (limit + 1) / GraspConfig().align_temperature, rtol=1e-4)
     assert wide[0] > bare[0] + 10
