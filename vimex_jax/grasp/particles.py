@@ -133,10 +133,10 @@ class GraspConfig:
                          where the wall is nearer square. A margin of about half the spacing
                          finds a sample at the corner's angle or past it.
       scan_cone_margin:  radians kept in hand on the friction cone of the scan's contacts
-                         (0.035, 2°): a
-                         contact counts as holding within ``atan(μ) - scan_cone_margin`` of the
-                         inward normal. A registration is good to a few degrees, and a grasp
-                         planned at the cone's edge slips when the fit is off by one.
+                         (0.035, 2°): a contact counts as holding within ``atan(μ) -
+                         scan_cone_margin`` of the inward normal. A registration is good to a
+                         few degrees, and a grasp planned at the cone's edge slips when the fit
+                         is off by one.
     """
 
     num_particles: int = 1024
