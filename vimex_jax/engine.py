@@ -578,11 +578,12 @@ def stage_fields(config: EngineConfig, arrays: EngineArrays, depth, intr, masks,
     return jax.lax.map(lambda i: _only_where(slots.valid[i], field_of, i), jnp.arange(config.detections))
 
 
-def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, masks, fields: ObjectField,
-                     slots: Slots, key) -> tuple[ObjectField, Registration]:
+def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, points: camera.PointImage, masks,
+                     fields: ObjectField, slots: Slots, key) -> tuple[ObjectField, Registration]:
     """Register every detection's scanned shape to its mask and complete its field; the
-    registrations (pose, fit, ``ok``) come back with the fields. A no-op when
-    ``shape_completion`` is None (every ``ok`` False)."""
+    registrations (pose, fit, ``ok``) come back with the fields. ``points``: the scene's
+    back-projection, for the table plane the fits stand on. A no-op when ``shape_completion``
+    is None (every ``ok`` False)."""
     depth = depth.astype(jnp.float32)
     dn = slots.valid.shape[0]
     if config.shape_completion is None:
@@ -590,7 +591,7 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, ma
     k_plane, key = jax.random.split(key)
     keys = jax.random.split(key, dn)
     # The objects stand on the table: a fit is held to touch it (RegisterConfig.support_weight).
-    support = _support_plane(config, camera.backproject(depth, intr), masks, k_plane)
+    support = _support_plane(config, points, masks, k_plane)
 
     t = arrays.task
 
@@ -662,7 +663,7 @@ def _infer_scene(config: EngineConfig, arrays: EngineArrays, params, rgb, depth,
     slots = detection_slots(config, assigned)
     fields = stage_fields(config, arrays, depth, intr, proposals.masks, spatial, crop_t, slots)
     k_shape = jax.random.fold_in(key, 2)  # the grasp key stays what it was before completion
-    fields, shapes = stage_completion(config, arrays, depth, intr, proposals.masks, fields, slots, k_shape)
+    fields, shapes = stage_completion(config, arrays, depth, intr, points, proposals.masks, fields, slots, k_shape)
     grasps, part_valid = stage_grasps(config, arrays, points, proposals.masks, fields, slots, k_grasp, shapes)
     return EngineOutput(proposals, crop_t, rec, assigned, slots.proposal, slots.object, slots.valid,
                         fields, grasps, part_valid, shapes)
