@@ -197,3 +197,72 @@ def test_a_bad_surface_is_refused_by_name(slab):
         infer_grasps(field, pts, ok, 0, jax.random.key(0), surface=(slab.points, slab.normals))
     with pytest.raises(InputError, match="surface points and normals"):
         infer_grasps(field, pts, ok, 0, jax.random.key(0), surface=slab._replace(normals=slab.normals[:10]))
+
+
+def _halves(slab):
+    """The slab's samples labelled by side: part 0 where y < 0, part 1 where y > 0 (and 0.5
+    each within 2 mm of the seam), as (2, M) probabilities."""
+    y = np.asarray(slab.points)[:, 1]
+    p0 = np.where(y < -0.002, 0.9, np.where(y > 0.002, 0.1, 0.5)).astype(np.float32)
+    return jnp.asarray(np.stack([p0, 1.0 - p0]))
+
+
+def test_the_scan_part_term_reads_the_part_under_each_pad(slab):
+    """Pads on the y < 0 half touch part 0 (term 0 for part 0, the full weight off for part 1);
+    pads astride the seam lose half the weight per off-part finger; no labels, no valid sample
+    or a zero weight give 0."""
+    from vimex_jax.grasp.contacts import scan_contacts, scan_part_term
+
+    labelled = slab._replace(part_prob=_halves(slab))
+    # Pads 2 cm wide at y = -0.025 (all on part 0), at y = +0.025 (part 1), and a grasp closing
+    # along y, one pad on each end of the slab.
+    across = np.asarray(se3.pose(jnp.asarray([[0, 1, 0], [1, 0, 0], [0, 0, -1]], jnp.float32), jnp.zeros(3)))
+    poses = jnp.asarray(np.stack([_about_z(0, (0, -0.025, 0)), _about_z(0, (0, 0.025, 0)), across]))
+    widths = jnp.asarray([0.07, 0.07, 0.1], jnp.float32)
+    contacts = scan_contacts(labelled, poses, widths, BARE)
+    assert np.asarray(contacts.found).all()
+    w = BARE.contact_part_weight
+    on0 = np.asarray(scan_part_term(labelled, contacts, jnp.int32(0), BARE))
+    on1 = np.asarray(scan_part_term(labelled, contacts, jnp.int32(1), BARE))
+    np.testing.assert_allclose(on0[:2], [0.0, -w], atol=1e-5)
+    np.testing.assert_allclose(on1[:2], [-w, 0.0], atol=1e-5)
+    # Closing along y: one pad on each half, half the weight off for either part.
+    np.testing.assert_allclose([on0[2], on1[2]], [-w / 2, -w / 2], atol=1e-5)
+    # The contacts' friction-cone term is scan_contact_term's.
+    np.testing.assert_allclose(np.asarray(contacts.term), np.asarray(scan_contact_term(labelled, poses, widths, BARE)))
+    half = np.asarray(scan_part_term(labelled, contacts, jnp.int32(1), dataclasses.replace(BARE, contact_part_weight=1.5)))
+    np.testing.assert_allclose(half, 0.5 * on1, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(scan_part_term(slab, contacts, jnp.int32(1), BARE)), 0.0)
+    refused = labelled._replace(valid=jnp.zeros_like(slab.valid))
+    np.testing.assert_array_equal(
+        np.asarray(scan_part_term(refused, scan_contacts(refused, poses, widths, BARE), jnp.int32(1), BARE)), 0.0)
+    # A finger that meets nothing counts as off the part.
+    beside = jnp.asarray(_about_z(0, (0.0, 0.07, 0.0))[None])
+    missed = scan_part_term(labelled, scan_contacts(labelled, beside, widths[:1], BARE), jnp.int32(1), BARE)
+    np.testing.assert_allclose(np.asarray(missed), [-w], atol=1e-5)
+
+
+def test_unseen_scan_samples_take_the_parts_of_the_nearest_seen_sample():
+    from vimex_jax.fields import PartSet, part_softmax, scan_sample_parts
+    from vimex_jax.geometry.register import ShapeModel
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.05, 0.05, (2000, 3)).astype(np.float32)
+    means = np.eye(2, 4, dtype=np.float32)
+    desc = np.where((pts[:, 0] < 0)[:, None], means[0], means[1]).astype(np.float32)
+    seen = rng.random(2000) < 0.5
+    desc[~seen] = 0.0
+    model = ShapeModel(jnp.asarray(pts), jnp.zeros((2000, 3)), jnp.ones(2000), jnp.ones(2000, bool))
+    parts = PartSet(jnp.asarray(means), jnp.zeros(2), jnp.ones(2, bool))
+    prob = np.asarray(scan_sample_parts(model, jnp.asarray(desc), jnp.asarray(seen), parts, jnp.float32(0.0), chunk=64))
+    assert prob.shape == (2, 2000)
+    direct = np.asarray(part_softmax(jnp.asarray(desc) @ parts.means.T, parts, jnp.float32(0.0))).T
+    np.testing.assert_allclose(prob[:, seen], direct[:, seen], rtol=1e-6)
+    # Each unseen sample copies its nearest seen neighbour (away from the seam: the same side).
+    d2 = np.sum((pts[~seen][:, None] - pts[seen][None]) ** 2, axis=-1)
+    np.testing.assert_allclose(prob[:, ~seen], direct[:, seen][:, np.argmin(d2, axis=1)], rtol=1e-6)
+    far = np.abs(pts[:, 0]) > 0.02
+    assert np.all((prob[0] > prob[1])[far] == (pts[:, 0] < 0)[far])
+    # Nothing seen: every sample keeps its own (uniform) softmax.
+    none = np.asarray(scan_sample_parts(model, jnp.zeros((2000, 4)), jnp.zeros(2000, bool), parts, jnp.float32(0.0)))
+    np.testing.assert_allclose(none, 1.0 / 3.0, rtol=1e-6)

@@ -605,3 +605,42 @@ def test_a_scan_adds_exactly_its_contact_term_to_both_routines():
     # A refused registration (no valid sample) gives the one-view weights back.
     refused = infer_grasps_all_parts(field, pts, ok, key, cfg, surface=wedge._replace(valid=jnp.zeros_like(wedge.valid)))
     np.testing.assert_allclose(np.asarray(refused.log_weight), np.asarray(plain.log_weight), rtol=1e-6, atol=1e-6)
+
+
+
+def test_a_labelled_scan_adds_the_contacts_part_term_to_every_particle():
+    """A scan carrying part probabilities adds scan_part_term to each particle's weight, on top
+    of the friction-cone term: a grasp whose pads press on the part keeps its weight, one whose
+    pads press elsewhere loses up to contact_part_weight."""
+    from vimex_jax.grasp import infer_grasps_all_parts, scan_contact_term, scan_part_term
+    from vimex_jax.grasp.affordance import normalize_log_weights
+    from vimex_jax.grasp.contacts import scan_contacts
+
+    field = box_field()
+    pts, ok = table_points()
+    cfg = GraspConfig(num_particles=96, visible_fraction=0.5, top_k=8)
+    key = jax.random.key(3)
+    wedge = _wedge_scan(40.0)
+    # The handle strip (x < -5 mm) is part 0 on the scan as on the field.
+    labelled = wedge._replace(part_prob=jnp.where(wedge.points[:, 0] < -0.005, 0.9, 0.1)[None])
+    out = infer_grasps_all_parts(field, pts, ok, key, cfg, surface=labelled)
+    bare = infer_grasps_all_parts(field, pts, ok, key, cfg, surface=wedge)
+    np.testing.assert_allclose(out.pose, bare.pose, atol=1e-6)
+    contacts = scan_contacts(labelled, out.pose[0], out.width[0], cfg)
+    part = np.asarray(scan_part_term(labelled, contacts, jnp.int32(0), cfg))
+    assert part.min() < -1.0 and part.max() > -1e-6  # some pads on the strip, some off it
+    k_vis, k_occ = jax.random.split(key)
+    ctx = GraspContext(SceneCollision(pts, ok), jnp.int32(0), cfg)
+    sets = [jax.jit(draw, static_argnums=(0, 4))(a, field, ctx, k, n) for a, k, n in
+            ((VISIBLE_GRASP, k_vis, cfg.num_visible), (OCCLUDED_GRASP, k_occ, cfg.num_occluded))]
+    weights = jnp.concatenate([weigh(a, field, ctx, s) for a, s in zip((VISIBLE_GRASP, OCCLUDED_GRASP), sets)])
+    want = np.asarray(normalize_log_weights(weights + scan_contact_term(wedge, out.pose[0], out.width[0], cfg) + part))
+    finite = np.isfinite(want)
+    np.testing.assert_array_equal(np.isfinite(out.log_weight[0]), finite)
+    np.testing.assert_allclose(np.asarray(out.log_weight[0])[finite], want[finite], rtol=1e-4, atol=1e-4)
+    # contact_part_weight 0 is the unlabelled scan's weights.
+    off = infer_grasps_all_parts(field, pts, ok, key, dataclasses.replace(cfg, contact_part_weight=0.0), surface=labelled)
+    np.testing.assert_allclose(np.asarray(off.log_weight), np.asarray(bare.log_weight), rtol=1e-5, atol=1e-5)
+    # One row of probabilities per part of the field, one column per sample.
+    with pytest.raises(InputError, match="part_prob must be"):
+        infer_grasps_all_parts(field, pts, ok, key, cfg, surface=wedge._replace(part_prob=jnp.ones((2, 4096))))

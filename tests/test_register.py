@@ -138,12 +138,14 @@ def test_register_recovers_the_pose_of_the_scanned_object(drill_view):
 
 def test_a_scale_range_fits_a_scan_of_other_proportions(drill_view):
     """The scan is the drill shrunk by 12 % along its length and grown by 8 % in height: a
-    rigid fit refuses it, a stretched one recovers the pose and the stretch."""
+    rigid fit explains few of the seen points and lands centimetres off, a stretched one
+    recovers the pose and the stretch."""
     scene, intr = drill_view
     stretch = (1.12, 1.0, 0.92)
-    assert not _fit(scene, intr, "drill_red", stretch).ok
-    fit = _fit(scene, intr, "drill_red", stretch, reg.RegisterConfig(scale_range=0.25))
     truth = scene.objects[0].object_to_camera
+    rigid = _fit(scene, intr, "drill_red", stretch)
+    assert rigid.inliers < 0.9 and np.linalg.norm(rigid.pose[:3, 3] - truth[:3, 3]) > 0.01
+    fit = _fit(scene, intr, "drill_red", stretch, reg.RegisterConfig(scale_range=0.25))
     assert fit.ok and fit.inliers > 0.9 and fit.violation < 0.01
     assert _angle(fit.pose, truth) < 3.0 and np.linalg.norm(fit.pose[:3, 3] - truth[:3, 3]) < 0.005
     np.testing.assert_allclose(fit.scale, stretch, atol=0.03)

@@ -48,7 +48,8 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.features import preprocess
 from vimex_jax.features.base import Featurizer
-from vimex_jax.fields import FieldConfig, ObjectField, complete_field, object_field, part_softmax, scan_parts
+from vimex_jax.fields import (FieldConfig, ObjectField, complete_field, object_field, part_softmax, scan_parts,
+                              scan_sample_parts)
 from vimex_jax.geometry import camera, voxels
 from vimex_jax.geometry.register import RegisterConfig, Registration, register, subsample
 from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps_all_parts, posed_surface
@@ -233,6 +234,9 @@ class EngineArrays(NamedTuple):
                    (excluded rows removed): only their appearance bound is known on the device.
     ws_index:      (O, W) row of ``neg_glb`` of each working-set negative.
     ws_glb:        (O, W, D) and ws_spatial (O, W, P, D) their descriptors; ws_valid (O, W).
+    shape_parts:   (O, N, M) each scan sample's part probabilities
+                   (:func:`~vimex_jax.fields.scan_sample_parts`; uniform where an object has no
+                   scan), for the grasps' contacts on a registered scan.
     """
 
     task: Any
@@ -242,6 +246,7 @@ class EngineArrays(NamedTuple):
     ws_glb: Float[Array, "O W D"]
     ws_spatial: Float[Array, "O W P D"]
     ws_valid: Bool[Array, "O W"]
+    shape_parts: Float[Array, "O N M"]
 
 
 class Recognition(NamedTuple):
@@ -636,9 +641,12 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
         # geometry do not depend on the part); an empty slot is skipped.
         surface = None
         if shapes is not None and config.shape_completion is not None:
-            model = _slice(arrays.task.shape, jnp.maximum(slots.object[slot], 0))
+            o = jnp.maximum(slots.object[slot], 0)
+            model = _slice(arrays.task.shape, o)
             fit = _slice(shapes, slot)
-            surface = posed_surface(model.points, model.normals, model.valid, fit.pose, fit.ok, fit.scale)
+            # The scan's parts ride with the fit: each finger's contact says which part it is on.
+            surface = posed_surface(model.points, model.normals, model.valid, fit.pose, fit.ok, fit.scale,
+                                    arrays.shape_parts[o])
         g = _only_where(slots.valid[slot], lambda: infer_grasps_all_parts(field, scene_pts, scene_ok, keys[slot],
                                                                           config.grasp, support, surface))
         return g._replace(log_weight=jnp.where(part_valid[slot][:, None], g.log_weight, -jnp.inf))
@@ -793,14 +801,19 @@ def build_arrays(task, config: EngineConfig, negatives=None) -> tuple[EngineArra
         mask[pick] = False
         candidate[i, start: start + len(src)] = mask
     ws_glb = neg_glb[ws_index] * ws_valid[..., None]
+    task_arrays = jax.tree.map(jnp.asarray, ta)
+    # Per object, once: the scan samples' parts (a nearest-neighbour fill over the scan).
+    shape_parts = jax.jit(jax.vmap(lambda m, d, seen, parts: scan_sample_parts(m, d, seen, parts, task_arrays.c_mean)))(
+        task_arrays.shape, task_arrays.shape_descriptors, task_arrays.shape_seen, task_arrays.parts)
     arrays = EngineArrays(
-        task=jax.tree.map(jnp.asarray, ta),
+        task=task_arrays,
         neg_glb=jnp.asarray(neg_glb, dtype),
         neg_candidate=jnp.asarray(candidate),
         ws_index=jnp.asarray(ws_index),
         ws_glb=jnp.asarray(ws_glb, dtype),
         ws_spatial=jnp.asarray(ws_spatial, dtype),
         ws_valid=jnp.asarray(ws_valid),
+        shape_parts=shape_parts,
     )
     return arrays, sources
 

@@ -300,6 +300,34 @@ def complete_field(field: ObjectField, model: ShapeModel, registration: Registra
     )
 
 
+def scan_sample_parts(
+    model: ShapeModel, descriptors: Float[Array, "S D"], seen: Bool[Array, "S"], parts: PartSet,
+    c_mean: Float[Array, ""], chunk: int = 512,
+) -> Float[Array, "N S"]:
+    """``p[A = A_n]`` of every scan sample (N, S): :func:`part_softmax` of the descriptors the
+    task's posed photos gave the ``seen`` samples; a sample no photo saw takes the
+    probabilities of the nearest seen one (the scan's parts are contiguous regions of its
+    surface). Padding and a scan with no seen sample get the softmax of their (zero)
+    descriptors."""
+    prob = part_softmax(descriptors @ parts.means.T, parts, c_mean)  # (S, N)
+    known = seen & model.valid
+    n = model.points.shape[0]
+    if n == 0:
+        return prob.T
+    pad = -n % chunk
+    blocks = jnp.pad(model.points, ((0, pad), (0, 0))).reshape(-1, chunk, 3)
+
+    sq = jnp.sum(model.points**2, axis=1)
+
+    def nearest(block):
+        d2 = jnp.sum(block**2, axis=1)[:, None] - 2.0 * block @ model.points.T + sq[None]
+        return jnp.argmin(jnp.where(known[None], d2, jnp.inf), axis=1)
+
+    source = jax.lax.map(nearest, blocks).reshape(-1)[:n]
+    filled = jnp.where((known | ~jnp.any(known))[:, None], prob, prob[source])
+    return filled.T
+
+
 def scan_parts(
     field: ObjectField,
     model: ShapeModel,

@@ -82,7 +82,12 @@ class RegisterConfig:
                       geometrically from the first to the second over the iterations.
     inlier_distance:  a scene point within this of the model counts as explained.
     free_space_tolerance: a model point this far in front of the observed depth contradicts it.
-    min_inliers, max_violation: the fit is accepted when both hold.
+    min_inliers, max_violation: the fit is accepted when both hold. A stretched scan of one
+                      instance fitted to another sticks out where the other is smaller (the
+                      red drill's barrel is 2 cm longer than the blue one's): on the grasp
+                      benchmark every fit refused at 3 % violation had 4-9 % and lay within 2°
+                      and 8 mm of the truth, so 10 % is allowed; a scan of another object or a
+                      wrong orientation sticks out far more.
     violation_weight: score = (1 - inliers) + violation_weight · violation.
     inside_points:    completing a field (:func:`inside_model` over its voxels) uses an even
                       subsample of about this many of the model's points (:func:`subsample`);
@@ -115,7 +120,7 @@ class RegisterConfig:
     inlier_distance: float = 0.003
     free_space_tolerance: float = 0.01
     min_inliers: float = 0.8
-    max_violation: float = 0.03
+    max_violation: float = 0.1
     violation_weight: float = 2.0
     inside_points: int = 2048
     scale_range: float = 0.0

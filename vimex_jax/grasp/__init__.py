@@ -19,7 +19,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from vimex_jax.errors import InputError
 from vimex_jax.fields import ObjectField
 from vimex_jax.grasp.affordance import Affordance, ParticleSet, check_field, draw, run_affordance, weigh
-from vimex_jax.grasp.contacts import ContactSurface, posed_surface, scan_contact_term
+from vimex_jax.grasp.contacts import ContactSurface, posed_surface, scan_contact_term, scan_contacts, scan_part_term
 from vimex_jax.grasp.gripper import GripperConfig, gripper_mesh, gripper_points
 from vimex_jax.grasp.occluded import OCCLUDED_GRASP, occluded_geometry, occluded_part_score
 from vimex_jax.grasp.particles import (
@@ -56,6 +56,7 @@ __all__ = [
     "posed_surface",
     "run_affordance",
     "scan_contact_term",
+    "scan_part_term",
 ]
 
 
@@ -84,7 +85,9 @@ def infer_grasps(
                   hides it.
     surface:      optional registered scan of the object (:func:`posed_surface`); every
                   particle's two contacts on it are weighed against the friction cone
-                  (:func:`~vimex_jax.grasp.contacts.scan_contact_term`).
+                  (:func:`~vimex_jax.grasp.contacts.scan_contact_term`) and, when the scan
+                  carries part probabilities, for touching the part
+                  (:func:`~vimex_jax.grasp.contacts.scan_part_term`).
 
     Returns ``config.num_visible`` visible then ``config.num_occluded`` occluded particles, each
     routine's refined ``config.refine_rounds`` times (:func:`~vimex_jax.grasp.particles.refine`). A
@@ -125,6 +128,12 @@ def _checked_scene(field, scene_points, scene_valid, config, support_plane, surf
                 "surface points and normals must be (M, 3) and valid (M,), got "
                 f"{jnp.shape(surface.points)}, {jnp.shape(surface.normals)}, {jnp.shape(surface.valid)}"
             )
+        n_parts = field.part_prob.shape[0]
+        if surface.part_prob is not None and jnp.shape(surface.part_prob) != (n_parts, *m):
+            raise InputError(
+                f"surface part_prob must be (parts, M) = ({n_parts}, {m[0]}): one row per part of the field, "
+                f"got shape {jnp.shape(surface.part_prob)}"
+            )
     return SceneCollision(points, valid, support_plane, surface)
 
 
@@ -153,12 +162,28 @@ def infer_grasps_all_parts(
     return _infer_all_parts(field, scene, key, config)
 
 
-def _weigh(aff: Affordance, field: ObjectField, context: GraspContext, samples: GraspSample):
-    """``weigh`` plus, when the scene carries a registered scan, both contacts' friction cones."""
+def _weigh_geometry(aff: Affordance, field: ObjectField, context: GraspContext, samples: GraspSample):
+    """``weigh`` plus, when the scene carries a registered scan, both contacts' friction cones;
+    and the contacts on the scan (None without one), for :func:`_scan_part`."""
     logw = weigh(aff, field, context, samples)
     if context.scene.surface is None:
-        return logw
-    return logw + scan_contact_term(context.scene.surface, samples.pose, samples.width, context.config)
+        return logw, None
+    contacts = scan_contacts(context.scene.surface, samples.pose, samples.width, context.config)
+    return logw + contacts.term, contacts
+
+
+def _scan_part(context: GraspContext, contacts, part):
+    """The scan contacts' part term (:func:`scan_part_term`; 0 without a scan)."""
+    if contacts is None:
+        return 0.0
+    return scan_part_term(context.scene.surface, contacts, part, context.config)
+
+
+def _weigh(aff: Affordance, field: ObjectField, context: GraspContext, samples: GraspSample):
+    """``weigh`` plus, when the scene carries a registered scan, both contacts' friction cones
+    and whether they touch ``context.part``."""
+    logw, contacts = _weigh_geometry(aff, field, context, samples)
+    return logw + _scan_part(context, contacts, context.part)
 
 
 @jax.jit
@@ -178,9 +203,10 @@ def _infer_all_parts(field, scene, key, config):
     ):
         if n:
             samples = draw(aff, field, context, k, n)
-            geo = _weigh(Affordance(aff.sample, geometry, aff.name), field, context, samples)
+            geo, contacts = _weigh_geometry(Affordance(aff.sample, geometry, aff.name), field, context, samples)
             per_part = jax.vmap(
-                lambda a, score=score, samples=samples: jax.vmap(lambda p: score(field, sums, a, p, config))(samples)
+                lambda a, score=score, samples=samples, contacts=contacts: jax.vmap(
+                    lambda p: score(field, sums, a, p, config))(samples) + _scan_part(context, contacts, a)
             )(parts)
             sets[routine] = (samples, geo[None] + per_part)
     return jax.vmap(lambda a: mix({r: (smp, w[a]) for r, (smp, w) in sets.items()}, a, config.top_k))(parts)

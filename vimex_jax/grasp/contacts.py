@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from vimex_jax.geometry.register import ShapeModel, place
 from vimex_jax.grasp.gripper import GripperConfig
@@ -37,24 +37,30 @@ _BLOCK = 64  # grasps per step of scan_contact_term
 class ContactSurface(NamedTuple):
     """Surface samples of the registered object, camera frame.
 
-    points:  (M, 3) metres.
-    normals: (M, 3) outward unit normals.
-    valid:   (M,) False for padding; all False when there is no registered surface (the term is
-             then 0 for every grasp).
+    points:    (M, 3) metres.
+    normals:   (M, 3) outward unit normals.
+    valid:     (M,) False for padding; all False when there is no registered surface (the terms
+               are then 0 for every grasp).
+    part_prob: optional (N, M) ``p[A = A_n]`` of each sample: the parts the task's photos gave
+               the scan (``TaskDescription.set_shape``), which move with the fit to an instance
+               painted otherwise. With them each finger's contact says which part it touches
+               (:func:`scan_part_term`); None: no part term.
     """
 
     points: Float[Array, "M 3"]
     normals: Float[Array, "M 3"]
     valid: Bool[Array, "M"]
+    part_prob: Float[Array, "N M"] | None = None
 
 
-def posed_surface(points, normals, valid, pose, ok, scale=None) -> ContactSurface:
+def posed_surface(points, normals, valid, pose, ok, scale=None, part_prob=None) -> ContactSurface:
     """The model-frame samples ``points``/``normals`` placed by a registration
     (:func:`~vimex_jax.geometry.register.place`: stretched by ``scale`` along the model's axes
     when given, then moved by the 4×4 ``pose``, model → camera); ``ok`` False (a refused
-    registration) leaves no valid sample."""
+    registration) leaves no valid sample. ``part_prob`` (N, M), optional: the samples' part
+    probabilities (:class:`ContactSurface`)."""
     placed, turned = place(ShapeModel(points, normals, jnp.zeros(points.shape[:1]), valid), pose, scale)
-    return ContactSurface(placed, turned, valid & ok)
+    return ContactSurface(placed, turned, valid & ok, part_prob)
 
 
 def pad_contacts(
@@ -68,12 +74,13 @@ def pad_contacts(
     ``width``): ``found`` (2,) whether the pad's sweep meets a sample, and ``cos`` (2,) the cosine
     between the finger's closing direction and the inward normal at its contact (-1 where none).
     Finger 0 is the -x finger (closing along +x), finger 1 the +x finger."""
-    found, cos = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth)
+    found, cos, _ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth)
     return found[0], cos[0]
 
 
 def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
-    """:func:`pad_contacts` of B grasps: found, cos (B, 2)."""
+    """:func:`pad_contacts` of B grasps: found, cos (B, 2), and the index of each finger's
+    contact sample (B, 2; 0 where none)."""
     m = surface.points.shape[0]
     # Every grasp's gripper-frame sample coordinates and normal component along its closing
     # axis, as one (M, 7) @ (7, 4B) product: [p, 1, n] against [Rᵀ, -Rᵀt, 0] and [0, 0, x̂].
@@ -90,7 +97,7 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
         & (lz >= gripper.tip_extent - gripper.finger_length)
         & (lz <= gripper.tip_extent)
     )
-    found, cos = [], []
+    found, cos, index = [], [], []
     for sign in (-1.0, 1.0):
         # Travel of the finger at x = sign·width/2 to each sample, towards the other finger.
         travel = 0.5 * widths[:, None] - sign * lx
@@ -99,9 +106,55 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
         patch = reach & (travel <= first[:, None] + depth)
         # Inward normal -n against the closing direction -sign·x̂: cos = sign · n_x.
         hit = jnp.isfinite(first)
+        facing = jnp.where(patch, sign * n_x, -2.0)
         found.append(hit)
-        cos.append(jnp.where(hit, jnp.max(jnp.where(patch, sign * n_x, -1.0), axis=1), -1.0))
-    return jnp.stack(found, 1), jnp.stack(cos, 1)
+        cos.append(jnp.where(hit, jnp.max(facing, axis=1), -1.0))
+        index.append(jnp.where(hit, jnp.argmax(facing, axis=1), 0))
+    return jnp.stack(found, 1), jnp.stack(cos, 1), jnp.stack(index, 1)
+
+
+class ScanContacts(NamedTuple):
+    """Both fingers' contacts of P grasps on a :class:`ContactSurface` (:func:`scan_contacts`).
+
+    term:  (P,) the friction-cone log-weight term (:func:`scan_contact_term`).
+    index: (P, 2) each finger's contact sample (0 where it meets nothing).
+    found: (P, 2) whether the finger meets the surface at all.
+    """
+
+    term: Float[Array, "P"]
+    index: Int[Array, "P 2"]
+    found: Bool[Array, "P 2"]
+
+
+def scan_contacts(
+    surface: ContactSurface, poses: Float[Array, "P 4 4"], widths: Float[Array, "P"], config: GraspConfig
+) -> ScanContacts:
+    """The contacts of P grasps on ``surface`` and their friction-cone term, in one sweep
+    (:func:`scan_contact_term`); no contact and a zero term for every grasp when ``surface`` has
+    no valid sample."""
+    n = poses.shape[0]
+
+    def sweep():
+        blocks = -(-n // _BLOCK)
+        pad = blocks * _BLOCK - n
+        poses_b = jnp.concatenate([poses, jnp.broadcast_to(jnp.eye(4, dtype=poses.dtype), (pad, 4, 4))])
+        widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
+        # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
+        found, cos, index = jax.lax.map(
+            lambda a: _block_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth,
+                                      config.scan_pad_margin),
+            (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
+        )  # a finger that meets nothing has cos = -1, the worst angle
+        found, cos, index = (a.reshape(-1, 2)[:n] for a in (found, cos, index))
+        limit = jnp.cos(jnp.maximum(jnp.arctan(config.friction) - config.scan_cone_margin, 0.0))
+        term = -config.scan_contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
+        return ScanContacts(term, index, found)
+
+    def none():
+        return ScanContacts(jnp.zeros((n,), poses.dtype), jnp.zeros((n, 2), jnp.int32), jnp.zeros((n, 2), bool))
+
+    # A refused registration (no valid sample) skips the work (under vmap both sides run).
+    return jax.lax.cond(jnp.any(surface.valid), sweep, none)
 
 
 def scan_contact_term(
@@ -111,22 +164,31 @@ def scan_contact_term(
     with w = ``config.scan_contact_weight``, μ = ``config.friction`` and m =
     ``config.scan_cone_margin``, each pad widened by ``config.scan_pad_margin``; 0 for every grasp
     when ``surface`` has no valid sample."""
-    n = poses.shape[0]
+    return scan_contacts(surface, poses, widths, config).term
 
-    def term():
-        blocks = -(-n // _BLOCK)
-        pad = blocks * _BLOCK - n
-        poses_b = jnp.concatenate([poses, jnp.broadcast_to(jnp.eye(4, dtype=poses.dtype), (pad, 4, 4))])
-        widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
-        # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
-        _, cos = jax.lax.map(
-            lambda a: _block_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth,
-                                      config.scan_pad_margin),
-            (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
-        )  # a finger that meets nothing has cos = -1, the worst angle
-        cos = cos.reshape(-1, 2)[:n]
-        limit = jnp.cos(jnp.maximum(jnp.arctan(config.friction) - config.scan_cone_margin, 0.0))
-        return -config.scan_contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
 
-    # A refused registration (no valid sample) skips the work (under vmap both sides run).
-    return jax.lax.cond(jnp.any(surface.valid), term, lambda: jnp.zeros((n,), poses.dtype))
+def scan_part_term(
+    surface: ContactSurface, contacts: ScanContacts, part: Int[Array, ""], config: GraspConfig
+) -> Float[Array, "P"]:
+    """Log-weight term per grasp: whether both fingers touch ``part`` on the scan,
+    ``w/2 Σ_fingers clip((log p_f − log p_hi) / (log p_hi − log p_lo), −1, 0)`` with ``p_f`` the
+    part's probability at finger f's contact sample, ``p_hi`` / ``p_lo`` the largest / smallest
+    over the valid samples and w = ``config.contact_part_weight``; a finger that meets nothing
+    counts as the worst sample. 0 for every grasp when the surface has no valid sample, no part
+    probabilities, or no spread in them (no evidence), as the field's part mass term
+    (:func:`~vimex_jax.grasp.visible.part_term`) is normalised.
+
+    The field's part mass is read on the seen surface near the fingertip centre; a top-down grasp
+    can have that centre at one part while its fingers close on another. The contacts on the
+    scan say where the pads actually press."""
+    n = contacts.term.shape[0]
+    if surface.part_prob is None:
+        return jnp.zeros((n,), contacts.term.dtype)
+    floor = 1e-6
+    log_p = jnp.log(jnp.maximum(surface.part_prob[part], floor))
+    hi = jnp.max(jnp.where(surface.valid, log_p, jnp.log(floor)))
+    lo = jnp.min(jnp.where(surface.valid, log_p, 0.0))
+    spread = hi - lo
+    scaled = jnp.where(contacts.found, (log_p[contacts.index] - hi) / jnp.maximum(spread, 1e-6), -1.0)
+    term = 0.5 * config.contact_part_weight * jnp.sum(jnp.clip(scaled, -1.0, 0.0), axis=1)
+    return jnp.where(jnp.any(surface.valid) & (spread > 1e-6), term, 0.0)

@@ -48,6 +48,7 @@ _TRACED = (
     "scan_contact_depth",
     "scan_pad_margin",
     "scan_cone_margin",
+    "contact_part_weight",
 )
 _STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds")
 
@@ -137,6 +138,11 @@ class GraspConfig:
                          scan_cone_margin`` of the inward normal. A registration is good to a
                          few degrees, and a grasp planned at the cone's edge slips when the fit
                          is off by one.
+      contact_part_weight: both routines, when the registered scan carries part probabilities
+                         (``ContactSurface.part_prob``): scale of the term that asks both
+                         fingers' contacts on the scan to lie on the target part
+                         (:func:`~vimex_jax.grasp.contacts.scan_part_term`; 3, as
+                         ``mass_weight``; 0 turns it off).
     """
 
     num_particles: int = 1024
@@ -167,6 +173,7 @@ class GraspConfig:
     scan_contact_depth: float = 0.0005
     scan_pad_margin: float = 0.0015
     scan_cone_margin: float = 0.035
+    contact_part_weight: float = 3.0
 
     def __post_init__(self):
         if int(self.num_particles) != self.num_particles or self.num_particles < 1:
