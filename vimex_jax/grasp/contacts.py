@@ -16,6 +16,12 @@ when both contacts are inside their cones and falls linearly with how far they a
 like the visible routine's alignment term (a finger that meets nothing counts as the worst
 angle). The terms are soft: a registration is accurate to a few millimetres and degrees, not to
 the sample spacing.
+
+When the scan's samples carry part probabilities (``ContactSurface.part_prob``), the contact
+samples also say which part each pad presses on: :func:`scan_contacts` returns them with the
+cone term, and :func:`scan_part_term` weighs them for a part. The parts move with the fit, so
+an instance painted otherwise than the annotated one still has its parts where the scan has
+them.
 """
 
 from __future__ import annotations
