@@ -48,8 +48,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.features import preprocess
 from vimex_jax.features.base import Featurizer
-from vimex_jax.fields import (FieldConfig, ObjectField, complete_field, object_field, part_softmax, scan_parts,
-                              scan_sample_parts)
+from vimex_jax.fields import FieldConfig, ObjectField, complete_field, object_field, scan_parts, scan_sample_parts
 from vimex_jax.geometry import camera, voxels
 from vimex_jax.geometry.register import RegisterConfig, Registration, register, subsample
 from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps_all_parts, posed_surface
@@ -236,7 +235,8 @@ class EngineArrays(NamedTuple):
     ws_glb:        (O, W, D) and ws_spatial (O, W, P, D) their descriptors; ws_valid (O, W).
     shape_parts:   (O, N, M) each scan sample's part probabilities
                    (:func:`~vimex_jax.fields.scan_sample_parts`; uniform where an object has no
-                   scan), for the grasps' contacts on a registered scan.
+                   scan), for the field's parts from a registered scan and the grasps' contacts
+                   on it.
     """
 
     task: Any
@@ -607,9 +607,7 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, po
         inside = subsample(model, config.shape_completion.inside_points)
         field = complete_field(_slice(fields, slot), inside, fit)
         if config.scan_part_weight > 0:  # the scan's parts, where its samples carry descriptors
-            parts = _slice(t.parts, o)
-            sample_prob = part_softmax(t.shape_descriptors[o] @ parts.means.T, parts, t.c_mean)
-            field = scan_parts(field, model, sample_prob, t.shape_seen[o], fit, config.scan_part_radius,
+            field = scan_parts(field, model, arrays.shape_parts[o].T, t.shape_seen[o], fit, config.scan_part_radius,
                                config.scan_part_weight)
         return field, fit
 

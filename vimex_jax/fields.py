@@ -316,7 +316,6 @@ def scan_sample_parts(
         return prob.T
     pad = -n % chunk
     blocks = jnp.pad(model.points, ((0, pad), (0, 0))).reshape(-1, chunk, 3)
-
     sq = jnp.sum(model.points**2, axis=1)
 
     def nearest(block):

@@ -37,7 +37,7 @@ from vimex_jax.grasp.gripper import GripperConfig
 from vimex_jax.grasp.particles import GraspConfig
 
 
-_BLOCK = 64  # grasps per step of scan_contact_term
+_BLOCK = 64  # grasps per step of scan_contacts
 
 
 class ContactSurface(NamedTuple):
