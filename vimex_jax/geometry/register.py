@@ -85,9 +85,9 @@ class RegisterConfig:
     min_inliers, max_violation: the fit is accepted when both hold. A stretched scan of one
                       instance fitted to another sticks out where the other is smaller (the
                       red drill's barrel is 2 cm longer than the blue one's): on the grasp
-                      benchmark every fit refused at 3 % violation had 4-9 % and lay within 2°
-                      and 8 mm of the truth, so 10 % is allowed; a scan of another object or a
-                      wrong orientation sticks out far more.
+                      benchmark (key 0) the fits refused at 3 % violation all lay within 2.5°
+                      and 8 mm of the truth, four of five at 4-9 %, so 10 % is allowed; a scan
+                      of another object or a wrong orientation sticks out far more.
     violation_weight: score = (1 - inliers) + violation_weight · violation.
     inside_points:    completing a field (:func:`inside_model` over its voxels) uses an even
                       subsample of about this many of the model's points (:func:`subsample`);
