@@ -35,6 +35,7 @@ from jaxtyping import Array, Bool, Float, Int
 from vimex_jax.geometry.register import ShapeModel, place
 from vimex_jax.grasp.gripper import GripperConfig
 from vimex_jax.grasp.particles import GraspConfig
+from vimex_jax.grasp.visible import log_spread
 
 
 _BLOCK = 64  # grasps per step of scan_contacts
@@ -190,11 +191,8 @@ def scan_part_term(
     n = contacts.term.shape[0]
     if surface.part_prob is None:
         return jnp.zeros((n,), contacts.term.dtype)
-    floor = 1e-6
-    log_p = jnp.log(jnp.maximum(surface.part_prob[part], floor))
-    hi = jnp.max(jnp.where(surface.valid, log_p, jnp.log(floor)))
-    lo = jnp.min(jnp.where(surface.valid, log_p, 0.0))
-    spread = hi - lo
+    # No valid sample (a refused fit) gives a negative spread: no evidence, as a flat scan.
+    log_p, hi, spread = log_spread(surface.part_prob[part], surface.valid)
     scaled = jnp.where(contacts.found, (log_p[contacts.index] - hi) / jnp.maximum(spread, 1e-6), -1.0)
     term = 0.5 * config.contact_part_weight * jnp.sum(jnp.clip(scaled, -1.0, 0.0), axis=1)
-    return jnp.where(jnp.any(surface.valid) & (spread > 1e-6), term, 0.0)
+    return jnp.where(spread > 1e-6, term, 0.0)

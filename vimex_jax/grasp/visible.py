@@ -63,7 +63,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from vimex_jax.fields import ObjectField
 from vimex_jax.geometry import se3, voxels
@@ -162,6 +162,16 @@ def surface_part_share(
     return jnp.where(count > 0.5, total / jnp.maximum(count, 1.0), volume_mean)
 
 
+def log_spread(prob: Array, where: Bool[Array, "..."]) -> tuple[Array, Float[Array, ""], Float[Array, ""]]:
+    """``log p`` (floored at ``_PROB_FLOOR``), and over the ``where`` entries its largest value
+    ``log p_hi`` and its spread ``log p_hi − log p_lo`` (negative when none is selected): the
+    normalisation of the part terms (:func:`part_term`, ``contacts.scan_part_term``)."""
+    log_p = jnp.log(jnp.maximum(prob, _PROB_FLOOR))
+    hi = jnp.max(jnp.where(where, log_p, jnp.log(_PROB_FLOOR)))
+    lo = jnp.min(jnp.where(where, log_p, 0.0))
+    return log_p, hi, hi - lo
+
+
 def part_term(
     field: ObjectField, sums: SurfaceSums, part: Int[Array, ""], center: Float[Array, "3"], half_extent, weight
 ) -> Float[Array, ""]:
@@ -175,11 +185,7 @@ def part_term(
     best surface patch, ``-weight`` on the worst. A field whose surface voxels all agree has no
     part evidence and the term is 0 everywhere.
     """
-    surface = field.state == voxels.SURFACE
-    log_p = jnp.log(jnp.maximum(field.part_prob[part], _PROB_FLOOR))
-    hi = jnp.max(jnp.where(surface, log_p, jnp.log(_PROB_FLOOR)))
-    lo = jnp.min(jnp.where(surface, log_p, 0.0))
-    spread = hi - lo
+    _, hi, spread = log_spread(field.part_prob[part], field.state == voxels.SURFACE)
     share = surface_part_share(field, sums, part, center, half_extent)
     scaled = (jnp.log(jnp.maximum(share, _PROB_FLOOR)) - hi) / jnp.maximum(spread, 1e-6)
     return weight * jnp.where(spread > 1e-6, jnp.clip(scaled, -1.0, 0.0), 0.0)
