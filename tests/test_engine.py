@@ -17,8 +17,8 @@ from vimex_jax.geometry import voxels
 from vimex_jax.geometry.register import RegisterConfig, inside_model
 from vimex_jax.geometry.voxels import VoxelConfig
 from vimex_jax.grasp import GraspConfig
-from vimex_jax.fields import PartSet, part_softmax
-from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories, shape_model, vertex_descriptors
+from vimex_jax.fields import PartSet, part_softmax, scan_metadata
+from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories, shape_metadata, shape_model, vertex_descriptors
 from vimex_jax.recognition import stats as nstats
 from vimex_jax.recognition.distance import SinkhornConfig
 from vimex_jax.recognition.source import ArraySource
@@ -70,7 +70,7 @@ def _build_task(f):
         task.set_memory(name, pool_memories([memory_from_mesh((obj.vertices, obj.triangles), posed)], capacity=512))
         if name == SCANNED:
             scan = shape_model((obj.vertices, obj.triangles), 1024)
-            task.set_shape(name, scan, vertex_descriptors(scan.points, posed))
+            task.set_shape(name, scan, vertex_descriptors(scan.points, posed), shape_metadata((obj.vertices, obj.triangles), scan))
         others = [n for n in desc if n != name]
         negatives[name] = ArraySource(np.concatenate([desc[n][0] for n in others]),
                                       np.concatenate([flat(desc[n][1]) for n in others]), name=f"negatives of {name}")
@@ -153,6 +153,19 @@ def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_
 
     moved = np.abs(np.stack(list(mug.part_prob.values()))[:, hidden] - prior(SCANNED)[:, None]).max(0) > 1e-3
     assert moved.mean() > 0.3
+    # The seen surface reads its antipodal distances off the fitted scan (fields.scan_metadata,
+    # weight 1): reading them again at the same fit changes nothing, and most surface voxels had
+    # samples in reach (those change under another fit).
+    meta = jnp.asarray(engine.task.objects[SCANNED].shape_metadata)
+    fit = jax.tree.map(jnp.asarray, mug.shape)
+    field = jax.tree.map(jnp.asarray, mug.field)
+    again = np.asarray(scan_metadata(field, scan, meta, fit, engine.config.scan_part_radius).metadata)
+    np.testing.assert_allclose(again, mug.metadata, atol=1e-6)
+    surface = state == voxels.SURFACE
+    doubled = np.asarray(scan_metadata(field, scan, 2.0 * meta, fit, engine.config.scan_part_radius).metadata)[..., 0]
+    reads = surface & (np.abs(doubled - mug.metadata[..., 0]) > 1e-6)
+    assert surface.sum() > 20 and reads.sum() > 0.5 * surface.sum()
+    np.testing.assert_allclose(doubled[reads], 2.0 * mug.metadata[reads, 0], rtol=1e-5)
     for det in result:
         if det.object != SCANNED:
             assert not det.shape.ok and not bool(det.field.completed)

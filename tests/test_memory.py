@@ -305,3 +305,33 @@ def test_facing_the_object_finds_the_cups_inner_wall():
 
     params = inspect.signature(memory.facing_the_object).parameters
     assert (params["start"].default, params["reach"].default) == (visible._CAVITY_START, visible._CAVITY_REACH)
+
+
+def test_shape_metadata_measures_the_scans_samples_as_the_records_are():
+    """The cup's scan (memory.shape_model): each sample's row is what antipodal_distances and
+    antipodal_metadata give the same surface points, with the same options: across the hollow
+    (7.2 cm) on the outer wall with max_width, the wall (5 mm) without; an open sheet's rays
+    escape and get zero rows."""
+    cup = _cup()
+    scan = memory.shape_model(cup, 2000, seed=3)
+    s = memory.sample_surface(cup, 2000, seed=3)  # the scan's own samples, with their faces
+    np.testing.assert_allclose(scan.points, s.points, atol=1e-7)
+    dist, esc = memory.antipodal_distances(cup, max_width=0.08, samples=s)
+    want = memory.antipodal_metadata(dist, memory.ANTIPODAL_EDGES, memory.facing_the_object(cup, s))
+    got = memory.shape_metadata(cup, scan, max_width=0.08, modes=memory.ANTIPODAL_EDGES)
+    assert got.shape == (2000, 1 + 4 * len(memory.ANTIPODAL_EDGES)) and got.dtype == np.float32 and not esc.any()
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    r = np.linalg.norm(s.points[:, :2], axis=1)
+    outer = (np.abs(s.normals[:, 2]) < 1e-6) & (np.abs(r - 0.036) < 2e-3) & (s.points[:, 2] > 0.02) & (s.points[:, 2] < 0.08)
+    outer &= np.einsum("ij,ij->i", s.normals[:, :2], s.points[:, :2]) > 0
+    assert outer.sum() > 30
+    np.testing.assert_allclose(got[outer, 0], 0.072, atol=1.5e-3)
+    plain = memory.shape_metadata(cup, scan)  # no options: the first hit, one column
+    assert plain.shape == (2000, 1)
+    np.testing.assert_allclose(plain[outer, 0], 0.005, atol=6e-4)
+    sheet = o3d.geometry.TriangleMesh.create_box(0.05, 0.05, 0.001)
+    sheet.triangles = o3d.utility.Vector3iVector(np.asarray(sheet.triangles)[:2])  # one face of the box: open
+    flat = memory.shape_metadata(sheet, memory.shape_model(sheet, 50))
+    assert np.all(flat == 0.0)
+    with pytest.raises(InputError, match="shape points and normals"):
+        memory.shape_metadata(cup, scan._replace(normals=scan.normals[:, :2]))

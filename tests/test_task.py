@@ -76,7 +76,7 @@ def assert_same(a: TaskDescription, b: TaskDescription):
         assert (oa.shape is None) == (ob.shape is None)
         if oa.shape is not None:
             chex.assert_trees_all_equal(oa.shape, ob.shape)
-        for f in ("shape_descriptors", "shape_seen"):
+        for f in ("shape_descriptors", "shape_seen", "shape_metadata"):
             assert (getattr(oa, f) is None) == (getattr(ob, f) is None)
             if getattr(oa, f) is not None:
                 np.testing.assert_array_equal(getattr(oa, f), getattr(ob, f))
@@ -189,7 +189,8 @@ def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
     # one saved before their descriptors were kept loads the scan alone.
     t.save(tmp_path / "cup.task")
     manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
-    assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True} and manifest["objects"][1]["shape"] is None
+    assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True, "metadata": False}
+    assert manifest["objects"][1]["shape"] is None
     del manifest["objects"][0]["shape"]["descriptors"]
     (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
     older = TaskDescription.load(tmp_path / "cup.task").objects["cup"]
@@ -200,6 +201,45 @@ def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
     assert TaskDescription.load(tmp_path / "cup.task").objects["cup"].shape is None
     t.set_shape("cup", None)
     assert t.objects["cup"].shape is None and t.objects["cup"].shape_descriptors is None
+
+
+def test_a_scans_own_metadata_is_checked_padded_and_saved(tmp_path):
+    t = build()
+    cup = t.objects["cup"]
+    meta = np.array([[0.03], [0.0], [0.05], [0.01], [0.02]], np.float32)  # sample 1 has no distance
+    t.set_shape("cup", cup.shape, cup.shape_descriptors, meta)
+    a = t.arrays(TaskCapacity(shape=8))
+    assert a.shape_metadata.shape == (2, 8, 1)
+    np.testing.assert_array_equal(a.shape_metadata[0, :5], meta)
+    assert not a.shape_metadata[0, 5:].any() and not a.shape_metadata[1].any()  # padding; the pan has no scan
+    assert "4 with metadata" in t.summary()
+    t.save(tmp_path / "cup.task")
+    back = TaskDescription.load(tmp_path / "cup.task")
+    assert_same(t, back)
+    np.testing.assert_array_equal(back.objects["cup"].shape_metadata, meta)
+    for bad, match in (
+        (meta[:4], r"\(5, R\) expected"),
+        (meta[:, 0], r"\(5, R\) expected"),
+        (np.full_like(meta, np.nan), "finite"),
+        (-meta, ">= 0"),
+        ("rows", "float array"),
+    ):
+        with pytest.raises(InputError, match=match):
+            t.set_shape("cup", cup.shape, cup.shape_descriptors, bad)
+    np.testing.assert_array_equal(t.objects["cup"].shape_metadata, meta)  # a refused call changes nothing
+    # Rows of another width than the memory's records cannot share the engine's metadata axis.
+    t.set_shape("cup", cup.shape, None, np.zeros((5, 3), np.float32))
+    with pytest.raises(InputError, match="scan's metadata has 3 value"):
+        t.arrays()
+    t.set_shape("cup", cup.shape)  # a new scan without metadata drops the old rows
+    assert t.objects["cup"].shape_metadata is None and not t.arrays().shape_metadata.any()
+    # A task saved before the scan's metadata was kept loads without it.
+    manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
+    assert manifest["objects"][0]["shape"]["metadata"] is True
+    del manifest["objects"][0]["shape"]["metadata"]
+    (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
+    older = TaskDescription.load(tmp_path / "cup.task").objects["cup"]
+    assert older.shape is not None and older.shape_descriptors is not None and older.shape_metadata is None
 
 
 def test_capacity_fixes_shapes_and_the_engine_does_not_retrace():

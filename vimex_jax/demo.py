@@ -214,15 +214,23 @@ def _posed_views(views, mi, spatial, transforms):
     ]
 
 
+def _antipodal_options(mi) -> dict:
+    """How the demo measures antipodal distances on an instance's mesh (``mi``, its
+    ``sim.memory_input``), for its memory records and its scan's samples alike: across hollows
+    within the gripper's opening, stopping at another part, as distance modes."""
+    from vimex_jax import memory
+    from vimex_jax.grasp.gripper import GripperConfig
+
+    return dict(max_width=GripperConfig().max_opening, triangle_parts=mi.triangle_parts, modes=memory.ANTIPODAL_EDGES)
+
+
 def _memory_records(featurizer, posed, mi, capacity: int):
     """Memory records of the instance seen in the ``posed`` views (A.3.1; ``mi`` its
     ``sim.memory_input``), compacted to ``capacity``."""
     from vimex_jax import memory
-    from vimex_jax.grasp.gripper import GripperConfig
 
     mem = memory.memory_from_mesh((mi.vertices, mi.triangles), posed, featurizer.patch_size, featurizer.stride,
-                                  max_width=GripperConfig().max_opening, triangle_parts=mi.triangle_parts,
-                                  samples=4 * capacity, modes=memory.ANTIPODAL_EDGES)
+                                  samples=4 * capacity, **_antipodal_options(mi))
     valid = np.flatnonzero(np.asarray(mem.valid))
     if len(valid) > capacity:  # keep an even spread of the records
         keep = np.zeros(len(mem.valid), bool)
@@ -247,7 +255,7 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
     (one unit per instance and per negative instance).
     """
     from vimex_jax import scribbles, visualize
-    from vimex_jax.memory import shape_model, vertex_descriptors
+    from vimex_jax.memory import shape_metadata, shape_model, vertex_descriptors
     from vimex_jax.sim import exemplar_views, memory_input, scribbles_from_parts
     from vimex_jax.task import TaskDescription
 
@@ -285,7 +293,8 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
         posed = _posed_views(views, scan, spatial, tr)
         task.set_memory(name, _memory_records(featurizer, posed, scan, max_memory))
         surface = shape_model((scan.vertices, scan.triangles))
-        task.set_shape(name, surface, vertex_descriptors(surface.points, posed, featurizer.patch_size, featurizer.stride))
+        task.set_shape(name, surface, vertex_descriptors(surface.points, posed, featurizer.patch_size, featurizer.stride),
+                       shape_metadata((scan.vertices, scan.triangles), surface, **_antipodal_options(scan)))
         views_of[name] = views
         thumbs[name] = {n: visualize.thumbnail(v.rgb, v.mask(0)) for n, v in zip(image_names, views)}
         if progress:

@@ -48,7 +48,15 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.features import preprocess
 from vimex_jax.features.base import Featurizer
-from vimex_jax.fields import FieldConfig, ObjectField, complete_field, object_field, scan_parts, scan_sample_parts
+from vimex_jax.fields import (
+    FieldConfig,
+    ObjectField,
+    complete_field,
+    object_field,
+    scan_metadata,
+    scan_parts,
+    scan_sample_parts,
+)
 from vimex_jax.geometry import camera, voxels
 from vimex_jax.geometry.register import RegisterConfig, Registration, register, subsample
 from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps_all_parts, posed_surface
@@ -117,7 +125,14 @@ class EngineConfig:
                      where the task gives the scan's samples descriptors (``set_shape``), each
                      voxel's part probabilities are multiplied by the scan's near it, raised to
                      this power; 0 leaves the fields to the view alone.
-    scan_part_radius: metres; the reach of a voxel's reading on the scan (a cube).
+    scan_metadata_weight: where the task gives the scan's samples their own metadata
+                     (``set_shape(..., metadata=memory.shape_metadata(...))``), each surface
+                     voxel of a fitted detection takes this share of its metadata from the
+                     posed scan near it (``fields.scan_metadata``): 1 (the default) reads the
+                     antipodal distances off the scanned instance alone, 0 keeps the
+                     descriptor matches' expectation (section 5.3).
+    scan_part_radius: metres; the reach of a voxel's reading on the scan (a cube), for its
+                     parts and its metadata.
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
     collision_stride: pixel stride of the point image they are drawn from;
     collision_reach: metres around the object's box beyond which scene points are ignored.
@@ -155,6 +170,7 @@ class EngineConfig:
     max_shape: int = 8192
     shape_completion: RegisterConfig | None = None
     scan_part_weight: float = 1.0
+    scan_metadata_weight: float = 1.0
     scan_part_radius: float = 0.005
     collision_points: int = 256
     collision_stride: int = 4
@@ -185,6 +201,8 @@ class EngineConfig:
             raise InputError(f"EngineConfig.metadata_scale must be > 0, got {self.metadata_scale}")
         if not self.scan_part_weight >= 0:
             raise InputError(f"EngineConfig.scan_part_weight must be >= 0, got {self.scan_part_weight}")
+        if not 0 <= self.scan_metadata_weight <= 1:
+            raise InputError(f"EngineConfig.scan_metadata_weight must be in [0, 1], got {self.scan_metadata_weight}")
         if not self.scan_part_radius > 0:
             raise InputError(f"EngineConfig.scan_part_radius must be > 0 metres, got {self.scan_part_radius}")
         if not self.slack >= 0:
@@ -609,6 +627,9 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, po
         if config.scan_part_weight > 0:  # the scan's parts, where its samples carry descriptors
             field = scan_parts(field, model, arrays.shape_parts[o].T, t.shape_seen[o], fit, config.scan_part_radius,
                                config.scan_part_weight)
+        if config.scan_metadata_weight > 0:  # the scan's own antipodal distances, where it carries them
+            field = scan_metadata(field, model, t.shape_metadata[o], fit, config.scan_part_radius,
+                                  config.scan_metadata_weight)
         return field, fit
 
     # Empty slots and objects without a scan skip the search (their fit is the identity, not ok).

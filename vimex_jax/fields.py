@@ -355,21 +355,10 @@ def scan_parts(
     descriptors match the parts' means badly, while the fitted scan still says which part is
     where.
     """
-    shape = field.state.shape
     n_vox = field.state.size
-    grid = field.grid
     placed, _ = register.place(model, registration.pose, registration.scale)
-    idx = jnp.floor((placed - grid.origin) / grid.voxel_size).astype(jnp.int32)
-    dims = jnp.asarray(shape)
-    counted = (seen & model.valid & jnp.all((idx >= 0) & (idx < dims), axis=1)).astype(jnp.float32)
-    flat = jnp.ravel_multi_index(tuple(jnp.clip(idx, 0, dims - 1).T), shape, mode="clip")
     outcomes = jnp.concatenate([sample_prob, 1.0 - jnp.sum(sample_prob, axis=1, keepdims=True)], axis=1)
-    mass = jnp.zeros((n_vox, outcomes.shape[1])).at[flat].add(outcomes * counted[:, None])
-    mass_sat = jax.vmap(voxels.summed_area_table)(jnp.moveaxis(mass, -1, 0).reshape(-1, *shape))
-    half = jnp.full((3,), radius, jnp.float32)
-    centres = voxels.voxel_centers(grid, shape).reshape(-1, 3)
-    near_mass = jax.vmap(lambda c: jax.vmap(lambda t: voxels.box_sum(t, grid, c, half))(mass_sat))(centres)
-    near = jnp.sum(near_mass, axis=1)  # each sample's outcomes sum to 1: the samples in reach
+    near_mass, near = _near_sums(field, placed, outcomes, seen & model.valid, radius)
     p_scan = near_mass / jnp.maximum(near, 1e-12)[:, None]
 
     p_field = jnp.moveaxis(field.part_prob, 0, -1).reshape(n_vox, -1)
@@ -379,8 +368,70 @@ def scan_parts(
     use = (registration.ok & field.valid & (near > 0.5) & (field.state.reshape(-1) != voxels.NULL)
            & (total[:, 0] > 0))
     prob = jnp.where(use[:, None], fused[:, :-1] / jnp.maximum(total, 1e-30), p_field[:, :-1])
-    part_prob = jnp.moveaxis(prob.reshape(*shape, -1), -1, 0)
+    part_prob = jnp.moveaxis(prob.reshape(*field.state.shape, -1), -1, 0)
     return field._replace(
         part_prob=part_prob,
-        part_sat=jax.vmap(voxels.summed_area_table)(part_prob * jnp.prod(grid.voxel_size)),
+        part_sat=jax.vmap(voxels.summed_area_table)(part_prob * jnp.prod(field.grid.voxel_size)),
     )
+
+
+def scan_metadata(
+    field: ObjectField,
+    model: ShapeModel,
+    sample_meta: Float[Array, "S R"],
+    registration: Registration,
+    radius: float = 0.005,
+    weight: float = 1.0,
+) -> ObjectField:
+    """The field's metadata on its SURFACE voxels mixed with the registered scan's own.
+
+    ``sample_meta`` are the scan samples' metadata rows measured on the scan itself
+    (``memory.shape_metadata``, the memory's layout; a zero row, a sample with no antipodal
+    distance, is skipped). Section 5.3's field is the expectation of the records whose
+    descriptors match the view's; where the scan registers, the place on the scanned object
+    under each surface voxel is known instead, and its metadata can be read there. Each
+    SURFACE voxel reads the mean row of the posed samples within ``radius`` (a cube) of its
+    centre, and becomes ``(1 − weight) · field + weight · scan``: a mixture of two
+    expectations, still one. Voxels with no sample in reach, every voxel of a failed
+    registration (``ok`` False), and ``weight`` 0 keep the field's metadata.
+
+    The rows are read as the scanned instance measured them, not stretched with the fit: the
+    fit's three scales are fitted to the seen surface as a whole and say little about a part's
+    own thickness. On the grasp benchmark the blue drill's fit shrinks the red drill's scan
+    to 0.83 across (the blue barrel is thinner) while its handle is 4 mm thicker; stretched
+    distances close the gripper onto it (key 0: 83.3 % and 93.8 % for seeds 0 and 1 against
+    87.5 % and 95.8 % unstretched).
+
+    This matters where the descriptors match records of another geometry: an instance
+    coloured otherwise than the scanned one matches the scan's floor and handle records
+    (8–10 mm through) on its wall, and its body's expected antipodal distance is then a
+    centimetre instead of its diameter: its best grasps pinch the rim.
+    """
+    placed, _ = register.place(model, registration.pose, registration.scale)
+    near_rows, near = _near_sums(field, placed, sample_meta, model.valid & (sample_meta[:, 0] > 0), radius)
+    meta = field.metadata.reshape(field.state.size, -1)
+    scan = near_rows / jnp.maximum(near, 1e-12)[:, None]
+    use = registration.ok & field.valid & (near > 0.5) & (field.state.reshape(-1) == voxels.SURFACE)
+    mixed = jnp.where(use[:, None], (1.0 - weight) * meta + weight * scan, meta)
+    return field._replace(metadata=mixed.reshape(field.metadata.shape))
+
+
+def _near_sums(field: ObjectField, placed: Float[Array, "S 3"], rows: Float[Array, "S C"], counted: Bool[Array, "S"],
+               radius: float) -> tuple[Float[Array, "V C"], Float[Array, "V"]]:
+    """Per voxel of ``field`` (flattened, V): the sums of ``rows`` over the ``counted`` samples
+    at ``placed`` whose voxels lie within ``radius`` (a cube) of its centre, and how many those
+    are; the readings of :func:`scan_parts` and :func:`scan_metadata`. Samples are binned to
+    their voxels and the cube summed on summed-area tables."""
+    shape = field.state.shape
+    grid = field.grid
+    idx = jnp.floor((placed - grid.origin) / grid.voxel_size).astype(jnp.int32)
+    dims = jnp.asarray(shape)
+    weight = (counted & jnp.all((idx >= 0) & (idx < dims), axis=1)).astype(jnp.float32)
+    flat = jnp.ravel_multi_index(tuple(jnp.clip(idx, 0, dims - 1).T), shape, mode="clip")
+    stacked = jnp.concatenate([rows, jnp.ones_like(rows[:, :1])], axis=1) * weight[:, None]
+    mass = jnp.zeros((field.state.size, stacked.shape[1])).at[flat].add(stacked)
+    mass_sat = jax.vmap(voxels.summed_area_table)(jnp.moveaxis(mass, -1, 0).reshape(-1, *shape))
+    half = jnp.full((3,), radius, jnp.float32)
+    centres = voxels.voxel_centers(grid, shape).reshape(-1, 3)
+    near = jax.vmap(lambda c: jax.vmap(lambda t: voxels.box_sum(t, grid, c, half))(mass_sat))(centres)
+    return near[:, :-1], near[:, -1]

@@ -396,6 +396,39 @@ def shape_model(mesh: Any, count: int = 8192, seed: int = 0):
                       np.full(count, area / count, np.float32), np.ones(count, bool))
 
 
+def shape_metadata(
+    mesh: Any,
+    shape: ShapeModel,
+    *,
+    max_width: float | None = None,
+    triangle_parts: Any = None,
+    modes: Sequence[float] | None = None,
+) -> np.ndarray:
+    """The metadata rows (S, R) of a scan's samples (``shape``, from :func:`shape_model` of the
+    same ``mesh``), measured on the mesh as :func:`memory_from_mesh` measures its records (the
+    same ``max_width``, ``triangle_parts`` and ``modes``, so the rows have the memory's layout):
+    each sample's antipodal distance along its inward normal. A sample whose ray escapes the
+    mesh gets a zero row (no distance), as an invalid record carries none.
+
+    The engine reads them where a detection's scan registers (``fields.scan_metadata``): there
+    the metadata comes from the fitted scan's own geometry, not from descriptor matches.
+    """
+    import open3d as o3d
+
+    legacy = _legacy_mesh(mesh)
+    points = np.asarray(shape.points, np.float64)
+    normals = np.asarray(shape.normals, np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or normals.shape != points.shape:
+        raise InputError(f"shape_metadata: shape points and normals must be (S, 3), got {points.shape}, {normals.shape}")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(legacy))
+    faces = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))["primitive_ids"].numpy()
+    samples = SurfaceSamples(points, normals, faces.astype(np.int64))
+    dist, escaped = antipodal_distances(legacy, max_width=max_width, triangle_parts=triangle_parts, samples=samples)
+    meta = dist[:, None] if modes is None else antipodal_metadata(dist, modes, facing_the_object(legacy, samples))
+    return np.where(escaped[:, None], 0.0, meta).astype(np.float32)
+
+
 def pool_memories(memories: Sequence[Memory], capacity: int | None = None) -> Memory:
     """Pool several objects' records into one Memory (A.3.1): valid records first, in order,
     padded with invalid zero rows to ``capacity`` (default: the number of valid records).

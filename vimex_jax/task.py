@@ -92,6 +92,7 @@ class ObjectDescription:
     shape: ShapeModel | None = None
     shape_descriptors: np.ndarray | None = None  # (S, D), zero where no photo saw the sample
     shape_seen: np.ndarray | None = None  # (S,)
+    shape_metadata: np.ndarray | None = None  # (S, R), zero rows where a sample has none
 
     @property
     def excluded(self) -> list[int]:
@@ -140,6 +141,7 @@ class TaskArrays(NamedTuple):
     shape: ShapeModel  # points (O, S, 3), normals (O, S, 3), valid (O, S); all invalid: no scan
     shape_descriptors: Float[Array, "O S D"]  # each scan sample's descriptor (zero where unseen)
     shape_seen: Bool[Array, "O S"]  # a posed photo saw the sample: its descriptor says its part
+    shape_metadata: Float[Array, "O S R"]  # each scan sample's own metadata (zero rows: none)
 
 
 def _as_batch(x, trailing: int, what: str) -> np.ndarray:
@@ -339,7 +341,7 @@ class TaskDescription:
             )
         obj.memory = Memory(d, m, v)
 
-    def set_shape(self, name: str, shape: ShapeModel | None, descriptors=None) -> None:
+    def set_shape(self, name: str, shape: ShapeModel | None, descriptors=None, metadata=None) -> None:
         """The object's scanned surface (``memory.shape_model``): points (S, 3) and outward unit
         normals (S, 3) in the scan's frame, metres, the area each point stands for (S,) m², and
         valid (S,). The engine registers it to each
@@ -350,10 +352,15 @@ class TaskDescription:
         shape.points, views)``: descriptors (S, D) and which samples a photo saw) or a plain
         (S, D) array (all seen). With them the engine reads the object's parts on the fitted
         scan too (``fields.scan_parts``): the hidden side, and an instance coloured otherwise
-        than the exemplars, take the parts the photos showed there."""
+        than the exemplars, take the parts the photos showed there.
+
+        ``metadata`` (optional, (S, R)) are the samples' own metadata rows measured on the scan
+        (``memory.shape_metadata``, laid out as the memory's records; a zero row: none). With
+        them the engine reads the antipodal distances on the fitted scan, stretched with it
+        (``fields.scan_metadata``), instead of the descriptor matches' expectation."""
         obj = self._object(name)
         if shape is None:
-            obj.shape = obj.shape_descriptors = obj.shape_seen = None
+            obj.shape = obj.shape_descriptors = obj.shape_seen = obj.shape_metadata = None
             return
         pts = np.asarray(shape.points, dtype=np.float32)
         nrm = np.asarray(shape.normals, dtype=np.float32)
@@ -375,8 +382,22 @@ class TaskDescription:
         desc = seen = None
         if descriptors is not None:
             desc, seen = self._shape_descriptors(name, descriptors, len(pts))
+        meta = None if metadata is None else self._shape_metadata(name, metadata, len(pts))
         obj.shape = ShapeModel(pts, nrm, areas, ok)
-        obj.shape_descriptors, obj.shape_seen = desc, seen
+        obj.shape_descriptors, obj.shape_seen, obj.shape_metadata = desc, seen, meta
+
+    @staticmethod
+    def _shape_metadata(name: str, metadata, count: int) -> np.ndarray:
+        try:
+            meta = np.asarray(metadata, dtype=np.float32)
+        except (TypeError, ValueError) as err:
+            raise InputError(f"object {name!r} shape metadata must be an (S, R) float array ({err})") from None
+        if meta.ndim != 2 or meta.shape[0] != count or meta.shape[1] < 1:
+            raise InputError(f"object {name!r} shape metadata: ({count}, R) expected (one row per shape point), "
+                             f"got {meta.shape}")
+        if not np.all(np.isfinite(meta)) or np.any(meta[:, 0] < 0):
+            raise InputError(f"object {name!r} shape metadata must be finite, with antipodal distances (column 0) >= 0")
+        return meta
 
     def _shape_descriptors(self, name: str, descriptors, count: int) -> tuple[np.ndarray, np.ndarray]:
         try:
@@ -409,6 +430,13 @@ class TaskDescription:
         rs = {int(m.metadata.shape[1]) for m in mems}
         if len(rs) > 1:
             raise InputError(f"objects' memories have different metadata sizes {sorted(rs)}; they must agree")
+        for o in objs:
+            if o.shape_metadata is not None and rs and o.shape_metadata.shape[1] not in rs:
+                raise InputError(f"object {o.name!r}: its scan's metadata has {o.shape_metadata.shape[1]} value(s) per "
+                                 f"sample but the memories have {rs.pop()}; they must agree")
+        rs |= {int(o.shape_metadata.shape[1]) for o in objs if o.shape_metadata is not None}
+        if len(rs) > 1:
+            raise InputError(f"objects' scans have different metadata sizes {sorted(rs)}; they must agree")
 
         def size(field: str, counts: list[int], default: int | None = None) -> int:
             cap = getattr(capacity, field)
@@ -447,7 +475,7 @@ class TaskDescription:
                 rows.append((False, 1, z(np_n, d), z(np_n, p, d), valid(0, np_n), z(nn_n, d), z(nn_n, p, d), valid(0, nn_n),
                              np.zeros(e_n, np.int32), valid(0, e_n), z(n_n, d), z(n_n), valid(0, n_n),
                              z(m_n, d), z(m_n, r_n), valid(0, m_n), z(s_n, 3), z(s_n, 3), z(s_n), valid(0, s_n),
-                             z(s_n, d), valid(0, s_n)))
+                             z(s_n, d), valid(0, s_n), z(s_n, r_n)))
                 continue
             parts = list(o.parts.values())
             means = np.stack([pt.mean for pt in parts]) if parts else z(0, d)
@@ -455,6 +483,7 @@ class TaskDescription:
             shp = o.shape or ShapeModel(z(0, 3), z(0, 3), z(0), np.zeros(0, bool))
             shp_desc = z(0, d) if o.shape_descriptors is None else o.shape_descriptors
             shp_seen = np.zeros(0, bool) if o.shape_seen is None else o.shape_seen
+            shp_meta = z(0, r_n) if o.shape_metadata is None else o.shape_metadata
             rows.append((
                 True, o.k,
                 pad(o.glb, np_n), pad(o.spatial, np_n), valid(len(o.image_names), np_n),
@@ -465,7 +494,7 @@ class TaskDescription:
                 pad(np.asarray(mem.valid), m_n, bool),
                 pad(np.asarray(shp.points), s_n), pad(np.asarray(shp.normals), s_n), pad(np.asarray(shp.areas), s_n),
                 pad(np.asarray(shp.valid), s_n, bool),
-                pad(shp_desc, s_n), pad(shp_seen, s_n, bool),
+                pad(shp_desc, s_n), pad(shp_seen, s_n, bool), pad(shp_meta, s_n),
             ))
         cols = [np.stack(c) for c in zip(*rows)]
         return TaskArrays(
@@ -478,7 +507,7 @@ class TaskDescription:
             parts=PartSet(means=cols[10], c_A=cols[11], valid=cols[12]),
             memory=Memory(descriptors=cols[13], metadata=cols[14], valid=cols[15]),
             shape=ShapeModel(points=cols[16], normals=cols[17], areas=cols[18], valid=cols[19]),
-            shape_descriptors=cols[20], shape_seen=cols[21].astype(bool),
+            shape_descriptors=cols[20], shape_seen=cols[21].astype(bool), shape_metadata=cols[22],
         )
 
     def object_names(self) -> list[str]:
@@ -519,6 +548,8 @@ class TaskDescription:
                 lines.append("  memory: none")
             if o.shape is not None:
                 seen = "" if o.shape_seen is None else f", {int(np.sum(o.shape_seen))} with descriptors"
+                if o.shape_metadata is not None:
+                    seen += f", {int(np.sum(o.shape_metadata[:, 0] > 0))} with metadata"
                 lines.append(f"  scanned shape: {int(np.sum(o.shape.valid))} surface point(s){seen}")
         return "\n".join(lines)
 
@@ -540,6 +571,8 @@ class TaskDescription:
                     flat[f"{pre}.shape.{field}"] = np.asarray(getattr(o.shape, field))
             if o.shape_descriptors is not None:
                 flat[f"{pre}.shape_descriptors"], flat[f"{pre}.shape_seen"] = o.shape_descriptors, o.shape_seen
+            if o.shape_metadata is not None:
+                flat[f"{pre}.shape_metadata"] = o.shape_metadata
         return {k: np.ascontiguousarray(v) for k, v in flat.items()}
 
     def _manifest(self, arrays: dict[str, np.ndarray]) -> dict:
@@ -556,7 +589,8 @@ class TaskDescription:
                 "parts": [{"name": p.name, "num_descriptors": int(len(p.descriptors)), "c_A": float(p.c_A)} for p in o.parts.values()],
                 "memory": None if o.memory is None else {"records": int(len(o.memory.valid)), "metadata_dim": int(o.memory.metadata.shape[1])},
                 "shape": None if o.shape is None else {"points": int(len(o.shape.valid)),
-                                                        "descriptors": o.shape_descriptors is not None},
+                                                        "descriptors": o.shape_descriptors is not None,
+                                                        "metadata": o.shape_metadata is not None},
             })
         from vimex_jax import __version__
 
@@ -676,6 +710,8 @@ class TaskDescription:
                     if om["shape"].get("descriptors"):  # absent from tasks saved before they were kept
                         obj.shape_descriptors = flat[f"{pre}.shape_descriptors"]
                         obj.shape_seen = flat[f"{pre}.shape_seen"].astype(bool)
+                    if om["shape"].get("metadata"):  # absent from tasks saved before it was kept
+                        obj.shape_metadata = flat[f"{pre}.shape_metadata"]
                 task.objects[obj.name] = obj
         except (KeyError, TypeError, ValueError) as err:
             raise FileFormatError(f"{mpath}: incomplete task manifest ({type(err).__name__}: {err})") from None

@@ -28,7 +28,8 @@ store both are 0 and a warning says so. K defaults to {k}; --cross-validate choo
 positives and the store.
 
 --memory MESH.ply --views DIR adds memory records (antipodal distances, section A.3.1) and keeps
-the mesh's surface, which the engine registers to each detection to fill in its hidden side. DIR holds
+the mesh's surface, which the engine registers to each detection to fill in its hidden side and
+to read parts and antipodal distances off (its samples keep their descriptors and distances). DIR holds
 the posed photos of the scanned object and a cameras.json:
 
     {{"intrinsics": {{"fx": .., "fy": .., "cx": .., "cy": .., "width": .., "height": ..}},
@@ -195,9 +196,9 @@ def build(args) -> None:
         task.add_part(name, scribbles.make_part(part, descs, stats))
 
     if args.memory:
-        records, scan, scan_descriptors = _memory(featurizer, Path(args.memory), Path(args.views))
+        records, scan, scan_descriptors, scan_metadata = _memory(featurizer, Path(args.memory), Path(args.views))
         task.set_memory(name, records)
-        task.set_shape(name, scan, scan_descriptors)
+        task.set_shape(name, scan, scan_descriptors, scan_metadata)
 
     task.save(out)
     obj = task.objects[name]
@@ -209,8 +210,9 @@ def build(args) -> None:
 
 def _memory(featurizer, mesh_path: Path, views_dir: Path):
     """Memory records of a scanned mesh from posed photos (A.3.1), the mesh's surface for
-    completing the hidden side at grasp time, and its samples' descriptors from the same photos
-    (the parts on the fitted scan); layout in --help."""
+    completing the hidden side at grasp time, its samples' descriptors from the same photos
+    (the parts on the fitted scan) and their antipodal distances measured as the records' are
+    (the metadata on the fitted scan); layout in --help."""
     import json
 
     import numpy as np
@@ -248,4 +250,5 @@ def _memory(featurizer, mesh_path: Path, views_dir: Path):
         views.append(memory.PosedView(np.asarray(desc.spatial[0]), type(tr)(*(x[0] for x in tr)), intr, pose, depth))
     scan = memory.shape_model(mesh)
     return (memory.memory_from_mesh(mesh, views, featurizer.patch_size, featurizer.stride), scan,
-            memory.vertex_descriptors(scan.points, views, featurizer.patch_size, featurizer.stride))
+            memory.vertex_descriptors(scan.points, views, featurizer.patch_size, featurizer.stride),
+            memory.shape_metadata(mesh, scan))
