@@ -83,7 +83,7 @@ def setup():
     task, negatives = _build_task(f)
     config = E.EngineConfig.for_featurizer(
         f, image_size=(240, 320), max_proposals=4, max_objects=2, max_positives=3, max_parts=3,
-        max_memory=512, max_shape=1024, shape_completion=RegisterConfig(), max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN,
+        max_memory=512, max_shape=1024, shape_completion=RegisterConfig(), scan_metadata_weight=1.0, max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN,
         voxels=VoxelConfig(shape=(16, 16, 16)), grasp=GraspConfig(num_particles=32, top_k=4),
         collision_points=64)
     engine = E.Engine(task, f, config, negatives=negatives)

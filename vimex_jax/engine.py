@@ -128,9 +128,12 @@ class EngineConfig:
     scan_metadata_weight: where the task gives the scan's samples their own metadata
                      (``set_shape(..., metadata=memory.shape_metadata(...))``), each surface
                      voxel of a fitted detection takes this share of its metadata from the
-                     posed scan near it (``fields.scan_metadata``): 1 (the default) reads the
-                     antipodal distances off the scanned instance alone, 0 keeps the
-                     descriptor matches' expectation (section 5.3).
+                     posed scan near it (``fields.scan_metadata``): 0 (the default) keeps the
+                     descriptor matches' expectation (section 5.3), 1 reads the antipodal
+                     distances off the scanned instance alone. On the grasp benchmark 1 (with
+                     ``GraspConfig.scan_pad_margin=0.003``) grasps the blue mug's body across
+                     instead of pinching its rim, but closes tighter on the handles, and the
+                     mean over 4 keys does not rise (README).
     scan_part_radius: metres; the reach of a voxel's reading on the scan (a cube), for its
                      parts and its metadata.
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
@@ -170,7 +173,7 @@ class EngineConfig:
     max_shape: int = 8192
     shape_completion: RegisterConfig | None = None
     scan_part_weight: float = 1.0
-    scan_metadata_weight: float = 1.0
+    scan_metadata_weight: float = 0.0
     scan_part_radius: float = 0.005
     collision_points: int = 256
     collision_stride: int = 4

@@ -356,8 +356,8 @@ class TaskDescription:
 
         ``metadata`` (optional, (S, R)) are the samples' own metadata rows measured on the scan
         (``memory.shape_metadata``, laid out as the memory's records; a zero row: none). With
-        them the engine reads the antipodal distances on the fitted scan, stretched with it
-        (``fields.scan_metadata``), instead of the descriptor matches' expectation."""
+        them the engine reads the antipodal distances on the fitted scan
+        (``fields.scan_metadata``) instead of the descriptor matches' expectation."""
         obj = self._object(name)
         if shape is None:
             obj.shape = obj.shape_descriptors = obj.shape_seen = obj.shape_metadata = None

@@ -128,13 +128,11 @@ class GraspConfig:
                          wall pinch square (2 mm did, and the grasp benchmark's best grasps
                          were such pinches, outside the referee's cone).
       scan_pad_margin:   metres the pad is widened by when it looks for its contact on the
-                         scan (3 mm). The scan is a set of samples a few millimetres apart: the
+                         scan (1.5 mm). The scan is a set of samples a few millimetres apart: the
                          corner a flat pad presses into a concave wall with usually falls
                          between them, and the sample met instead lies nearer the pad's middle,
-                         where the wall is nearer square. A margin of about the spacing finds a
-                         sample at the corner's angle or past it, and a pad that passes a
-                         part of the scan by less than that (another instance's handle is
-                         thicker than the scan's) meets it.
+                         where the wall is nearer square. A margin of about half the spacing
+                         finds a sample at the corner's angle or past it.
       scan_cone_margin:  radians kept in hand on the friction cone of the scan's contacts
                          (0.035, 2°): a contact counts as holding within ``atan(μ) -
                          scan_cone_margin`` of the inward normal. A registration is good to a
@@ -173,7 +171,7 @@ class GraspConfig:
     friction: float = 0.4
     scan_contact_weight: float = 1.0
     scan_contact_depth: float = 0.0005
-    scan_pad_margin: float = 0.003
+    scan_pad_margin: float = 0.0015
     scan_cone_margin: float = 0.035
     contact_part_weight: float = 3.0
 
