@@ -474,25 +474,11 @@ def test_a_stretched_fit_completes_the_field_as_the_object_itself_would(field):
 def _scan_reading_reference(field, points, prob, seen, radius, weight):
     """scan_parts in NumPy: samples binned to voxels, each voxel reads the samples of the voxels
     whose centres lie within ``radius`` of its own, and multiplies that mean into its parts."""
-    shape = np.array(field.state.shape)
-    size = np.asarray(field.grid.voxel_size)
-    idx = np.floor((points - np.asarray(field.grid.origin)) / size).astype(int)
-    keep = seen & np.all((idx >= 0) & (idx < shape), axis=1)
     outcomes = np.concatenate([prob, 1 - prob.sum(1, keepdims=True)], 1)
-    mass = np.zeros((*shape, outcomes.shape[1]))
-    count = np.zeros(shape)
-    np.add.at(mass, tuple(idx[keep].T), outcomes[keep])
-    np.add.at(count, tuple(idx[keep].T), 1.0)
-    reach = [int(np.floor(radius / h + 1e-6)) for h in size]
-    near_mass, near = np.zeros_like(mass), np.zeros_like(count)
-    for dx in range(-reach[0], reach[0] + 1):
-        for dy in range(-reach[1], reach[1] + 1):
-            for dz in range(-reach[2], reach[2] + 1):
-                near_mass += _shifted(mass, (dx, dy, dz))
-                near += _shifted(count, (dx, dy, dz))
+    p_scan, near = _scan_rows_reference(field, points, outcomes, seen, radius)
     pf = np.moveaxis(np.asarray(field.part_prob, np.float64), 0, -1)
     pf = np.concatenate([pf, 1 - pf.sum(-1, keepdims=True)], -1)
-    fused = pf * (near_mass / np.maximum(near, 1e-12)[..., None]) ** weight
+    fused = pf * p_scan ** weight
     fused = fused / fused.sum(-1, keepdims=True).clip(1e-30)
     use = (near > 0.5) & (np.asarray(field.state) != voxels.NULL)
     return np.moveaxis(np.where(use[..., None], fused, pf)[..., :-1], -1, 0), use
