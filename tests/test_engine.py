@@ -4,6 +4,9 @@ One small engine (320×240 scenes, 16³ grids, few particles, classical featuriz
 for the module from synthetic exemplar views of two task objects; every test reuses it.
 """
 
+import copy
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -112,6 +115,7 @@ def test_two_task_objects_found_with_right_labels(setup, two_object_scene):
     biggest = {name: max((d for d in result if d.object == name), key=lambda d: d.mask.sum()) for name in OBJECTS}
     for det in result:
         assert det.label and det.neighbours
+        assert not det.shape_chosen  # only the mug has a scan: no tie to settle
         if det is biggest[det.object]:
             # A split-off piece may sit as near a negative as a positive (its votes still carry
             # the label); the object's main detection has a positive nearest neighbour.
@@ -171,6 +175,54 @@ def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_
             assert not det.shape.ok and not bool(det.field.completed)
             other = np.stack(list(det.part_prob.values()))[:, det.field.state == voxels.OCCLUDED]
             np.testing.assert_allclose(other, np.broadcast_to(prior(det.object)[:, None], other.shape), atol=1e-6)
+
+
+def test_near_tie_goes_to_the_object_whose_scan_fits(setup, two_object_scene):
+    """Both objects accept a proposal, the pan's positive nearer by less than the margin: the
+    mug's scan fits the mug's view and takes it; on the pan's view neither scan fits (the pan's
+    is a drill's) and the nearest keeps it; a nearest without a scan is never contested."""
+    engine, negatives = setup
+    scene = two_object_scene
+    config = engine.config
+    names = engine.task.object_names()
+    mug, pan = names.index(SCANNED), names.index("pan_black")
+    out = engine.infer_output(scene.rgb, scene.depth, INTR._asdict(), key=0)
+    masks = np.asarray(out.proposals.masks)
+    q_of = {o: int(np.argmax([_iou(m, scene.mask(scene.names.index(names[o]))) for m in masks])) for o in (mug, pan)}
+    label = np.zeros(out.recognition.label.shape, bool)
+    best = np.full(label.shape, np.inf, np.float32)
+    for q in q_of.values():
+        label[q] = True
+        best[q, pan], best[q, mug] = -0.50, -0.50 + 0.5 * config.shape_tie_margin
+    rec = out.recognition._replace(label=jnp.asarray(label), best_positive=jnp.asarray(best))
+    assigned = jnp.asarray(np.where(label.any(1), pan, -1), jnp.int32)
+    slots = E.detection_slots(config, assigned)
+
+    task = copy.deepcopy(engine.task)
+    drill = sim.make_object("drill_blue")
+    task.set_shape("pan_black", shape_model((drill.vertices, drill.triangles), config.max_shape))
+    both, _ = E.build_arrays(task, config, negatives)
+    rgb, depth, intr = engine._check_scene(scene.rgb, scene.depth, INTR._asdict())
+    points = E.camera.backproject(depth.astype(jnp.float32), intr)
+    settle = jax.jit(lambda arrays: E.stage_register(config, arrays, depth, intr, points, out.proposals.masks, rec,
+                                                     slots, jax.random.PRNGKey(0)))
+    for arrays, contested in ((both, True), (engine.arrays, False)):
+        settled, fits, moved = jax.tree.map(np.asarray, settle(arrays))
+        slot = {o: int(np.flatnonzero(np.asarray(slots.proposal) == q)[0]) for o, q in q_of.items()}
+        assert settled.object[slot[pan]] == pan and not moved[slot[pan]]
+        if contested:
+            assert settled.object[slot[mug]] == mug and moved[slot[mug]] and fits.ok[slot[mug]]
+            truth = scene.objects[scene.names.index(SCANNED)].object_to_camera
+            assert np.linalg.norm(fits.pose[slot[mug], :3, 3] - truth[:3, 3]) < 0.006
+            assert not fits.ok[slot[pan]]  # a drill's scan on a pan
+        else:  # the pan has no scan: its near win stands, and nothing is fitted to its views
+            assert settled.object[slot[mug]] == pan and not moved.any() and not fits.ok.any()
+    # Only a runner-up within the margin is contested; margin 0 never contests.
+    far = rec._replace(best_positive=rec.best_positive.at[q_of[mug], mug].add(config.shape_tie_margin))
+    assert np.asarray(E._runner_up(config, far, assigned))[q_of[mug]] == -1
+    assert np.asarray(E._runner_up(config, rec, assigned))[q_of[mug]] == mug
+    exact = dataclasses.replace(config, shape_tie_margin=0.0)
+    assert np.all(np.asarray(E._runner_up(exact, rec, assigned)) == -1)
 
 
 @pytest.mark.parametrize("objects", [OBJECTS, ("drill_blue", "mug_red")])

@@ -19,8 +19,9 @@ that scenes with and without caller masks share one compiled recognition-to-gras
    positive). Every other negative contributes only its appearance bound
    ``d >= -max(0, g·g')``; ``exact`` says that no negative whose bound could beat that threshold
    was left unsolved (so the label equals the exhaustive search's);
-4. each proposal goes to at most one task object (positive, nearest best positive); the first
-   ``max_detections`` slots (detections first) get an :class:`~vimex_jax.fields.ObjectField`
+4. each proposal goes to at most one task object (positive, nearest best positive; with shape
+   completion, a near tie between two objects goes to the one whose scan fits the view better,
+   :func:`stage_register`); the first ``max_detections`` slots (detections first) get an :class:`~vimex_jax.fields.ObjectField`
    with that object's parts and memory (section 5.2, 5.3) and grasp particles for every part
    (section 6), masked by validity, so shapes never depend on the scene.
 
@@ -136,6 +137,18 @@ class EngineConfig:
                      mean over 4 keys does not rise (README).
     scan_part_radius: metres; the reach of a voxel's reading on the scan (a cube), for its
                      parts and its metadata.
+    shape_tie_margin: with shape completion on, a proposal whose second-nearest accepting
+                     object's best positive lies within this of its nearest one's has both
+                     objects' scans registered to it, and the better fit takes it
+                     (:func:`stage_register`): a fit that passes beats one that fails, and of
+                     two that pass the lower ``(1 − inliers) + violation_weight · violation``
+                     wins. The nearest object keeps the proposal when it has no scan, when
+                     neither fit passes, or when the margin is 0 (nearest positive always, as
+                     without shape completion). Two objects can sit as near one crop by
+                     appearance: on the grasp benchmark every object accepts every view, and
+                     the drill's nearest positive to a red pan's view was nearer than the pan's
+                     by 0.0013, while the pan's scan fitted it with every point explained and
+                     the drill's explained none. Costs one more fit per contested detection.
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
     collision_stride: pixel stride of the point image they are drawn from;
     collision_reach: metres around the object's box beyond which scene points are ignored.
@@ -175,6 +188,7 @@ class EngineConfig:
     scan_part_weight: float = 1.0
     scan_metadata_weight: float = 0.0
     scan_part_radius: float = 0.005
+    shape_tie_margin: float = 0.05
     collision_points: int = 256
     collision_stride: int = 4
     collision_reach: float = 0.12
@@ -206,6 +220,8 @@ class EngineConfig:
             raise InputError(f"EngineConfig.scan_part_weight must be >= 0, got {self.scan_part_weight}")
         if not 0 <= self.scan_metadata_weight <= 1:
             raise InputError(f"EngineConfig.scan_metadata_weight must be in [0, 1], got {self.scan_metadata_weight}")
+        if not self.shape_tie_margin >= 0:
+            raise InputError(f"EngineConfig.shape_tie_margin must be >= 0, got {self.shape_tie_margin}")
         if not self.scan_part_radius > 0:
             raise InputError(f"EngineConfig.scan_part_radius must be > 0 metres, got {self.scan_part_radius}")
         if not self.slack >= 0:
@@ -317,6 +333,8 @@ class EngineOutput(NamedTuple):
     part_valid:  (Dn, N) whether part n of the slot's object exists.
     shapes:      Registration with leading (Dn,) axis: the scan's pose (model → camera) and
                  fit in each slot; ``ok`` False where the field was not completed.
+    shape_chosen: (Dn,) the slot's object is not its proposal's nearest positive: the scans'
+                 fits chose it (``EngineConfig.shape_tie_margin``).
     """
 
     proposals: Proposals
@@ -330,6 +348,7 @@ class EngineOutput(NamedTuple):
     grasps: GraspParticles
     part_valid: Bool[Array, "Dn N"]
     shapes: Registration
+    shape_chosen: Bool[Array, "Dn"]
 
 
 # ---------------------------------------------------------------------------- the pure path
@@ -604,27 +623,81 @@ def stage_fields(config: EngineConfig, arrays: EngineArrays, depth, intr, masks,
     return jax.lax.map(lambda i: _only_where(slots.valid[i], field_of, i), jnp.arange(config.detections))
 
 
-def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, points: camera.PointImage, masks,
-                     fields: ObjectField, slots: Slots, key) -> tuple[ObjectField, Registration]:
-    """Register every detection's scanned shape to its mask and complete its field; the
-    registrations (pose, fit, ``ok``) come back with the fields. ``points``: the scene's
-    back-projection, for the table plane the fits stand on. A no-op when ``shape_completion``
-    is None (every ``ok`` False)."""
+def _runner_up(config: EngineConfig, rec: Recognition, assigned) -> Int[Array, "Q"]:
+    """(Q,) each proposal's second-nearest accepting object when its best positive lies within
+    ``config.shape_tie_margin`` of the assigned object's, else -1."""
+    score = jnp.where(rec.label, rec.best_positive, jnp.inf)
+    others = jnp.where(jnp.arange(score.shape[1])[None, :] == assigned[:, None], jnp.inf, score)
+    gap = jnp.min(others, axis=1) - jnp.min(score, axis=1)
+    near = (assigned >= 0) & jnp.isfinite(gap) & (gap <= config.shape_tie_margin)
+    return jnp.where(near, jnp.argmin(others, axis=1), -1).astype(jnp.int32)
+
+
+def _fit_score(config: RegisterConfig, fit: Registration):
+    """How badly a fit explains its view: +inf when it fails its thresholds."""
+    score = (1.0 - fit.inliers) + config.violation_weight * fit.violation
+    return jnp.where(fit.ok, score, jnp.inf)
+
+
+def stage_register(config: EngineConfig, arrays: EngineArrays, depth, intr, points: camera.PointImage, masks,
+                   rec: Recognition, slots: Slots, key) -> tuple[Slots, Registration, Bool[Array, "Dn"]]:
+    """Register every detection's scanned shape to its mask, settling near ties on the way.
+
+    A slot whose proposal another accepting object nearly claims as well (within
+    ``config.shape_tie_margin``, both objects with a scan) has both scans fitted; the better
+    fit takes the slot (:func:`_fit_score`; the nearest positive keeps it when neither passes).
+    Returns the slots with their objects settled, each slot's fit (``ok`` False where the field
+    must stay one view's) and (Dn,) whether the fits moved the slot to another object.
+    ``points``: the scene's back-projection, for the table plane the fits stand on. Without
+    ``shape_completion`` nothing is fitted and the slots stay as they are.
+    """
     depth = depth.astype(jnp.float32)
     dn = slots.valid.shape[0]
     if config.shape_completion is None:
-        return fields, jax.tree.map(lambda a: jnp.broadcast_to(a, (dn,) + a.shape), _no_fit())
+        return slots, jax.tree.map(lambda a: jnp.broadcast_to(a, (dn,) + a.shape), _no_fit()), jnp.zeros(dn, bool)
     k_plane, key = jax.random.split(key)
     keys = jax.random.split(key, dn)
     # The objects stand on the table: a fit is held to touch it (RegisterConfig.support_weight).
     support = _support_plane(config, points, masks, k_plane)
+    t = arrays.task
+    scanned = jnp.any(t.shape.valid, axis=1)  # (O,)
+    assigned = jnp.full(rec.label.shape[0], -1, jnp.int32).at[slots.proposal].set(slots.object)
+    rival = _runner_up(config, rec, assigned)[slots.proposal]
 
+    def fit(o, slot, k):
+        return register(_slice(t.shape, o), depth, masks[slots.proposal[slot]], intr, k, config.shape_completion,
+                        support)
+
+    def settle(slot):
+        own = fit(slots.object[slot], slot, keys[slot])  # the key it had before ties were settled
+        r = jnp.maximum(rival[slot], 0)
+        other = jax.lax.cond((rival[slot] >= 0) & scanned[r], lambda: fit(r, slot, jax.random.fold_in(keys[slot], 1)),
+                             _no_fit)
+        moved = _fit_score(config.shape_completion, other) < _fit_score(config.shape_completion, own)
+        best = jax.tree.map(lambda a, b: jnp.where(moved, a, b), other, own)
+        return jnp.where(moved, r, slots.object[slot]), best, moved
+
+    # Empty slots and objects without a scan skip the search (their fit is the identity, not ok).
+    has_scan = scanned[jnp.maximum(slots.object, 0)] & slots.valid
+    objects, fits, moved = jax.lax.map(
+        lambda i: jax.lax.cond(has_scan[i], settle, lambda j: (slots.object[j], _no_fit(), jnp.zeros((), bool)), i),
+        jnp.arange(dn))
+    return slots._replace(object=objects), fits, moved
+
+
+def stage_completion(config: EngineConfig, arrays: EngineArrays, fields: ObjectField, slots: Slots,
+                     shapes: Registration) -> ObjectField:
+    """Complete every fitted detection's field with its scan (:func:`stage_register`'s
+    ``shapes``): the hidden side, and the scan's parts and metadata where the config asks for
+    them. Slots whose fit failed keep their one-view field."""
+    if config.shape_completion is None:
+        return fields
     t = arrays.task
 
     def complete(slot):
         o = jnp.maximum(slots.object[slot], 0)
         model = _slice(t.shape, o)
-        fit = register(model, depth, masks[slots.proposal[slot]], intr, keys[slot], config.shape_completion, support)
+        fit = _slice(shapes, slot)
         inside = subsample(model, config.shape_completion.inside_points)
         field = complete_field(_slice(fields, slot), inside, fit)
         if config.scan_part_weight > 0:  # the scan's parts, where its samples carry descriptors
@@ -633,12 +706,11 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, depth, intr, po
         if config.scan_metadata_weight > 0:  # the scan's own antipodal distances, where it carries them
             field = scan_metadata(field, model, t.shape_metadata[o], fit, config.scan_part_radius,
                                   config.scan_metadata_weight)
-        return field, fit
+        return field
 
-    # Empty slots and objects without a scan skip the search (their fit is the identity, not ok).
     has_scan = jnp.any(t.shape.valid[jnp.maximum(slots.object, 0)], axis=1) & slots.valid
-    return jax.lax.map(lambda i: jax.lax.cond(has_scan[i], complete, lambda j: (_slice(fields, j), _no_fit()), i),
-                       jnp.arange(dn))
+    return jax.lax.map(lambda i: jax.lax.cond(has_scan[i], complete, lambda j: _slice(fields, j), i), jnp.arange(
+        slots.valid.shape[0]))
 
 
 def _no_fit() -> Registration:
@@ -691,12 +763,14 @@ def _infer_scene(config: EngineConfig, arrays: EngineArrays, params, rgb, depth,
     glb, spatial, crop_t, valid = stage_describe(config, params, rgb, proposals)
     rec, assigned = stage_recognise(config, arrays, glb, spatial, valid)
     slots = detection_slots(config, assigned)
-    fields = stage_fields(config, arrays, depth, intr, proposals.masks, spatial, crop_t, slots)
     k_shape = jax.random.fold_in(key, 2)  # the grasp key stays what it was before completion
-    fields, shapes = stage_completion(config, arrays, depth, intr, points, proposals.masks, fields, slots, k_shape)
+    slots, shapes, chosen = stage_register(config, arrays, depth, intr, points, proposals.masks, rec, slots, k_shape)
+    assigned = assigned.at[slots.proposal].set(jnp.where(slots.valid, slots.object, assigned[slots.proposal]))
+    fields = stage_fields(config, arrays, depth, intr, proposals.masks, spatial, crop_t, slots)
+    fields = stage_completion(config, arrays, fields, slots, shapes)
     grasps, part_valid = stage_grasps(config, arrays, points, proposals.masks, fields, slots, k_grasp, shapes)
     return EngineOutput(proposals, crop_t, rec, assigned, slots.proposal, slots.object, slots.valid,
-                        fields, grasps, part_valid, shapes)
+                        fields, grasps, part_valid, shapes, chosen)
 
 
 def infer_arrays(
@@ -884,6 +958,9 @@ class Detection:
     heaviest first, only grasps with a finite weight.
     shape: the registration of the object's scan (:class:`~vimex_jax.geometry.register.
     Registration`, NumPy); ``shape.ok`` says whether the field's hidden side was filled in.
+    shape_chosen: the proposal's nearest positive was another object's, within
+    ``EngineConfig.shape_tie_margin`` of this one's, and this object's scan fitted the view
+    better.
     """
 
     object: str
@@ -905,6 +982,7 @@ class Detection:
     grasps: dict
     best_grasps: dict
     shape: Registration | None = None
+    shape_chosen: bool = False
 
 
 class EngineResult(list):
@@ -954,6 +1032,7 @@ def _build_result(engine: "Engine", out: EngineOutput) -> EngineResult:
             neighbours=neighbours, field=field, part_names=part_names,
             part_prob={p: field.part_prob[n] for n, p in enumerate(part_names)},
             metadata=field.metadata, grasps=grasps, best_grasps=best, shape=_slice(out.shapes, slot),
+            shape_chosen=bool(out.shape_chosen[slot]),
         ))
     return EngineResult(detections, out)
 
