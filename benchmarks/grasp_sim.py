@@ -270,7 +270,7 @@ def main(argv=None) -> int:
         cases_doc.append({"category": case.category, "instance": case.instance, "second_instance": second_inst,
                           "pose": case.pose_index, "part": case.part_name, "recognised": det is not None,
                           "detections": labels, "exact": bool(det.exact) if det is not None else None,
-                          "scan_fitted": fitted,
+                          "scan_fitted": fitted, "shape_chosen": det is not None and bool(det.shape_chosen),
                           **verdict, **ceilings, "failure": failure or None, "success_over_keys": over_keys,
                           "best_grasp": None if not best else {"pose": np.asarray(best[0].pose).tolist(),
                                                                "width": float(best[0].width),

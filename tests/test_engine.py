@@ -223,6 +223,9 @@ def test_near_tie_goes_to_the_object_whose_scan_fits(setup, two_object_scene):
     assert np.asarray(E._runner_up(config, rec, assigned))[q_of[mug]] == mug
     exact = dataclasses.replace(config, shape_tie_margin=0.0)
     assert np.all(np.asarray(E._runner_up(exact, rec, assigned)) == -1)
+    settled, fits, moved = jax.tree.map(np.asarray, jax.jit(lambda arrays: E.stage_register(
+        exact, arrays, depth, intr, points, out.proposals.masks, rec, slots, jax.random.PRNGKey(0)))(both))
+    assert np.array_equal(settled.object, np.asarray(slots.object)) and not moved.any() and not fits.ok.any()
 
 
 @pytest.mark.parametrize("objects", [OBJECTS, ("drill_blue", "mug_red")])

@@ -148,7 +148,9 @@ class EngineConfig:
                      appearance: on the grasp benchmark every object accepts every view, and
                      the drill's nearest positive to a red pan's view was nearer than the pan's
                      by 0.0013, while the pan's scan fitted it with every point explained and
-                     the drill's explained none. Costs one more fit per contested detection.
+                     the drill's explained none. Costs one more fit per contested detection;
+                     under an outer ``vmap`` (``infer_batch``) both sides of the ``cond`` run,
+                     so every detection pays it, and 0 leaves it out of the compiled path.
     collision_points: scene points (outside the object, nearest to its box) the gripper avoids;
     collision_stride: pixel stride of the point image they are drawn from;
     collision_reach: metres around the object's box beyond which scene points are ignored.
@@ -669,13 +671,20 @@ def stage_register(config: EngineConfig, arrays: EngineArrays, depth, intr, poin
                         support)
 
     def settle(slot):
-        own = fit(slots.object[slot], slot, keys[slot])  # the key it had before ties were settled
+        own = slots.object[slot]
+        if config.shape_tie_margin == 0:  # static: nothing is contested
+            return own, fit(own, slot, keys[slot]), jnp.zeros((), bool)
+        # The slot's object with the key it had before ties were settled, then the runner-up
+        # where it is contested: one fit in the compiled loop, run once or twice.
         r = jnp.maximum(rival[slot], 0)
-        other = jax.lax.cond((rival[slot] >= 0) & scanned[r], lambda: fit(r, slot, jax.random.fold_in(keys[slot], 1)),
-                             _no_fit)
-        moved = _fit_score(config.shape_completion, other) < _fit_score(config.shape_completion, own)
-        best = jax.tree.map(lambda a, b: jnp.where(moved, a, b), other, own)
-        return jnp.where(moved, r, slots.object[slot]), best, moved
+        objects = jnp.stack([own, r])
+        active = jnp.stack([jnp.ones((), bool), (rival[slot] >= 0) & scanned[r]])
+        ks = jnp.stack([keys[slot], jax.random.fold_in(keys[slot], 1)])
+        fits = jax.lax.map(lambda c: jax.lax.cond(active[c], lambda: fit(objects[c], slot, ks[c]), _no_fit),
+                           jnp.arange(2))
+        moved = _fit_score(config.shape_completion, _slice(fits, 1)) < _fit_score(config.shape_completion,
+                                                                                  _slice(fits, 0))
+        return objects[moved.astype(jnp.int32)], _slice(fits, moved.astype(jnp.int32)), moved
 
     # Empty slots and objects without a scan skip the search (their fit is the identity, not ok).
     has_scan = scanned[jnp.maximum(slots.object, 0)] & slots.valid
