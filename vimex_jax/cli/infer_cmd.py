@@ -217,7 +217,8 @@ def run(args) -> int:
               f"{'' if det.exact else ' (inexact: grow the working set)'}; nearest: {near or 'none'}"
               + ("" if completion is None or task.objects[det.object].shape is None else
                  f"; scan {'fitted' if det.shape.ok else 'not fitted'}"
-                 + (f" (stretched {np.round(det.shape.scale, 2).tolist()})" if det.shape.ok and completion.scale_range else "")))
+                 + (f" (stretched {np.round(det.shape.scale, 2).tolist()})" if det.shape.ok and completion.scale_range else "")
+                 + ("; taken from a nearer object, whose scan fitted worse" if det.shape_chosen else "")))
         for part in det.part_names:
             best = det.best_grasps.get(part, [])
             if best:
