@@ -21,9 +21,10 @@ that scenes with and without caller masks share one compiled recognition-to-gras
    was left unsolved (so the label equals the exhaustive search's);
 4. each proposal goes to at most one task object (positive, nearest best positive; with shape
    completion, a near tie between two objects goes to the one whose scan fits the view better,
-   :func:`stage_register`); the first ``max_detections`` slots (detections first) get an :class:`~vimex_jax.fields.ObjectField`
-   with that object's parts and memory (section 5.2, 5.3) and grasp particles for every part
-   (section 6), masked by validity, so shapes never depend on the scene.
+   :func:`stage_register`); the first ``max_detections`` slots (detections first) get an
+   :class:`~vimex_jax.fields.ObjectField` with that object's parts and memory (section 5.2,
+   5.3) and grasp particles for every part (section 6), masked by validity, so shapes never
+   depend on the scene.
 
 Padding costs little: padding proposal slots, padding objects, empty detection slots and padded
 parts are skipped with ``lax.cond`` inside ``lax.map`` loops (their outputs are zeros, ``-inf``
