@@ -328,7 +328,10 @@ def test_user_jit_and_vmap_equal_engine(setup, two_object_scene):
         diff = np.abs(got.fields.part_prob[same_fit] - ref.fields.part_prob[same_fit])
         assert (diff > 1e-4).mean() < 0.01 and diff.mean() < 1e-3
         assert (got.fields.state == ref.fields.state).mean() > 0.99
-        np.testing.assert_allclose(got.grasps.pose, ref.grasps.pose, atol=1e-4)
+        # A slot's particles are drawn on its field, which another fit completes otherwise (a
+        # contact's normal and antipodal distance, hence its fingertip centre, are read on the
+        # completed field): they are compared where the fits agree.
+        np.testing.assert_allclose(got.grasps.pose[same_fit], ref.grasps.pose[same_fit], atol=1e-4)
         lw_got, lw_ref = got.grasps.log_weight[same_fit], ref.grasps.log_weight[same_fit]
         fin = np.isfinite(lw_ref)
         assert (np.isfinite(lw_got) == fin).mean() > 0.99
