@@ -15,7 +15,11 @@ of its contact angle; :func:`scan_contact_term` turns them into a log-weight ter
 when both contacts are inside their cones and falls linearly with how far they are outside,
 like the visible routine's alignment term (a finger that meets nothing counts as the worst
 angle). The terms are soft: a registration is accurate to a few millimetres and degrees, not to
-the sample spacing.
+the sample spacing. For the same reason each pad is also swept moved by a few millimetres
+either way across its width (``GraspConfig.scan_shift``) and judged by its worst contact: a flat
+pad pressed into a concave wall touches with a corner whose angle turns by about 2° per
+millimetre the wall sits off the pad's middle, so a contact that holds only where the fit is
+exact does not count as holding.
 
 When the scan's samples carry part probabilities (``ContactSurface.part_prob``), the contact
 samples also say which part each pad presses on: :func:`scan_contacts` returns them with the
@@ -85,9 +89,12 @@ def pad_contacts(
     return found[0], cos[0]
 
 
-def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
+def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.0):
     """:func:`pad_contacts` of B grasps: found, cos (B, 2), and the index of each finger's
-    contact sample (B, 2; 0 where none)."""
+    contact sample (B, 2; 0 where none). ``shift`` > 0 also sweeps both pads moved by
+    ``±shift`` along the gripper's y axis (across the pads' width) and returns, as ``cos``,
+    each finger's worst cosine of the three sweeps (-1 where any of them meets nothing);
+    ``found`` and the index are the unmoved pads'."""
     m = surface.points.shape[0]
     # Every grasp's gripper-frame sample coordinates and normal component along its closing
     # axis, as one (M, 7) @ (7, 4B) product: [p, 1, n] against [Rᵀ, -Rᵀt, 0] and [0, 0, x̂].
@@ -98,14 +105,11 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
     to_nx = jnp.concatenate([jnp.zeros((rot_t.shape[0], 1, 4), rot_t.dtype), rot_t[:, :1]], 2)  # (B, 1, 7)
     local = jnp.einsum("mk,bck->bcm", rows, jnp.concatenate([to_local, to_nx], 1))  # (B, 4, M)
     lx, ly, lz, n_x = local[:, 0], local[:, 1], local[:, 2], local[:, 3]
-    in_pad = (
-        surface.valid
-        & (jnp.abs(ly) <= 0.5 * gripper.finger_width + margin)
-        & (lz >= gripper.tip_extent - gripper.finger_length)
-        & (lz <= gripper.tip_extent)
-    )
-    found, cos, index = [], [], []
-    for sign in (-1.0, 1.0):
+    along = surface.valid & (lz >= gripper.tip_extent - gripper.finger_length) & (lz <= gripper.tip_extent)
+
+    def pad_sweep(offset, sign):
+        """One finger's pad moved by ``offset`` along y: found, cos, index (B,)."""
+        in_pad = along & (jnp.abs(ly - offset) <= 0.5 * gripper.finger_width + margin)
         # Travel of the finger at x = sign·width/2 to each sample, towards the other finger.
         travel = 0.5 * widths[:, None] - sign * lx
         reach = in_pad & (travel >= 0) & (travel <= widths[:, None])
@@ -114,9 +118,16 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
         # Inward normal -n against the closing direction -sign·x̂: cos = sign · n_x.
         hit = jnp.isfinite(first)
         facing = jnp.where(patch, sign * n_x, -2.0)
+        return hit, jnp.where(hit, jnp.max(facing, axis=1), -1.0), jnp.where(hit, jnp.argmax(facing, axis=1), 0)
+
+    found, cos, index = [], [], []
+    for sign in (-1.0, 1.0):
+        hit, c, i = pad_sweep(0.0, sign)
+        if not (isinstance(shift, (int, float)) and shift == 0):  # a traced shift always sweeps
+            c = jnp.minimum(c, jnp.minimum(pad_sweep(shift, sign)[1], pad_sweep(-shift, sign)[1]))
         found.append(hit)
-        cos.append(jnp.where(hit, jnp.max(facing, axis=1), -1.0))
-        index.append(jnp.where(hit, jnp.argmax(facing, axis=1), 0))
+        cos.append(c)
+        index.append(i)
     return jnp.stack(found, 1), jnp.stack(cos, 1), jnp.stack(index, 1)
 
 
@@ -149,7 +160,7 @@ def scan_contacts(
         # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
         found, cos, index = jax.lax.map(
             lambda a: _block_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth,
-                                      config.scan_pad_margin),
+                                      config.scan_pad_margin, config.scan_shift),
             (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
         )  # a finger that meets nothing has cos = -1, the worst angle
         found, cos, index = (a.reshape(-1, 2)[:n] for a in (found, cos, index))
@@ -169,8 +180,9 @@ def scan_contact_term(
 ) -> Float[Array, "P"]:
     """Log-weight term per grasp, ``-w Σ_fingers max(0, cos(atan(μ) - m) - cos θ_f) / align_temperature``
     with w = ``config.scan_contact_weight``, μ = ``config.friction`` and m =
-    ``config.scan_cone_margin``, each pad widened by ``config.scan_pad_margin``; 0 for every grasp
-    when ``surface`` has no valid sample."""
+    ``config.scan_cone_margin``, each pad widened by ``config.scan_pad_margin`` and ``θ_f`` the
+    worst angle of finger f's pad as planned and moved by ``±config.scan_shift`` across its
+    width; 0 for every grasp when ``surface`` has no valid sample."""
     return scan_contacts(surface, poses, widths, config).term
 
 

@@ -48,6 +48,7 @@ _TRACED = (
     "scan_contact_depth",
     "scan_pad_margin",
     "scan_cone_margin",
+    "scan_shift",
     "contact_part_weight",
 )
 _STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds")
@@ -138,6 +139,15 @@ class GraspConfig:
                          scan_cone_margin`` of the inward normal. A registration is good to a
                          few degrees, and a grasp planned at the cone's edge slips when the fit
                          is off by one.
+      scan_shift:        metres each pad is also moved either way across its width (along the
+                         gripper's y) when the scan's contacts are judged; each finger counts
+                         its worst angle of the three sweeps (3 mm, about a registration's
+                         error; 0 judges the pads where they are planned). A pad pressed into
+                         a concave wall touches with a corner, and that corner's angle turns
+                         by about 2° per millimetre the wall sits off the pad's middle: on the
+                         grasp benchmark the best grasps of the blue mug's body were rim
+                         pinches that the planned pose put just inside the cone and the
+                         referee found 3-20° outside it.
       contact_part_weight: both routines, when the registered scan carries part probabilities
                          (``ContactSurface.part_prob``): scale of the term that asks both
                          fingers' contacts on the scan to lie on the target part
@@ -173,6 +183,7 @@ class GraspConfig:
     scan_contact_depth: float = 0.0005
     scan_pad_margin: float = 0.0015
     scan_cone_margin: float = 0.035
+    scan_shift: float = 0.003
     contact_part_weight: float = 3.0
 
     def __post_init__(self):
