@@ -13,6 +13,7 @@ from vimex_jax.grasp import GraspConfig, GripperConfig
 from vimex_jax.grasp.contacts import pad_contacts, posed_surface, scan_contact_term
 from vimex_jax.memory import shape_model
 from vimex_jax.sim import GraspEvaluator, make_object, make_scene
+from vimex_jax.sim.objects import lathe
 
 GRIPPER = GripperConfig()
 _contacts = jax.jit(jax.vmap(pad_contacts, in_axes=(None, 0, 0, None, None)))
@@ -49,7 +50,7 @@ def test_pads_meet_the_slab_faces_at_the_closing_angle(slab):
         assert not found[row].any() and np.all(cos[row] == -1.0)
 
 
-BARE = GraspConfig(scan_cone_margin=0.0, scan_pad_margin=0.0)  # the cone and the pad as they are
+BARE = GraspConfig(scan_cone_margin=0.0, scan_pad_margin=0.0, scan_shift=0.0)  # the cone and the pad as they are
 
 
 def test_scan_term_is_zero_inside_the_cone_and_grows_outside(slab):
@@ -266,3 +267,43 @@ def test_unseen_scan_samples_take_the_parts_of_the_nearest_seen_sample():
     # Nothing seen: every sample keeps its own (uniform) softmax.
     none = np.asarray(scan_sample_parts(model, jnp.zeros((2000, 4)), jnp.zeros(2000, bool), parts, jnp.float32(0.0)))
     np.testing.assert_allclose(none, 1.0 / 3.0, rtol=1e-6)
+
+
+def test_a_pad_moved_across_its_width_turns_a_concave_contact_and_not_a_convex_one():
+    """A rim pinch on a cup's wall (the blue mug's: inner radius 27 mm, outer 33 mm, turned in
+    0.5° facets). The pad inside the cup touches the concave wall first with its corners; its
+    contact is the squarest sample within ``depth`` behind them, at the lateral offset where
+    the wall has receded by ``depth``: 18.7° off square for the 2 cm pad, and 26.5° once the
+    pad is moved 3 mm across its width (its far corner 13 mm off the middle). The pad outside
+    lies flat on the convex wall wherever it is moved. Judged with the move (``scan_shift``),
+    the pinch weighs clearly less."""
+    cup = lathe([(0, 0), (0.033, 0), (0.033, 0.115), (0.027, 0.115), (0.027, 0.008), (0, 0.008)], segments=720)
+    m = shape_model((cup.vertices, cup.triangles), 30000)
+    surface = posed_surface(jnp.asarray(m.points), jnp.asarray(m.normals), jnp.asarray(m.valid), jnp.eye(4),
+                            jnp.bool_(True))
+    # Closing outward along -x, approaching from above, the pads' middles on the wall's mid-line.
+    rot = np.array([[-1.0, 0, 0], [0, 1, 0], [0, 0, -1]], np.float32)
+    pose = jnp.asarray(se3.pose(jnp.asarray(rot), jnp.asarray([-0.030, 0.0, 0.115 - 0.015])))
+    width, depth, r = jnp.float32(0.02), 0.0005, 0.027
+
+    def concave_angle(corner):
+        y = np.sqrt(r**2 - (np.sqrt(r**2 - corner**2) + depth) ** 2)
+        return np.degrees(np.arcsin(y / r))
+
+    def angles(shift):
+        found, cos = pad_contacts(surface, pose, width, GRIPPER, depth, shift)
+        assert np.asarray(found).all()
+        return np.degrees(np.arccos(np.clip(np.asarray(cos), -1, 1)))
+
+    planned, moved = angles(0.0), angles(0.003)
+    np.testing.assert_allclose(planned[0], concave_angle(0.010), atol=1.5)
+    np.testing.assert_allclose(moved[0], concave_angle(0.013), atol=1.5)
+    assert planned[1] < 3.0 and moved[1] < 3.0
+    # The scan's term counts the moved pad's angle, past a 15° cone (μ = 0.27) both are outside.
+    config = dataclasses.replace(BARE, friction=0.27)
+    limit = np.cos(np.arctan(0.27))
+    term = float(scan_contact_term(surface, pose[None], width[None], config)[0])
+    judged = float(scan_contact_term(surface, pose[None], width[None], dataclasses.replace(config, scan_shift=0.003))[0])
+    np.testing.assert_allclose(term, -(limit - np.cos(np.radians(planned[0]))) / config.align_temperature, rtol=1e-3)
+    np.testing.assert_allclose(judged, -(limit - np.cos(np.radians(moved[0]))) / config.align_temperature, rtol=1e-3)
+    assert judged < term - 1.0

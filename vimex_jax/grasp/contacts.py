@@ -80,12 +80,15 @@ def pad_contacts(
     width: Float[Array, ""],
     gripper: GripperConfig,
     depth: Float[Array, ""] | float,
+    shift: Float[Array, ""] | float = 0.0,
 ) -> tuple[Bool[Array, "2"], Float[Array, "2"]]:
     """Each finger's contact with ``surface`` for one grasp (gripper → camera ``pose``, opening
     ``width``): ``found`` (2,) whether the pad's sweep meets a sample, and ``cos`` (2,) the cosine
     between the finger's closing direction and the inward normal at its contact (-1 where none).
-    Finger 0 is the -x finger (closing along +x), finger 1 the +x finger."""
-    found, cos, _ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth)
+    Finger 0 is the -x finger (closing along +x), finger 1 the +x finger. ``shift`` > 0: ``cos``
+    is each finger's worst over its pad as planned and moved ``±shift`` along y (-1 where one of
+    them meets nothing)."""
+    found, cos, _ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth, shift=shift)
     return found[0], cos[0]
 
 
