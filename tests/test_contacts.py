@@ -307,3 +307,8 @@ def test_a_pad_moved_across_its_width_turns_a_concave_contact_and_not_a_convex_o
     np.testing.assert_allclose(term, -(limit - np.cos(np.radians(planned[0]))) / config.align_temperature, rtol=1e-3)
     np.testing.assert_allclose(judged, -(limit - np.cos(np.radians(moved[0]))) / config.align_temperature, rtol=1e-3)
     assert judged < term - 1.0
+    # A static number: it fixes how many sweeps are compiled; a negative one is refused.
+    from vimex_jax.errors import InputError
+
+    with pytest.raises(InputError, match="scan_shift"):
+        GraspConfig(scan_shift=-0.001)

@@ -15,11 +15,11 @@ of its contact angle; :func:`scan_contact_term` turns them into a log-weight ter
 when both contacts are inside their cones and falls linearly with how far they are outside,
 like the visible routine's alignment term (a finger that meets nothing counts as the worst
 angle). The terms are soft: a registration is accurate to a few millimetres and degrees, not to
-the sample spacing. For the same reason each pad is also swept moved by a few millimetres
+the sample spacing. For the same reason each pad can also be swept moved by a few millimetres
 either way across its width (``GraspConfig.scan_shift``) and judged by its worst contact: a flat
 pad pressed into a concave wall touches with a corner whose angle turns by about 2° per
 millimetre the wall sits off the pad's middle, so a contact that holds only where the fit is
-exact does not count as holding.
+exact then does not count as holding.
 
 When the scan's samples carry part probabilities (``ContactSurface.part_prob``), the contact
 samples also say which part each pad presses on: :func:`scan_contacts` returns them with the
@@ -126,7 +126,7 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.
     found, cos, index = [], [], []
     for sign in (-1.0, 1.0):
         hit, c, i = pad_sweep(0.0, sign)
-        if not (isinstance(shift, (int, float)) and shift == 0):  # a traced shift always sweeps
+        if not (isinstance(shift, (int, float)) and shift == 0):  # an array shift always sweeps
             c = jnp.minimum(c, jnp.minimum(pad_sweep(shift, sign)[1], pad_sweep(-shift, sign)[1]))
         found.append(hit)
         cos.append(c)

@@ -48,10 +48,9 @@ _TRACED = (
     "scan_contact_depth",
     "scan_pad_margin",
     "scan_cone_margin",
-    "scan_shift",
     "contact_part_weight",
 )
-_STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds")
+_STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds", "scan_shift")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +72,16 @@ class GraspConfig:
                          Off by default: on the sim it fills 5-10x more particles with finite
                          weight, but the moves drift occluded grasps off straddling the body
                          (tests/test_grasp.py), which the weights do not forbid.
+      scan_shift:        metres each pad is also moved either way across its width (along the
+                         gripper's y) when the scan's contacts are judged (``grasp.contacts``),
+                         each finger counting its worst angle of the three sweeps; 0 (the
+                         default) judges the pads where they are planned and skips the two
+                         extra sweeps. A pad pressed into a concave wall touches with a corner
+                         whose angle turns by about 2° per millimetre the wall sits off the
+                         pad's middle, and a registration is good to a few millimetres. On the
+                         grasp benchmark 3 mm lifted key 0 (seed 0 91.7 → 93.8 %, seed 1 93.8
+                         → 97.9 %), where it was chosen, but not the other three keys (mean of
+                         4 keys 90.6 → 91.7 % and 94.3 → 93.8 %; README).
     Traced (a change reuses the compilation):
       gripper:           the :class:`GripperConfig`.
       clearance:         visible: opening = antipodal distance + clearance (2 cm, 1 cm a side:
@@ -139,15 +148,6 @@ class GraspConfig:
                          scan_cone_margin`` of the inward normal. A registration is good to a
                          few degrees, and a grasp planned at the cone's edge slips when the fit
                          is off by one.
-      scan_shift:        metres each pad is also moved either way across its width (along the
-                         gripper's y) when the scan's contacts are judged; each finger counts
-                         its worst angle of the three sweeps (3 mm, about a registration's
-                         error; 0 judges the pads where they are planned). A pad pressed into
-                         a concave wall touches with a corner, and that corner's angle turns
-                         by about 2° per millimetre the wall sits off the pad's middle: on the
-                         grasp benchmark the best grasps of the blue mug's body were rim
-                         pinches that the planned pose put just inside the cone and the
-                         referee found 3-20° outside it.
       contact_part_weight: both routines, when the registered scan carries part probabilities
                          (``ContactSurface.part_prob``): scale of the term that asks both
                          fingers' contacts on the scan to lie on the target part
@@ -183,7 +183,7 @@ class GraspConfig:
     scan_contact_depth: float = 0.0005
     scan_pad_margin: float = 0.0015
     scan_cone_margin: float = 0.035
-    scan_shift: float = 0.003
+    scan_shift: float = 0.0
     contact_part_weight: float = 3.0
 
     def __post_init__(self):
@@ -200,6 +200,8 @@ class GraspConfig:
             # Traced or placeholder leaves appear when JAX rebuilds the config; only check numbers.
             if isinstance(value, (int, float)) and not value >= 0:
                 raise InputError(f"GraspConfig.{name} must be >= 0, got {value}")
+        if not self.scan_shift >= 0:
+            raise InputError(f"GraspConfig.scan_shift must be >= 0 metres, got {self.scan_shift}")
         for name in ("center_sigma", "align_temperature", "occ_temperature", "mid_sigma"):
             value = getattr(self, name)
             if isinstance(value, (int, float)) and not value > 0:
