@@ -8,6 +8,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
+from vimex_jax.errors import InputError
 from vimex_jax.geometry import se3
 from vimex_jax.grasp import GraspConfig, GripperConfig
 from vimex_jax.grasp.contacts import pad_contacts, posed_surface, scan_contact_term
@@ -308,7 +309,5 @@ def test_a_pad_moved_across_its_width_turns_a_concave_contact_and_not_a_convex_o
     np.testing.assert_allclose(judged, -(limit - np.cos(np.radians(moved[0]))) / config.align_temperature, rtol=1e-3)
     assert judged < term - 1.0
     # A static number: it fixes how many sweeps are compiled; a negative one is refused.
-    from vimex_jax.errors import InputError
-
     with pytest.raises(InputError, match="scan_shift"):
         GraspConfig(scan_shift=-0.001)

@@ -110,11 +110,9 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.
     lx, ly, lz, n_x = local[:, 0], local[:, 1], local[:, 2], local[:, 3]
     along = surface.valid & (lz >= gripper.tip_extent - gripper.finger_length) & (lz <= gripper.tip_extent)
 
-    def pad_sweep(offset, sign):
+    def pad_sweep(offset, sign, travel):
         """One finger's pad moved by ``offset`` along y: found, cos, index (B,)."""
         in_pad = along & (jnp.abs(ly - offset) <= 0.5 * gripper.finger_width + margin)
-        # Travel of the finger at x = sign·width/2 to each sample, towards the other finger.
-        travel = 0.5 * widths[:, None] - sign * lx
         reach = in_pad & (travel >= 0) & (travel <= widths[:, None])
         first = jnp.min(jnp.where(reach, travel, jnp.inf), axis=1)
         patch = reach & (travel <= first[:, None] + depth)
@@ -125,9 +123,11 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.
 
     found, cos, index = [], [], []
     for sign in (-1.0, 1.0):
-        hit, c, i = pad_sweep(0.0, sign)
+        # Travel of the finger at x = sign·width/2 to each sample, towards the other finger.
+        travel = 0.5 * widths[:, None] - sign * lx
+        hit, c, i = pad_sweep(0.0, sign, travel)
         if not (isinstance(shift, (int, float)) and shift == 0):  # an array shift always sweeps
-            c = jnp.minimum(c, jnp.minimum(pad_sweep(shift, sign)[1], pad_sweep(-shift, sign)[1]))
+            c = jnp.minimum(c, jnp.minimum(pad_sweep(shift, sign, travel)[1], pad_sweep(-shift, sign, travel)[1]))
         found.append(hit)
         cos.append(c)
         index.append(i)
