@@ -135,7 +135,7 @@ class EngineConfig:
                      distances off the scanned instance alone. On the grasp benchmark 1 (with
                      ``GraspConfig.scan_pad_margin=0.003``) grasps the blue mug's body across
                      instead of pinching its rim, but closes tighter on the handles, and the
-                     mean over 4 keys does not rise (README).
+                     mean over 4 keys does not rise (benchmarks/grasp_sim.md).
     scan_part_radius: metres; the reach of a voxel's reading on the scan (a cube), for its
                      parts and its metadata.
     shape_tie_margin: with shape completion on, a proposal whose second-nearest accepting

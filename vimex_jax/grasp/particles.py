@@ -81,7 +81,7 @@ class GraspConfig:
                          pad's middle, and a registration is good to a few millimetres. On the
                          grasp benchmark 3 mm lifted key 0 (seed 0 91.7 → 93.8 %, seed 1 93.8
                          → 97.9 %), where it was chosen, but not the other three keys (mean of
-                         4 keys 90.6 → 91.7 % and 94.3 → 93.8 %; README).
+                         4 keys 90.6 → 91.7 % and 94.3 → 93.8 %; benchmarks/grasp_sim.md).
     Traced (a change reuses the compilation):
       gripper:           the :class:`GripperConfig`.
       clearance:         visible: opening = antipodal distance + clearance (2 cm, 1 cm a side:
