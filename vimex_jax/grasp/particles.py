@@ -71,7 +71,9 @@ class GraspConfig:
                          and keeps the routine's best half of old ∪ new, so shapes stay fixed.
                          Off by default: on the sim it fills 5-10x more particles with finite
                          weight, but the moves drift occluded grasps off straddling the body
-                         (tests/test_grasp.py), which the weights do not forbid.
+                         (tests/test_grasp.py), which the weights do not forbid, and one round
+                         takes the grasp benchmark's seed 0 from 90.6 to 87.0 % (mean of 4 keys;
+                         benchmarks/grasp_sim.md).
       scan_shift:        metres each pad is also moved either way across its width (along the
                          gripper's y) when the scan's contacts are judged (``grasp.contacts``),
                          each finger counting its worst angle of the three sweeps; 0 (the
