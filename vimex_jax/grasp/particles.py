@@ -61,8 +61,9 @@ class GraspConfig:
       num_particles:     total particles P over both routines (default 1024).
       visible_fraction:  share of P drawn by the visible routine, the rest occluded (0.75:
                          fewer than one visible proposal in ten passes its constraints, against
-                         most occluded ones, and on the sim benchmark 0.75 succeeds 3-4 points
-                         more often than an even split).
+                         most occluded ones; on the grasp benchmark an even split succeeds 1.5
+                         and 0.5 points less often on seeds 0 and 1, mean of 4 keys;
+                         benchmarks/grasp_sim.md).
       top_k:             how many best particles to index (16).
       refine_rounds:     resample-and-perturb passes after the first draw (0 = plain importance
                          sampling). Each round draws, per routine, as many particles again by
