@@ -198,13 +198,11 @@ class GraspConfig:
             raise InputError(f"GraspConfig.top_k must be in [1, num_particles={self.num_particles}], got {self.top_k}")
         if int(self.refine_rounds) != self.refine_rounds or self.refine_rounds < 0:
             raise InputError(f"GraspConfig.refine_rounds must be an integer >= 0, got {self.refine_rounds}")
-        for name in _TRACED:
+        for name in (*_TRACED, "scan_shift"):
             value = getattr(self, name)
             # Traced or placeholder leaves appear when JAX rebuilds the config; only check numbers.
             if isinstance(value, (int, float)) and not value >= 0:
                 raise InputError(f"GraspConfig.{name} must be >= 0, got {value}")
-        if not self.scan_shift >= 0:
-            raise InputError(f"GraspConfig.scan_shift must be >= 0 metres, got {self.scan_shift}")
         for name in ("center_sigma", "align_temperature", "occ_temperature", "mid_sigma"):
             value = getattr(self, name)
             if isinstance(value, (int, float)) and not value > 0:
