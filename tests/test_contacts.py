@@ -311,3 +311,50 @@ def test_a_pad_moved_across_its_width_turns_a_concave_contact_and_not_a_convex_o
     # A static number: it fixes how many sweeps are compiled; a negative one is refused.
     with pytest.raises(InputError, match="scan_shift"):
         GraspConfig(scan_shift=-0.001)
+
+
+def test_cavity_widths_measure_a_cups_hollow_and_charge_the_pad_inside_it():
+    """On the blue mug's cup (inner radius 27 mm, wall 6 mm) the inner wall looks across the
+    54 mm hollow, the outer wall and the rim into the open. A rim pinch has its inner pad on the
+    inner wall: the term charges that finger as the field's cavity term charges a near contact
+    there (sin θ = finger width / 54 mm, 21.7°), and nothing for the pad outside; stretched by a
+    fit, the widths stretch along each normal. A width of the wrong shape is refused by name."""
+    from test_grasp import box_field, table_points
+
+    from vimex_jax.grasp import infer_grasps
+    from vimex_jax.grasp.contacts import cavity_widths, scan_cavity_term, scan_contacts
+
+    cup = lathe([(0, 0), (0.033, 0), (0.033, 0.115), (0.027, 0.115), (0.027, 0.008), (0, 0.008)], segments=180)
+    m = shape_model((cup.vertices, cup.triangles), 8192)
+    pts, nrm = np.asarray(m.points), np.asarray(m.normals)
+    widths = np.asarray(cavity_widths(jnp.asarray(pts), jnp.asarray(nrm), jnp.asarray(m.valid)))
+    radial = np.linalg.norm(pts[:, :2], axis=1)
+    inner = (np.abs(radial - 0.027) < 1e-3) & (pts[:, 2] > 0.02) & (pts[:, 2] < 0.1) & (np.abs(nrm[:, 2]) < 0.1)
+    outer = (np.abs(radial - 0.033) < 1e-3) & (np.abs(nrm[:, 2]) < 0.1)
+    assert inner.sum() > 500 and outer.sum() > 500
+    np.testing.assert_allclose(np.median(widths[inner]), 0.054, atol=0.0015)
+    assert np.mean(np.isfinite(widths[inner])) > 0.95 and not np.isfinite(widths[outer]).any()
+
+    surface = posed_surface(jnp.asarray(pts), jnp.asarray(nrm), jnp.asarray(m.valid), jnp.eye(4), jnp.bool_(True),
+                            cavity=jnp.asarray(widths))
+    rot = np.array([[-1.0, 0, 0], [0, 1, 0], [0, 0, -1]], np.float32)
+    pose = jnp.asarray(se3.pose(jnp.asarray(rot), jnp.asarray([-0.030, 0.0, 0.115 - 0.015])))[None]
+    config = dataclasses.replace(BARE, scan_cavity_weight=3.0)
+    contacts = scan_contacts(surface, pose, jnp.asarray([0.02]), config)
+    assert np.asarray(contacts.found).all()
+    term = float(scan_cavity_term(surface, contacts.index, contacts.found, config)[0])
+    sin = GRIPPER.finger_width / float(widths[int(contacts.index[0, 0])])  # finger 0 presses the inner wall
+    np.testing.assert_allclose(term, 3.0 * (np.sqrt(1 - sin**2) - 1) / config.align_temperature, rtol=1e-4)
+    assert np.degrees(np.arcsin(sin)) == pytest.approx(21.7, abs=1.0)
+    assert not np.isfinite(widths[int(contacts.index[0, 1])])  # the outer pad: open, no charge
+    # The term adds to the friction-cone term; at weight 0 it is gone.
+    off = scan_contacts(surface, pose, jnp.asarray([0.02]), dataclasses.replace(BARE, scan_cavity_weight=0.0))
+    np.testing.assert_allclose(float(contacts.term[0]) - float(off.term[0]), term, rtol=1e-4)
+    # A fit that stretches the cup by 1.1 across widens the hollow by 1.1.
+    stretched = posed_surface(jnp.asarray(pts), jnp.asarray(nrm), jnp.asarray(m.valid), jnp.eye(4), jnp.bool_(True),
+                              jnp.asarray([1.1, 1.1, 1.0]), cavity=jnp.asarray(widths))
+    np.testing.assert_allclose(np.asarray(stretched.cavity)[inner], 1.1 * widths[inner], rtol=1e-2)
+
+    field, (table, ok) = box_field(), table_points()
+    with pytest.raises(InputError, match="surface cavity"):
+        infer_grasps(field, table, ok, 0, jax.random.key(0), surface=surface._replace(cavity=surface.cavity[:10]))

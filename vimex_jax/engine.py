@@ -62,6 +62,7 @@ from vimex_jax.fields import (
 from vimex_jax.geometry import camera, voxels
 from vimex_jax.geometry.register import RegisterConfig, Registration, register, subsample
 from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps_all_parts, posed_surface
+from vimex_jax.grasp.contacts import cavity_widths
 from vimex_jax.proposals import DepthProposerConfig, Proposals, fit_plane, from_sam, propose_masks
 from vimex_jax.recognition.distance import SinkhornConfig, d_ot, transport_bound
 
@@ -277,6 +278,9 @@ class EngineArrays(NamedTuple):
                    (:func:`~vimex_jax.fields.scan_sample_parts`; uniform where an object has no
                    scan), for the field's parts from a registered scan and the grasps' contacts
                    on it.
+    shape_cavity:  (O, M) each scan sample's empty width in front of it
+                   (:func:`~vimex_jax.grasp.contacts.cavity_widths`; ``inf`` where open), for
+                   the grasps' pads pressed into its hollows.
     """
 
     task: Any
@@ -287,6 +291,7 @@ class EngineArrays(NamedTuple):
     ws_spatial: Float[Array, "O W P D"]
     ws_valid: Bool[Array, "O W"]
     shape_parts: Float[Array, "O N M"]
+    shape_cavity: Float[Array, "O M"]
 
 
 class Recognition(NamedTuple):
@@ -750,7 +755,7 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
             fit = _slice(shapes, slot)
             # The scan's parts ride with the fit: each finger's contact says which part it is on.
             surface = posed_surface(model.points, model.normals, model.valid, fit.pose, fit.ok, fit.scale,
-                                    arrays.shape_parts[o])
+                                    arrays.shape_parts[o], arrays.shape_cavity[o])
         g = _only_where(slots.valid[slot], lambda: infer_grasps_all_parts(field, scene_pts, scene_ok, keys[slot],
                                                                           config.grasp, support, surface))
         return g._replace(log_weight=jnp.where(part_valid[slot][:, None], g.log_weight, -jnp.inf))
@@ -920,6 +925,7 @@ def build_arrays(task, config: EngineConfig, negatives=None) -> tuple[EngineArra
         ws_spatial=jnp.asarray(ws_spatial, dtype),
         ws_valid=jnp.asarray(ws_valid),
         shape_parts=shape_parts,
+        shape_cavity=jax.jit(jax.vmap(lambda m: cavity_widths(m.points, m.normals, m.valid)))(task_arrays.shape),
     )
     return arrays, sources
 

@@ -134,6 +134,9 @@ def _checked_scene(field, scene_points, scene_valid, config, support_plane, surf
                 f"surface part_prob must be (parts, M) = ({n_parts}, {m[0]}): one row per part of the field, "
                 f"got shape {jnp.shape(surface.part_prob)}"
             )
+        if surface.cavity is not None and jnp.shape(surface.cavity) != m:
+            raise InputError(f"surface cavity must be (M,) = ({m[0]},): one width per sample, "
+                             f"got shape {jnp.shape(surface.cavity)}")
     return SceneCollision(points, valid, support_plane, surface)
 
 

@@ -56,22 +56,56 @@ class ContactSurface(NamedTuple):
                the scan (``TaskDescription.set_shape``), which move with the fit to an instance
                painted otherwise. With them each finger's contact says which part it touches
                (:func:`scan_part_term`); None: no part term.
+    cavity:    optional (M,) metres of empty space in front of each sample along its outward
+               normal before the scan comes back (:func:`cavity_widths`; ``inf``: open). With it
+               a pad whose contact lies in a hollow is charged for the bend
+               (``GraspConfig.scan_cavity_weight``); None: no such charge.
     """
 
     points: Float[Array, "M 3"]
     normals: Float[Array, "M 3"]
     valid: Bool[Array, "M"]
     part_prob: Float[Array, "N M"] | None = None
+    cavity: Float[Array, "M"] | None = None
 
 
-def posed_surface(points, normals, valid, pose, ok, scale=None, part_prob=None) -> ContactSurface:
+def posed_surface(points, normals, valid, pose, ok, scale=None, part_prob=None, cavity=None) -> ContactSurface:
     """The model-frame samples ``points``/``normals`` placed by a registration
     (:func:`~vimex_jax.geometry.register.place`: stretched by ``scale`` along the model's axes
     when given, then moved by the 4×4 ``pose``, model → camera); ``ok`` False (a refused
     registration) leaves no valid sample. ``part_prob`` (N, M), optional: the samples' part
-    probabilities (:class:`ContactSurface`)."""
+    probabilities; ``cavity`` (M,), optional: the model's :func:`cavity_widths`, stretched with
+    the fit along each sample's normal (:class:`ContactSurface`)."""
     placed, turned = place(ShapeModel(points, normals, jnp.zeros(points.shape[:1]), valid), pose, scale)
-    return ContactSurface(placed, turned, valid & ok, part_prob)
+    if cavity is not None and scale is not None:
+        cavity = cavity * jnp.linalg.norm(normals * scale, axis=1)  # a width along n stretches by ‖scale ⊙ n‖
+    return ContactSurface(placed, turned, valid & ok, part_prob, cavity)
+
+
+def cavity_widths(points: Float[Array, "M 3"], normals: Float[Array, "M 3"], valid: Bool[Array, "M"],
+                  radius: float = 0.003, start: float = 0.008, reach: float = 0.2,
+                  chunk: int = 256) -> Float[Array, "M"]:
+    """Per sample, how far its outward normal looks across empty space before it meets the
+    surface again (metres; ``inf`` when it does not within ``reach``): the nearest other valid
+    sample that faces back (normals opposed) within ``radius`` of the ray, from ``start`` out.
+    As the visible routine's ``cavity_width`` reads it on the field, on the scan: a mug's inner
+    wall looks across its inner diameter, its outer wall into the open. Computed once per scan
+    (M² pairs in blocks of ``chunk`` samples)."""
+    m = points.shape[0]
+    pad = -m % chunk
+    blocks = (jnp.pad(points, ((0, pad), (0, 0))).reshape(-1, chunk, 3),
+              jnp.pad(normals, ((0, pad), (0, 0))).reshape(-1, chunk, 3))
+
+    def block(pn):
+        p, n = pn
+        rel = points[None] - p[:, None]  # (chunk, M, 3)
+        t = jnp.einsum("bmk,bk->bm", rel, n)
+        off = jnp.sum(rel**2, axis=-1) - t**2
+        back = jnp.einsum("mk,bk->bm", normals, n) < 0
+        hit = valid[None] & back & (t >= start) & (t <= reach) & (off <= radius**2)
+        return jnp.min(jnp.where(hit, t, jnp.inf), axis=1)
+
+    return jax.lax.map(block, blocks).reshape(-1)[:m]
 
 
 def pad_contacts(
@@ -169,6 +203,8 @@ def scan_contacts(
         found, cos, index = (a.reshape(-1, 2)[:n] for a in (found, cos, index))
         limit = jnp.cos(jnp.maximum(jnp.arctan(config.friction) - config.scan_cone_margin, 0.0))
         term = -config.scan_contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
+        if surface.cavity is not None:  # a pad pressed into a hollow touches with its corners
+            term = term + scan_cavity_term(surface, index, found, config)
         return ScanContacts(term, index, found)
 
     def none():
@@ -187,6 +223,24 @@ def scan_contact_term(
     worst angle of finger f's pad as planned and moved by ``±config.scan_shift`` across its
     width; 0 for every grasp when ``surface`` has no valid sample."""
     return scan_contacts(surface, poses, widths, config).term
+
+
+def scan_cavity_term(surface: ContactSurface, index: Int[Array, "P 2"], found: Bool[Array, "P 2"],
+                     config: GraspConfig) -> Float[Array, "P"]:
+    """Log-weight term per grasp for pads pressed into hollows of the scan:
+    ``w Σ_fingers (cos θ_f − 1) / align_temperature`` with ``sin θ_f = min(1, finger_width /
+    L_f)``, ``L_f`` the :func:`cavity_widths` at finger f's contact sample and w =
+    ``config.scan_cavity_weight``; 0 for a finger that meets nothing or faces the open.
+
+    The field's ``cavity_weight`` charges the near contact, which the camera sees; the far pad
+    of a pinch on a mug's wall lands on the inner wall, which it does not. A flat pad there
+    touches with its corners, whose normals are off the closing axis by about θ (21.7° for a
+    2 cm pad in the blue mug's 54 mm, at the edge of a 21.8° cone) and turn by about 2° per
+    millimetre the pad sits off the wall's middle: the friction-cone term reads the corner's
+    angle from samples a few millimetres apart and a fit good to a few millimetres."""
+    width = jnp.where(found, surface.cavity[index], jnp.inf)
+    sin = jnp.minimum(config.gripper.finger_width / width, 1.0)
+    return config.scan_cavity_weight * jnp.sum(jnp.sqrt(1.0 - sin**2) - 1.0, axis=1) / config.align_temperature
 
 
 def scan_part_term(

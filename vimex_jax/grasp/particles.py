@@ -49,6 +49,7 @@ _TRACED = (
     "scan_pad_margin",
     "scan_cone_margin",
     "contact_part_weight",
+    "scan_cavity_weight",
 )
 _STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds", "scan_shift")
 
@@ -156,6 +157,17 @@ class GraspConfig:
                          fingers' contacts on the scan to lie on the target part
                          (:func:`~vimex_jax.grasp.contacts.scan_part_term`; 3, as
                          ``mass_weight``; 0 turns it off).
+      scan_cavity_weight: both routines, when the registered scan carries its cavity widths
+                         (``ContactSurface.cavity``): scale of the term that charges each pad
+                         pressed into a hollow of the scan as ``cavity_weight`` charges the
+                         near contact on the field, the far pad included
+                         (:func:`~vimex_jax.grasp.contacts.scan_cavity_term`; 0, the default,
+                         turns it off). On the grasp benchmark 3 alone costs a point (seed 0
+                         90.6 → 89.6 %, seed 1 94.3 → 93.8 %, mean of 4 keys): the blue mug's
+                         rim pinches give way to grasps on its handle, whose parts the scan's
+                         descriptors read as body. With the scan's parts labelled from the
+                         scribbles instead (an experiment outside the engine) seed 0 reaches
+                         93.8 % (benchmarks/grasp_sim.md).
     """
 
     num_particles: int = 1024
@@ -188,6 +200,7 @@ class GraspConfig:
     scan_cone_margin: float = 0.035
     scan_shift: float = 0.0
     contact_part_weight: float = 3.0
+    scan_cavity_weight: float = 0.0
 
     def __post_init__(self):
         if int(self.num_particles) != self.num_particles or self.num_particles < 1:
