@@ -80,6 +80,11 @@ def assert_same(a: TaskDescription, b: TaskDescription):
             assert (getattr(oa, f) is None) == (getattr(ob, f) is None)
             if getattr(oa, f) is not None:
                 np.testing.assert_array_equal(getattr(oa, f), getattr(ob, f))
+        assert (oa.shape_part_prob is None) == (ob.shape_part_prob is None)
+        if oa.shape_part_prob is not None:
+            assert list(oa.shape_part_prob) == list(ob.shape_part_prob)
+            for part, row in oa.shape_part_prob.items():
+                np.testing.assert_array_equal(row, ob.shape_part_prob[part])
     chex.assert_trees_all_equal(a.arrays(), b.arrays())
 
 
@@ -189,7 +194,8 @@ def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
     # one saved before their descriptors were kept loads the scan alone.
     t.save(tmp_path / "cup.task")
     manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
-    assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True, "metadata": False}
+    assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True, "metadata": False,
+                                                  "part_labels": None}
     assert manifest["objects"][1]["shape"] is None
     del manifest["objects"][0]["shape"]["descriptors"]
     (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
@@ -240,6 +246,52 @@ def test_a_scans_own_metadata_is_checked_padded_and_saved(tmp_path):
     (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
     older = TaskDescription.load(tmp_path / "cup.task").objects["cup"]
     assert older.shape is not None and older.shape_descriptors is not None and older.shape_metadata is None
+
+
+def test_a_scans_part_labels_are_checked_padded_saved_and_follow_the_parts(tmp_path):
+    t = build()
+    cup = t.objects["cup"]
+    handle = np.array([0.9, 0.1, 0.0, 0.5, 0.2], np.float32)
+    rim = np.array([0.05, 0.8, 0.0, 0.5, 0.3], np.float32)  # sample 2 is none of the parts
+    with pytest.raises(InputError, match="call set_shape before"):
+        t.set_shape_parts("pan", {})
+    for bad, match in (
+        ({"handle": handle}, r"missing \['rim'\]"),
+        ({"handle": handle, "rim": rim, "lid": rim}, r"unknown \['lid'\]"),
+        ({"handle": handle, "rim": rim[:4]}, r"\(5,\) expected"),
+        ({"handle": handle, "rim": rim - 0.1}, r"probabilities in \[0, 1\]"),
+        ({"handle": handle, "rim": np.full(5, np.nan)}, r"probabilities in \[0, 1\]"),
+        ({"handle": handle, "rim": np.full(5, 0.5, np.float32)}, r"sum to 1.4000 > 1 over the parts at sample 0"),
+        ([handle, rim], "must be a dict"),
+    ):
+        with pytest.raises(InputError, match=match):
+            t.set_shape_parts("cup", bad)
+    assert cup.shape_part_prob is None  # refused calls change nothing
+    t.set_shape_parts("cup", {"rim": rim, "handle": handle})
+    a = t.arrays(TaskCapacity(shape=8, parts=3))
+    assert a.shape_part_prob.shape == (2, 3, 8) and a.shape_labelled.tolist() == [True, False]
+    np.testing.assert_array_equal(a.shape_part_prob[0, :2, :5], np.stack([handle, rim]))  # the parts' order
+    assert not a.shape_part_prob[0, 2:].any() and not a.shape_part_prob[0, :, 5:].any() and not a.shape_part_prob[1].any()
+    assert "scan part labels (mean p): rim 0.33, handle 0.34" in t.summary()
+    t.save(tmp_path / "cup.task")
+    back = TaskDescription.load(tmp_path / "cup.task")
+    assert_same(t, back)
+    # Renaming and removing a part carry its row along; a part added later needs labels again.
+    t.rename_part("cup", "rim", "lip")
+    np.testing.assert_array_equal(t.arrays().shape_part_prob[0, 1], rim)
+    t.remove_part("cup", "handle")
+    np.testing.assert_array_equal(t.arrays().shape_part_prob[0, 0], rim)
+    t.add_part("cup", back.objects["cup"].parts["handle"])
+    with pytest.raises(InputError, match="no row for part 'handle'"):
+        t.arrays()
+    t.set_shape("cup", cup.shape, cup.shape_descriptors)  # a new scan drops the old labels
+    assert t.objects["cup"].shape_part_prob is None and not t.arrays().shape_labelled.any()
+    # A task saved before the labels were kept loads without them.
+    manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
+    assert manifest["objects"][0]["shape"]["part_labels"] == ["rim", "handle"]
+    del manifest["objects"][0]["shape"]["part_labels"]
+    (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
+    assert TaskDescription.load(tmp_path / "cup.task").objects["cup"].shape_part_prob is None
 
 
 def test_capacity_fixes_shapes_and_the_engine_does_not_retrace():

@@ -251,11 +251,12 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
     """Describe ``config.instances`` from synthetic exemplars (module doc, step 1).
 
     Scribbles are drawn on each view where the part is visible; a part visible in no view, or
-    covered by no patch, raises InputError naming it. ``progress(n)`` is called as work is done
+    covered by no patch, raises InputError naming it. The scribbles also label the scan's
+    samples (``memory.scribble_parts`` of the strokes back-projected with the views' depth). ``progress(n)`` is called as work is done
     (one unit per instance and per negative instance).
     """
     from vimex_jax import scribbles, visualize
-    from vimex_jax.memory import shape_metadata, shape_model, vertex_descriptors
+    from vimex_jax.memory import scribble_parts, scribble_points, shape_metadata, shape_model, vertex_descriptors
     from vimex_jax.sim import exemplar_views, memory_input, scribbles_from_parts
     from vimex_jax.task import TaskDescription
 
@@ -274,12 +275,16 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
             peer_views = exemplar_views(other, config.views, seed=config.seed, intrinsics=config.intrinsics)
             peer_glb, peer_spatial, _ = _describe(featurizer, [v.rgb for v in peer_views], [v.mask(0) for v in peer_views])
             task.add_positive(name, peer_glb, peer_spatial, [f"{other}_view{k}" for k in range(len(peer_views))])
+        scan = memory_input(views)
+        posed = _posed_views(views, scan, spatial, tr)
+        strokes = {}  # each part's scribbled points on the scan, for its samples' part labels
         for part in benchmark_parts(instance):
-            descs = []
+            descs, strokes[part] = [], []
             for k, v in enumerate(views):
                 if not v.part_mask(0, part).any():
                     continue
                 s = scribbles_from_parts(v, part, seed=config.seed + k)
+                strokes[part].append(scribble_points(posed[k], s))
                 t = type(tr)(tr.offset[k], tr.scale[k], tr.valid[k])
                 try:
                     descs.append(scribbles.part_descriptors(spatial[k], s, t, geometry, mask=v.mask(0),
@@ -289,12 +294,12 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
             if not descs:
                 raise InputError(f"part {part!r} of {instance!r} is covered by no patch in any of {len(views)} views")
             task.add_part(name, scribbles.make_part(part, descs, stats))
-        scan = memory_input(views)
-        posed = _posed_views(views, scan, spatial, tr)
         task.set_memory(name, _memory_records(featurizer, posed, scan, max_memory))
         surface = shape_model((scan.vertices, scan.triangles))
         task.set_shape(name, surface, vertex_descriptors(surface.points, posed, featurizer.patch_size, featurizer.stride),
                        shape_metadata((scan.vertices, scan.triangles), surface, **_antipodal_options(scan)))
+        labels = scribble_parts(surface.points, [np.concatenate(strokes[p]) for p in strokes])
+        task.set_shape_parts(name, dict(zip(strokes, labels)))
         views_of[name] = views
         thumbs[name] = {n: visualize.thumbnail(v.rgb, v.mask(0)) for n, v in zip(image_names, views)}
         if progress:

@@ -125,7 +125,8 @@ class EngineConfig:
                      (0.2 s without). ``RegisterConfig(scale_range=r)`` also fits instances of
                      other proportions than the scan's (about 7 s per scene).
     scan_part_weight: how far a fitted scan's own part readings count (``fields.scan_parts``):
-                     where the task gives the scan's samples descriptors (``set_shape``), each
+                     where the task gives the scan's samples descriptors (``set_shape``; their
+                     parts are its labels where ``set_shape_parts`` gave them), each
                      voxel's part probabilities are multiplied by the scan's near it, raised to
                      this power; 0 leaves the fields to the view alone.
     scan_metadata_weight: where the task gives the scan's samples their own metadata
@@ -274,10 +275,11 @@ class EngineArrays(NamedTuple):
                    (excluded rows removed): only their appearance bound is known on the device.
     ws_index:      (O, W) row of ``neg_glb`` of each working-set negative.
     ws_glb:        (O, W, D) and ws_spatial (O, W, P, D) their descriptors; ws_valid (O, W).
-    shape_parts:   (O, N, M) each scan sample's part probabilities
-                   (:func:`~vimex_jax.fields.scan_sample_parts`; uniform where an object has no
-                   scan), for the field's parts from a registered scan and the grasps' contacts
-                   on it.
+    shape_parts:   (O, N, M) each scan sample's part probabilities: the task's labels where it
+                   has them (``TaskDescription.set_shape_parts``), else read from the samples'
+                   descriptors (:func:`~vimex_jax.fields.scan_sample_parts`; uniform where an
+                   object has no scan), for the field's parts from a registered scan and the
+                   grasps' contacts on it.
     shape_cavity:  (O, M) each scan sample's empty width in front of it
                    (:func:`~vimex_jax.grasp.contacts.cavity_widths`; ``inf`` where open), for
                    the grasps' pads pressed into its hollows.
@@ -913,9 +915,11 @@ def build_arrays(task, config: EngineConfig, negatives=None) -> tuple[EngineArra
         candidate[i, start: start + len(src)] = mask
     ws_glb = neg_glb[ws_index] * ws_valid[..., None]
     task_arrays = jax.tree.map(jnp.asarray, ta)
-    # Per object, once: the scan samples' parts (a nearest-neighbour fill over the scan).
-    shape_parts = jax.jit(jax.vmap(lambda m, d, seen, parts: scan_sample_parts(m, d, seen, parts, task_arrays.c_mean)))(
+    # Per object, once: the scan samples' parts, as labelled (TaskDescription.set_shape_parts)
+    # or read from their descriptors (a nearest-neighbour fill over the scan).
+    read = jax.jit(jax.vmap(lambda m, d, seen, parts: scan_sample_parts(m, d, seen, parts, task_arrays.c_mean)))(
         task_arrays.shape, task_arrays.shape_descriptors, task_arrays.shape_seen, task_arrays.parts)
+    shape_parts = jnp.where(task_arrays.shape_labelled[:, None, None], task_arrays.shape_part_prob, read)
     arrays = EngineArrays(
         task=task_arrays,
         neg_glb=jnp.asarray(neg_glb, dtype),

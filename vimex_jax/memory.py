@@ -429,6 +429,64 @@ def shape_metadata(
     return np.where(escaped[:, None], 0.0, meta).astype(np.float32)
 
 
+def scribble_points(view: PosedView, scribble: Any) -> np.ndarray:
+    """The scribbled pixels of one posed photo as points (K, 3) in the mesh (world) frame of
+    ``view.world_to_camera``: each pixel of ``scribble`` ((H, W) bool, the photo's size) with
+    valid depth, back-projected (``camera.backproject``) and moved out of the camera. The
+    strokes lie on the object's surface, so the points lie on its scan."""
+    view = PosedView(*view)
+    depth = np.asarray(view.depth, np.float32)
+    mask = np.asarray(scribble)
+    if mask.dtype != bool or mask.shape != depth.shape:
+        raise InputError(f"scribble must be a bool mask of the photo's size {depth.shape}, got {mask.dtype} {mask.shape}")
+    camera.check_image_size(view.intrinsics, depth, name="depth of the scribbled photo")
+    pts = camera.backproject(jnp.asarray(depth), view.intrinsics, jnp.asarray(mask))
+    cam = np.asarray(pts.points, np.float64)[np.asarray(pts.valid)]
+    pose = np.asarray(view.world_to_camera, np.float64)
+    return ((cam - pose[:3, 3]) @ pose[:3, :3]).astype(np.float32)  # R^T (p - t), row by row
+
+
+def scribble_parts(points: Any, scribbled: Sequence[Any], reach: float = 0.01,
+                   none_distance: float = 0.03, chunk: int = 1024) -> np.ndarray:
+    """Each scan sample's part probabilities ``p[A = A_n]`` (N, S) from the parts' scribbles:
+    ``points`` (S, 3) are the scan's samples, ``scribbled[n]`` (K_n, 3) part n's scribbled
+    points in the scan's frame (:func:`scribble_points` of every photo it was drawn on,
+    stacked). A sample at distance ``d_n`` (metres) from part n's nearest scribbled point gets
+    ``p_n = exp(−d_n / reach) / (Σ_m exp(−d_m / reach) + exp(−none_distance / reach))``: the
+    nearest part's strokes win, and a sample farther than ``none_distance`` from every stroke
+    leans to "none of the parts" (the remainder ``1 − Σ_n p_n``). A part with no scribbled
+    point has probability 0 everywhere.
+
+    These are what the person said, read on the scan itself, for ``TaskDescription.
+    set_shape_parts``; the descriptor-based reading (``fields.scan_sample_parts``) instead
+    asks each sample's descriptor which part's mean it resembles, which fails where two parts
+    look alike (a mug's handle and its body are one colour)."""
+    pts = np.asarray(points, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+        raise InputError(f"scribble_parts: points must be a finite (S, 3) array, got shape {pts.shape}")
+    if not (reach > 0 and none_distance > 0):
+        raise InputError(f"scribble_parts: reach and none_distance must be positive, got {reach}, {none_distance}")
+    if not len(scribbled):
+        raise InputError("scribble_parts: no parts' scribbled points given")
+    dist = np.full((len(scribbled), len(pts)), np.inf)
+    for n, q in enumerate(scribbled):
+        q = np.asarray(q, np.float64).reshape(-1, 3) if np.size(q) else np.zeros((0, 3))
+        if not np.all(np.isfinite(q)):
+            raise InputError(f"scribble_parts: part {n}'s scribbled points must be finite")
+        if not len(q):
+            continue
+        qq = np.sum(q**2, axis=1)
+        for i in range(0, len(pts), chunk):
+            b = pts[i: i + chunk]
+            d2 = np.sum(b**2, axis=1)[:, None] - 2.0 * b @ q.T + qq[None]
+            dist[n, i: i + chunk] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+    # exp(−d/reach) relative to the nearest stroke, so far samples do not underflow to 0/0.
+    shift = np.minimum(dist.min(axis=0), none_distance)
+    e = np.exp(-(dist - shift) / reach)
+    none = np.exp(-(none_distance - shift) / reach)
+    return (e / (e.sum(axis=0) + none)).astype(np.float32)
+
+
 def pool_memories(memories: Sequence[Memory], capacity: int | None = None) -> Memory:
     """Pool several objects' records into one Memory (A.3.1): valid records first, in order,
     padded with invalid zero rows to ``capacity`` (default: the number of valid records).

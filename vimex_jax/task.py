@@ -6,7 +6,8 @@ featurizer identity and size), K of the any-top-K rule (and the cross-validation
 chosen that way), the user's decision on every negative that mining marked (keep / move to
 positives / remove) and the negatives the user added; the parts annotated on the object
 (section 4 / 5.2: annotation descriptors, mean, ``c_A``); its memory records (A.3.1) and, when
-the object was scanned, its surface (for completing the hidden side at grasp time). Task-wide:
+the object was scanned, its surface (for completing the hidden side at grasp time) with its
+samples' descriptors, metadata and, where given, part labels. Task-wide:
 ``c_mean``, the featurizer identity and the descriptor size, and a format version.
 
 Edits take effect at once: :meth:`TaskDescription.arrays` always reflects the current state, as
@@ -33,7 +34,7 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -93,6 +94,7 @@ class ObjectDescription:
     shape_descriptors: np.ndarray | None = None  # (S, D), zero where no photo saw the sample
     shape_seen: np.ndarray | None = None  # (S,)
     shape_metadata: np.ndarray | None = None  # (S, R), zero rows where a sample has none
+    shape_part_prob: dict[str, np.ndarray] | None = None  # part name -> (S,) p[A = part] of each sample
 
     @property
     def excluded(self) -> list[int]:
@@ -142,6 +144,8 @@ class TaskArrays(NamedTuple):
     shape_descriptors: Float[Array, "O S D"]  # each scan sample's descriptor (zero where unseen)
     shape_seen: Bool[Array, "O S"]  # a posed photo saw the sample: its descriptor says its part
     shape_metadata: Float[Array, "O S R"]  # each scan sample's own metadata (zero rows: none)
+    shape_part_prob: Float[Array, "O N S"]  # each scan sample's labelled part probabilities
+    shape_labelled: Bool[Array, "O"]  # the object's scan carries part labels (set_shape_parts)
 
 
 def _as_batch(x, trailing: int, what: str) -> np.ndarray:
@@ -317,6 +321,8 @@ class TaskDescription:
         if new in obj.parts and new != old:
             raise InputError(f"object {name!r} already has a part {new!r}")
         obj.parts = {(new if k == old else k): (p._replace(name=new) if k == old else p) for k, p in obj.parts.items()}
+        if obj.shape_part_prob is not None and old in obj.shape_part_prob:
+            obj.shape_part_prob = {(new if k == old else k): v for k, v in obj.shape_part_prob.items()}
 
     def remove_part(self, name: str, part: str) -> None:
         """Drop a part."""
@@ -324,6 +330,8 @@ class TaskDescription:
         if part not in obj.parts:
             raise InputError(f"object {name!r} has no part {part!r} (parts: {', '.join(obj.parts) or 'none'})")
         del obj.parts[part]
+        if obj.shape_part_prob is not None:
+            obj.shape_part_prob.pop(part, None)
 
     def set_memory(self, name: str, memory: Memory | None) -> None:
         """The object's memory records (A.3.1): descriptors (M, D), metadata (M, R), valid (M,)."""
@@ -360,7 +368,7 @@ class TaskDescription:
         (``fields.scan_metadata``) instead of the descriptor matches' expectation."""
         obj = self._object(name)
         if shape is None:
-            obj.shape = obj.shape_descriptors = obj.shape_seen = obj.shape_metadata = None
+            obj.shape = obj.shape_descriptors = obj.shape_seen = obj.shape_metadata = obj.shape_part_prob = None
             return
         pts = np.asarray(shape.points, dtype=np.float32)
         nrm = np.asarray(shape.normals, dtype=np.float32)
@@ -385,6 +393,49 @@ class TaskDescription:
         meta = None if metadata is None else self._shape_metadata(name, metadata, len(pts))
         obj.shape = ShapeModel(pts, nrm, areas, ok)
         obj.shape_descriptors, obj.shape_seen, obj.shape_metadata = desc, seen, meta
+        obj.shape_part_prob = None  # labels of the previous scan's samples
+
+    def set_shape_parts(self, name: str, part_prob: dict[str, Any] | None) -> None:
+        """Part labels of the object's scan samples (after :meth:`set_shape`): ``{part name:
+        (S,) p[A = part]}`` for every part of the object, each in [0, 1], summing to at most 1
+        over the parts at every sample (the remainder is "none of the parts"), e.g.
+        ``memory.scribble_parts`` of the parts' scribbles back-projected onto the scan. The
+        engine then reads the scan's parts from them instead of from the samples'
+        descriptors (``fields.scan_sample_parts``). None removes them; a new
+        :meth:`set_shape` drops them, renaming or removing a part carries its row along, and
+        a part added later needs labels again (:meth:`arrays` names it)."""
+        obj = self._object(name)
+        if part_prob is None:
+            obj.shape_part_prob = None
+            return
+        if obj.shape is None:
+            raise InputError(f"object {name!r} has no scan: call set_shape before set_shape_parts")
+        if not isinstance(part_prob, dict):
+            raise InputError(f"object {name!r} scan part labels must be a dict {{part name: (S,) array}}, "
+                             f"got {type(part_prob).__name__}")
+        unknown = sorted(set(part_prob) - set(obj.parts))
+        missing = [p for p in obj.parts if p not in part_prob]
+        if unknown or missing:
+            raise InputError(f"object {name!r} scan part labels: one (S,) row per part of the object "
+                             f"({', '.join(obj.parts) or 'none'}); unknown {unknown}, missing {missing}")
+        count = len(obj.shape.valid)
+        rows = {}
+        for part, row in part_prob.items():
+            try:
+                r = np.asarray(row, dtype=np.float32)
+            except (TypeError, ValueError) as err:
+                raise InputError(f"object {name!r} scan part labels of {part!r} must be a float array ({err})") from None
+            if r.shape != (count,):
+                raise InputError(f"object {name!r} scan part labels of {part!r}: ({count},) expected "
+                                 f"(one per shape point), got {r.shape}")
+            if not np.all(np.isfinite(r)) or np.any(r < 0) or np.any(r > 1):
+                raise InputError(f"object {name!r} scan part labels of {part!r} must be probabilities in [0, 1]")
+            rows[part] = r
+        total = np.sum(list(rows.values()), axis=0) if rows else np.zeros(count, np.float32)
+        if np.any(total > 1 + 1e-4):
+            i = int(np.argmax(total))
+            raise InputError(f"object {name!r} scan part labels sum to {total[i]:.4f} > 1 over the parts at sample {i}")
+        obj.shape_part_prob = rows
 
     @staticmethod
     def _shape_metadata(name: str, metadata, count: int) -> np.ndarray:
@@ -475,7 +526,7 @@ class TaskDescription:
                 rows.append((False, 1, z(np_n, d), z(np_n, p, d), valid(0, np_n), z(nn_n, d), z(nn_n, p, d), valid(0, nn_n),
                              np.zeros(e_n, np.int32), valid(0, e_n), z(n_n, d), z(n_n), valid(0, n_n),
                              z(m_n, d), z(m_n, r_n), valid(0, m_n), z(s_n, 3), z(s_n, 3), z(s_n), valid(0, s_n),
-                             z(s_n, d), valid(0, s_n), z(s_n, r_n)))
+                             z(s_n, d), valid(0, s_n), z(s_n, r_n), z(n_n, s_n), False))
                 continue
             parts = list(o.parts.values())
             means = np.stack([pt.mean for pt in parts]) if parts else z(0, d)
@@ -484,6 +535,13 @@ class TaskDescription:
             shp_desc = z(0, d) if o.shape_descriptors is None else o.shape_descriptors
             shp_seen = np.zeros(0, bool) if o.shape_seen is None else o.shape_seen
             shp_meta = z(0, r_n) if o.shape_metadata is None else o.shape_metadata
+            labels = z(n_n, s_n)
+            if o.shape_part_prob is not None:
+                for j, pt in enumerate(parts):
+                    if pt.name not in o.shape_part_prob:
+                        raise InputError(f"object {o.name!r}: its scan's part labels have no row for part {pt.name!r} "
+                                         f"(added after set_shape_parts); set them again")
+                    labels[j, : len(o.shape.valid)] = o.shape_part_prob[pt.name]
             rows.append((
                 True, o.k,
                 pad(o.glb, np_n), pad(o.spatial, np_n), valid(len(o.image_names), np_n),
@@ -495,6 +553,7 @@ class TaskDescription:
                 pad(np.asarray(shp.points), s_n), pad(np.asarray(shp.normals), s_n), pad(np.asarray(shp.areas), s_n),
                 pad(np.asarray(shp.valid), s_n, bool),
                 pad(shp_desc, s_n), pad(shp_seen, s_n, bool), pad(shp_meta, s_n),
+                labels, o.shape_part_prob is not None,
             ))
         cols = [np.stack(c) for c in zip(*rows)]
         return TaskArrays(
@@ -508,6 +567,7 @@ class TaskDescription:
             memory=Memory(descriptors=cols[13], metadata=cols[14], valid=cols[15]),
             shape=ShapeModel(points=cols[16], normals=cols[17], areas=cols[18], valid=cols[19]),
             shape_descriptors=cols[20], shape_seen=cols[21].astype(bool), shape_metadata=cols[22],
+            shape_part_prob=cols[23], shape_labelled=cols[24].astype(bool),
         )
 
     def object_names(self) -> list[str]:
@@ -551,6 +611,9 @@ class TaskDescription:
                 if o.shape_metadata is not None:
                     seen += f", {int(np.sum(o.shape_metadata[:, 0] > 0))} with metadata"
                 lines.append(f"  scanned shape: {int(np.sum(o.shape.valid))} surface point(s){seen}")
+                if o.shape_part_prob is not None:
+                    lines.append("  scan part labels (mean p): " + ", ".join(
+                        f"{p} {float(np.mean(r)):.2f}" for p, r in o.shape_part_prob.items()))
         return "\n".join(lines)
 
     # -- saving and loading --------------------------------------------------------------------
@@ -573,6 +636,8 @@ class TaskDescription:
                 flat[f"{pre}.shape_descriptors"], flat[f"{pre}.shape_seen"] = o.shape_descriptors, o.shape_seen
             if o.shape_metadata is not None:
                 flat[f"{pre}.shape_metadata"] = o.shape_metadata
+            if o.shape_part_prob:
+                flat[f"{pre}.shape_part_prob"] = np.stack(list(o.shape_part_prob.values()))
         return {k: np.ascontiguousarray(v) for k, v in flat.items()}
 
     def _manifest(self, arrays: dict[str, np.ndarray]) -> dict:
@@ -590,7 +655,9 @@ class TaskDescription:
                 "memory": None if o.memory is None else {"records": int(len(o.memory.valid)), "metadata_dim": int(o.memory.metadata.shape[1])},
                 "shape": None if o.shape is None else {"points": int(len(o.shape.valid)),
                                                         "descriptors": o.shape_descriptors is not None,
-                                                        "metadata": o.shape_metadata is not None},
+                                                        "metadata": o.shape_metadata is not None,
+                                                        "part_labels": None if o.shape_part_prob is None
+                                                        else list(o.shape_part_prob)},
             })
         from vimex_jax import __version__
 
@@ -712,6 +779,13 @@ class TaskDescription:
                         obj.shape_seen = flat[f"{pre}.shape_seen"].astype(bool)
                     if om["shape"].get("metadata"):  # absent from tasks saved before it was kept
                         obj.shape_metadata = flat[f"{pre}.shape_metadata"]
+                    labels = om["shape"].get("part_labels")  # absent from tasks saved before they were kept
+                    if labels is not None:
+                        rows = flat[f"{pre}.shape_part_prob"] if labels else np.zeros((0, len(obj.shape.valid)))
+                        if len(rows) != len(labels):
+                            raise FileFormatError(f"{mpath}: object {obj.name!r} names {len(labels)} scan part "
+                                                  f"label row(s) but holds {len(rows)}")
+                        obj.shape_part_prob = {str(p): rows[j] for j, p in enumerate(labels)}
                 task.objects[obj.name] = obj
         except (KeyError, TypeError, ValueError) as err:
             raise FileFormatError(f"{mpath}: incomplete task manifest ({type(err).__name__}: {err})") from None
