@@ -228,6 +228,24 @@ def test_near_tie_goes_to_the_object_whose_scan_fits(setup, two_object_scene):
     assert np.array_equal(settled.object, np.asarray(slots.object)) and not moved.any() and not fits.ok.any()
 
 
+def test_the_scans_part_labels_replace_its_descriptors_reading(setup):
+    engine, negatives = setup
+    names = engine.task.object_names()
+    mug, pan = names.index(SCANNED), names.index("pan_black")
+    task = copy.deepcopy(engine.task)
+    scan = task.objects[SCANNED].shape
+    parts = list(task.objects[SCANNED].parts)
+    upper = (np.asarray(scan.points)[:, 2] > np.median(np.asarray(scan.points)[:, 2])).astype(np.float32)
+    labels = {p: (0.8 * upper if j == 0 else 0.8 * (1.0 - upper)) for j, p in enumerate(parts)}
+    task.set_shape_parts(SCANNED, labels)
+    arrays, _ = E.build_arrays(task, engine.config, negatives)
+    got, read = np.asarray(arrays.shape_parts), np.asarray(engine.arrays.shape_parts)
+    s, n = len(scan.valid), len(parts)
+    np.testing.assert_array_equal(got[mug, :n, :s], np.stack([labels[p] for p in parts]))
+    assert np.abs(read[mug, :n, :s] - got[mug, :n, :s]).max() > 0.3  # the descriptors read otherwise
+    np.testing.assert_array_equal(got[pan], read[pan])  # an object without labels keeps its reading
+
+
 @pytest.mark.parametrize("objects", [OBJECTS, ("drill_blue", "mug_red")])
 def test_recognition_equals_exhaustive_search(setup, two_object_scene, objects):
     """Where the engine says exact, its label and nearest-positive distance are brute force's

@@ -335,3 +335,82 @@ def test_shape_metadata_measures_the_scans_samples_as_the_records_are():
     assert np.all(flat == 0.0)
     with pytest.raises(InputError, match="shape points and normals"):
         memory.shape_metadata(cup, scan._replace(normals=scan.normals[:, :2]))
+
+
+# -- the scan's part labels from scribbles --------------------------------------------------------
+
+
+def test_scribble_points_put_the_strokes_back_in_the_mesh_frame():
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.4, 0.9, (H, W)).astype(np.float32)
+    depth[5, 10] = np.nan  # a scribbled pixel without depth is dropped
+    scribble = np.zeros((H, W), bool)
+    scribble[5, 6:14] = scribble[20:23, 30] = True
+    angle = 0.7
+    rot = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]], np.float32)
+    w2c = se3.pose(jnp.asarray(rot), jnp.array([0.1, -0.2, 0.5]))
+    view = _view(-1.0, (0.0, 0.0), 1.0, depth)._replace(world_to_camera=w2c)
+    pts = memory.scribble_points(view, scribble)
+    rows, cols = np.nonzero(scribble & np.isfinite(depth))
+    assert pts.shape == (len(rows), 3) == (10, 3)
+    z = depth[rows, cols]
+    expect = np.stack([(cols - 19.5) * z / F, (rows - 14.5) * z / F, z], 1)
+    np.testing.assert_allclose(np.asarray(se3.transform_points(w2c, jnp.asarray(pts))), expect, atol=1e-5)
+    with pytest.raises(InputError, match=r"bool mask of the photo's size \(30, 40\)"):
+        memory.scribble_points(view, scribble[:, :20])
+    with pytest.raises(InputError, match="bool mask"):
+        memory.scribble_points(view, scribble.astype(np.uint8))
+
+
+def test_scribble_parts_give_each_sample_its_nearest_parts_strokes():
+    samples = np.stack([np.linspace(0.0, 0.2, 41), np.zeros(41), np.zeros(41)], 1)  # 5 mm apart along x
+    strokes_a = np.stack([np.linspace(0.0, 0.01, 5), np.zeros(5), np.full(5, 0.002)], 1)
+    strokes_b = np.stack([np.linspace(0.05, 0.06, 5), np.zeros(5), np.full(5, 0.002)], 1)
+    p = memory.scribble_parts(samples, [strokes_a, strokes_b, np.zeros((0, 3))], reach=0.01, none_distance=0.03)
+    assert p.shape == (3, 41) and np.all(p >= 0) and np.all(p.sum(0) <= 1 + 1e-6)
+    assert not p[2].any()  # a part with no strokes
+    x = samples[:, 0]
+    assert np.all(p[0, x <= 0.01] > 0.85) and np.all(p[1, (x >= 0.05) & (x <= 0.06)] > 0.85)
+    np.testing.assert_allclose(p[0, x == 0.03], p[1, x == 0.03], rtol=1e-5)  # 2 cm from both
+    assert np.all(p[:, x >= 0.12].sum(0) < 0.05)  # far from every stroke: none of the parts
+    # The formula at one sample: x = 2 cm, 1 cm (and 2 mm up) from a's nearest stroke, 3 cm from b's.
+    i = int(np.argmin(np.abs(x - 0.02)))
+    d = np.array([np.hypot(0.01, 0.002), np.hypot(0.03, 0.002)])
+    np.testing.assert_allclose(p[:2, i], np.exp(-d / 0.01) / (np.exp(-d / 0.01).sum() + np.exp(-3.0)), rtol=1e-5)
+    for args, match in (((samples[:, :2], [strokes_a]), r"\(S, 3\)"), ((samples, []), "no parts"),
+                        ((samples, [strokes_a * np.nan]), "part 0's scribbled points must be finite")):
+        with pytest.raises(InputError, match=match):
+            memory.scribble_parts(*args)
+    with pytest.raises(InputError, match="reach and none_distance must be positive"):
+        memory.scribble_parts(samples, [strokes_a], reach=0.0)
+
+
+def test_scribbles_on_the_exemplar_views_label_the_scan_as_its_mesh_is_labelled():
+    from vimex_jax.demo import _posed_views
+    from vimex_jax.sim import exemplar_views, memory_input, render, scribbles_from_parts
+
+    small = render.default_intrinsics(320, 240, 300.0)
+    views = exemplar_views("mug_blue", 4, seed=0, intrinsics=small)
+    scan = memory_input(views)
+    spatial = np.zeros((len(views), 2, 2, 1), np.float32)
+    crops = preprocess.CropTransform(np.zeros((len(views), 2), np.float32), np.ones(len(views), np.float32),
+                                     np.ones(len(views), bool))
+    posed = _posed_views(views, scan, spatial, crops)
+    names = views[0].objects[0].object.part_names
+    strokes = [np.concatenate([memory.scribble_points(posed[k], scribbles_from_parts(v, part, seed=k))
+                               for k, v in enumerate(views) if v.part_mask(0, part).any()]) for part in names]
+    surface = memory.shape_model((scan.vertices, scan.triangles), count=2048)
+    labels = memory.scribble_parts(surface.points, strokes)
+    # The truth: the part of the mesh face each sample lies on.
+    mesh = o3d.t.geometry.TriangleMesh(o3d.core.Tensor(np.asarray(scan.vertices, np.float32)),
+                                       o3d.core.Tensor(np.asarray(scan.triangles, np.int32)))
+    rays = o3d.t.geometry.RaycastingScene()
+    rays.add_triangles(mesh)
+    face = rays.compute_closest_points(o3d.core.Tensor(np.asarray(surface.points, np.float32)))["primitive_ids"].numpy()
+    truth = np.asarray(scan.triangle_parts)[face]
+    agree = np.mean(np.argmax(labels, axis=0) == truth)
+    handle = truth == names.index("handle")
+    # The strokes are eroded into the parts' middles, so the body next to the handle's roots is
+    # nearer a handle stroke: about 12 % of the body reads as handle here, 6 % of the handle as body.
+    assert agree > 0.85, agree
+    assert np.mean(np.argmax(labels[:, handle], axis=0) == names.index("handle")) > 0.9
