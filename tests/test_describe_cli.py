@@ -246,3 +246,40 @@ def test_describe_with_memory_from_a_scanned_mesh(folders, tmp_path, capsys):
     rc, stdout, _ = run(capsys, "--show", out)
     assert f"memory: {valid.sum()} record(s) of 1 metadata value(s)" in stdout
     assert f", {int(obj.shape_seen.sum())} with descriptors" in stdout
+
+
+def test_scribbles_on_a_posed_photo_label_the_scans_parts(tmp_path, capsys):
+    import open3d as o3d
+
+    views = tmp_path / "views"
+    views.mkdir()
+    sphere_view(views)
+    photos = tmp_path / "photos" / "ball"
+    photos.mkdir(parents=True)
+    (photos / "v0.png").write_bytes((views / "v0.png").read_bytes())  # the posed photo is a positive too
+    hit = cv2.imread(str(views / "v0_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    rows = np.arange(hit.shape[0])[:, None]
+    for part, where in (("top", rows < 40), ("bottom", rows > 56)):
+        (tmp_path / "scribbles" / "ball" / part).mkdir(parents=True)
+        cv2.imwrite(str(tmp_path / "scribbles" / "ball" / part / "v0.png"), (hit & where).astype(np.uint8))
+    mesh_path = tmp_path / "sphere.ply"
+    o3d.io.write_triangle_mesh(str(mesh_path), o3d.geometry.TriangleMesh.create_sphere(0.05, resolution=16))
+    out = tmp_path / "t"
+    args = ("--images", photos, "--memory", mesh_path, "--views", views, "--out", out)
+    rc, _, err = run(capsys, *args[:2], "--scribbles", tmp_path / "scribbles", *args[2:])
+    assert rc == 0, err
+    obj = TaskDescription.load(out).objects["ball"]
+    y, z = np.asarray(obj.shape.points)[:, 1], np.asarray(obj.shape.points)[:, 2]
+    top, bottom = obj.shape_part_prob["top"], obj.shape_part_prob["bottom"]
+    # Image rows grow with camera y (world y here): the top strokes lie at y < -1 cm on the seen
+    # (z < 0) side, the bottom strokes at y > 1 cm.
+    front = z < 0
+    assert np.mean(top[front & (y < -0.02)] > 0.8) > 0.95 and np.mean(bottom[front & (y > 0.02)] > 0.8) > 0.95
+    assert np.all(top[front & (y > 0.02)] < 0.2) and np.all(bottom[front & (y < -0.02)] < 0.2)
+    # A part scribbled on no posed photo leaves the scan to its descriptors, and says so.
+    (tmp_path / "scribbles" / "ball" / "side").mkdir()
+    (tmp_path / "photos" / "ball" / "other.png").write_bytes((views / "v0.png").read_bytes())
+    cv2.imwrite(str(tmp_path / "scribbles" / "ball" / "side" / "other.png"), hit.astype(np.uint8))
+    rc, _, err = run(capsys, *args[:2], "--scribbles", tmp_path / "scribbles", *args[2:])
+    assert rc == 0 and "scribbled on no posed photo" in err, err
+    assert TaskDescription.load(out).objects["ball"].shape_part_prob is None

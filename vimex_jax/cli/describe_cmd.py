@@ -38,7 +38,10 @@ the posed photos of the scanned object and a cameras.json:
                 "world_to_camera": [[..4x4..]]}}, ...]}}
 
 ("mask" is optional; a view may carry its own "intrinsics"; depth is a 16-bit PNG in units of
-depth_scale metres, default millimetres, or a .npy in metres.)
+depth_scale metres, default millimetres, or a .npy in metres.) When every part is scribbled on
+at least one posed photo (the photo also among --images, its scribble under its file stem), the
+scribbles also label the scan's samples with their parts (`memory.scribble_parts`), which the
+engine then prefers to the samples' descriptors.
 
 If --out already holds a task, the object is added to it (or replaced), provided the task was
 built with the same featurizer.
@@ -196,9 +199,15 @@ def build(args) -> None:
         task.add_part(name, scribbles.make_part(part, descs, stats))
 
     if args.memory:
-        records, scan, scan_descriptors, scan_metadata = _memory(featurizer, Path(args.memory), Path(args.views))
+        records, scan, scan_descriptors, scan_metadata, posed = _memory(featurizer, Path(args.memory), Path(args.views))
         task.set_memory(name, records)
         task.set_shape(name, scan, scan_descriptors, scan_metadata)
+        labels = _scan_labels(layout, posed, scan)
+        if labels is not None:
+            task.set_shape_parts(name, labels)
+        elif any(set(files) & set(posed) for files in layout.values()):
+            _warn("some parts are scribbled on no posed photo in --views: the scan's parts are read from its "
+                  "descriptors, not from the scribbles")
 
     task.save(out)
     obj = task.objects[name]
@@ -251,4 +260,22 @@ def _memory(featurizer, mesh_path: Path, views_dir: Path):
     scan = memory.shape_model(mesh)
     return (memory.memory_from_mesh(mesh, views, featurizer.patch_size, featurizer.stride), scan,
             memory.vertex_descriptors(scan.points, views, featurizer.patch_size, featurizer.stride),
-            memory.shape_metadata(mesh, scan))
+            memory.shape_metadata(mesh, scan), {Path(e["image"]).stem: v for e, v in zip(entries, views)})
+
+
+def _scan_labels(layout: dict, posed: dict, scan):
+    """The scan samples' part labels from the scribbles drawn on posed photos (a scribble whose
+    image stem is a --views photo's: its strokes are back-projected with that photo's depth,
+    ``memory.scribble_parts``), or None unless every part has one."""
+    import numpy as np
+
+    from vimex_jax import memory, scribbles
+
+    if not layout or any(not set(files) & set(posed) for files in layout.values()):
+        return None
+    strokes = {}
+    for part, files in layout.items():
+        strokes[part] = np.concatenate([
+            memory.scribble_points(posed[stem], scribbles.read_scribble(f, np.shape(posed[stem].depth)))
+            for stem, f in files.items() if stem in posed])
+    return dict(zip(strokes, memory.scribble_parts(scan.points, list(strokes.values()))))
