@@ -60,7 +60,7 @@ from vimex_jax.fields import (
     scan_sample_parts,
 )
 from vimex_jax.geometry import camera, voxels
-from vimex_jax.geometry.register import RegisterConfig, Registration, register, subsample
+from vimex_jax.geometry.register import RegisterConfig, Registration, ShapeModel, register, subsample
 from vimex_jax.grasp import GraspConfig, GraspParticles, infer_grasps_all_parts, posed_surface
 from vimex_jax.grasp.contacts import cavity_widths
 from vimex_jax.proposals import DepthProposerConfig, Proposals, fit_plane, from_sam, propose_masks
@@ -929,9 +929,17 @@ def build_arrays(task, config: EngineConfig, negatives=None) -> tuple[EngineArra
         ws_spatial=jnp.asarray(ws_spatial, dtype),
         ws_valid=jnp.asarray(ws_valid),
         shape_parts=shape_parts,
-        shape_cavity=jax.jit(jax.vmap(lambda m: cavity_widths(m.points, m.normals, m.valid)))(task_arrays.shape),
+        shape_cavity=_shape_cavities(config, task_arrays.shape),
     )
     return arrays, sources
+
+
+def _shape_cavities(config: EngineConfig, shapes: ShapeModel) -> Float[Array, "O S"]:
+    """Each scan sample's empty width in front of it (``cavity_widths``, an O(S²) pass of about
+    2 s per 8192-sample scan on two cores), or all open (``inf``) where no scan is fitted."""
+    if config.shape_completion is None:
+        return jnp.full(shapes.valid.shape, jnp.inf, jnp.float32)
+    return jax.jit(jax.vmap(lambda m: cavity_widths(m.points, m.normals, m.valid)))(shapes)
 
 
 # ------------------------------------------------------------------------ the friendly result
