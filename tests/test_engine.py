@@ -246,6 +246,15 @@ def test_the_scans_part_labels_replace_its_descriptors_reading(setup):
     np.testing.assert_array_equal(got[pan], read[pan])  # an object without labels keeps its reading
 
 
+def test_the_scans_hollows_are_measured_only_for_an_engine_that_fits_scans(setup):
+    engine, negatives = setup
+    mug = engine.task.object_names().index(SCANNED)
+    fitted = np.asarray(engine.arrays.shape_cavity[mug])
+    assert 0.1 < np.isfinite(fitted).mean() < 0.6  # the inner wall faces the far wall; the outside is open
+    one_view, _ = E.build_arrays(engine.task, dataclasses.replace(engine.config, shape_completion=None), negatives)
+    assert np.all(np.isinf(np.asarray(one_view.shape_cavity)))
+
+
 @pytest.mark.parametrize("objects", [OBJECTS, ("drill_blue", "mug_red")])
 def test_recognition_equals_exhaustive_search(setup, two_object_scene, objects):
     """Where the engine says exact, its label and nearest-positive distance are brute force's
