@@ -30,6 +30,7 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
     python benchmarks/grasp_sim.py --no-shape-completion   # one-view fields only
     python benchmarks/grasp_sim.py --register scale_range=0   # rigid scan fits
     python benchmarks/grasp_sim.py --engine scan_part_weight=0   # no parts read on the scan
+    python benchmarks/grasp_sim.py --scan-labels --grasp scan_cavity_weight=3   # scan parts from the scribbles
 
 Shape completion (``EngineConfig.shape_completion``, on here as in the demo): the task keeps the
 annotated instance's mesh, the engine registers it to each detection and, where the fit passes,
@@ -155,6 +156,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-shape-completion", action="store_true",
                     help="grasp from the one-view fields alone: do not register the annotated "
                          "instance's scan to the detections (EngineConfig.shape_completion = None)")
+    ap.add_argument("--scan-labels", action="store_true",
+                    help="label the scans' samples with their parts from the scribbles (DemoConfig.scan_labels) "
+                         "instead of reading them from their descriptors")
     ap.add_argument("--name", default="grasp_sim", help="results file stem (default grasp_sim)")
     args = ap.parse_args(argv)
     if args.keys < 1:
@@ -215,7 +219,7 @@ def main(argv=None) -> int:
     config = demo.DemoConfig(instances=instances, negative_instances=(), backgrounds=24,
                              particles=args.particles, max_proposals=4, seed=args.seed,
                              voxels=(args.voxels,) * 3,
-                             category_positives=not args.single_instance_positives)
+                             category_positives=not args.single_instance_positives, scan_labels=args.scan_labels)
     intrinsics = config.intrinsics.to_camera()
     t0 = time.perf_counter()
     described = demo.build_task(featurizer, config, max_memory=args.memory)
@@ -333,7 +337,7 @@ def main(argv=None) -> int:
         f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n"
                 + (ceiling_table + "\n\n" if ceiling_table else "") + table + "\n")
     path = write_json(args.name, {
-        "config": {"grasp_overrides": args.grasp, "register_overrides": args.register, "engine_overrides": args.engine, "classical_overrides": args.classical, "category_positives": config.category_positives, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings, "shape_completion": not args.no_shape_completion,
+        "config": {"grasp_overrides": args.grasp, "register_overrides": args.register, "engine_overrides": args.engine, "classical_overrides": args.classical, "category_positives": config.category_positives, "scan_labels": args.scan_labels, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings, "shape_completion": not args.no_shape_completion,
                    "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
         "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
         "mean_rates_over_keys": {"first_instance": mean_rates[0], "second_instance": mean_rates[1] if n2 else None,

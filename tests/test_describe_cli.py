@@ -265,7 +265,7 @@ def test_scribbles_on_a_posed_photo_label_the_scans_parts(tmp_path, capsys):
     mesh_path = tmp_path / "sphere.ply"
     o3d.io.write_triangle_mesh(str(mesh_path), o3d.geometry.TriangleMesh.create_sphere(0.05, resolution=16))
     out = tmp_path / "t"
-    args = ("--images", photos, "--memory", mesh_path, "--views", views, "--out", out)
+    args = ("--images", photos, "--memory", mesh_path, "--views", views, "--out", out, "--label-scan")
     rc, _, err = run(capsys, *args[:2], "--scribbles", tmp_path / "scribbles", *args[2:])
     assert rc == 0, err
     obj = TaskDescription.load(out).objects["ball"]
@@ -276,10 +276,14 @@ def test_scribbles_on_a_posed_photo_label_the_scans_parts(tmp_path, capsys):
     front = z < 0
     assert np.mean(top[front & (y < -0.02)] > 0.8) > 0.95 and np.mean(bottom[front & (y > 0.02)] > 0.8) > 0.95
     assert np.all(top[front & (y > 0.02)] < 0.2) and np.all(bottom[front & (y < -0.02)] < 0.2)
-    # A part scribbled on no posed photo leaves the scan to its descriptors, and says so.
+    rc, _, _ = run(capsys, *args[:2], "--scribbles", tmp_path / "scribbles", *args[2:-1])  # without the flag
+    assert rc == 0 and TaskDescription.load(out).objects["ball"].shape_part_prob is None
+    # A part scribbled on no posed photo cannot label the scan: refused by name, the task kept.
     (tmp_path / "scribbles" / "ball" / "side").mkdir()
     (tmp_path / "photos" / "ball" / "other.png").write_bytes((views / "v0.png").read_bytes())
     cv2.imwrite(str(tmp_path / "scribbles" / "ball" / "side" / "other.png"), hit.astype(np.uint8))
     rc, _, err = run(capsys, *args[:2], "--scribbles", tmp_path / "scribbles", *args[2:])
-    assert rc == 0 and "scribbled on no posed photo" in err, err
-    assert TaskDescription.load(out).objects["ball"].shape_part_prob is None
+    assert rc == 2 and "part(s) side are scribbled on no posed photo" in err, err
+    assert "side" not in TaskDescription.load(out).objects["ball"].parts
+    rc, _, err = run(capsys, *args[:2], *args[2:])
+    assert rc == 2 and "--label-scan needs" in err

@@ -105,8 +105,13 @@ def test_infer_on_a_generated_scene_written_to_png(tmp_path, capsys):
     from vimex_jax.features.registry import make_featurizer
     from vimex_jax.sim import make_scene
 
-    config = demo.DemoConfig(instances=("mug_red",), image_size=(240, 320), views=3, backgrounds=4, particles=128)
+    config = demo.DemoConfig(instances=("mug_red",), image_size=(240, 320), views=3, backgrounds=4, particles=128,
+                             scan_labels=True)
     described = demo.build_task(make_featurizer("classical"), config)
+    mug = described.task.objects["mug"]
+    assert list(mug.shape_part_prob) == list(mug.parts)  # the scribbles labelled the scan
+    handle = np.asarray(mug.shape_part_prob["handle"])
+    assert 0.05 < np.mean(handle > 0.5) < 0.3  # the handle is a small share of the mug's surface
     demo.save_store(tmp_path / "negs.store", described)
     described.task.save(tmp_path / "mug.task")
     scene = make_scene(["mug_red"], seed=4, intrinsics=config.intrinsics)

@@ -55,6 +55,12 @@ class DemoConfig:
                     real-world protocol, section 7: objects are defined by images, "annotations
                     solely come from the images of one instance"). The engine then holds
                     ``views × instances per category`` positives.
+    scan_labels:    also label the scan's samples with their parts from the scribbles
+                    (``memory.scribble_parts`` of the strokes back-projected with the views'
+                    depth; ``TaskDescription.set_shape_parts``), which the engine then reads
+                    instead of the samples' descriptors. Off by default: on the grasp benchmark
+                    (with ``GraspConfig.scan_cavity_weight=3``) it lifts seed 0 and lowers seed
+                    1 (``benchmarks/grasp_sim.md``).
     """
 
     instances: tuple[str, ...] = ("mug_red", "drill_red")
@@ -68,6 +74,7 @@ class DemoConfig:
     k: int = 3
     seed: int = 0
     category_positives: bool = False
+    scan_labels: bool = False
 
     def __post_init__(self):
         from vimex_jax.sim import CATALOG
@@ -251,8 +258,9 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
     """Describe ``config.instances`` from synthetic exemplars (module doc, step 1).
 
     Scribbles are drawn on each view where the part is visible; a part visible in no view, or
-    covered by no patch, raises InputError naming it. The scribbles also label the scan's
-    samples (``memory.scribble_parts`` of the strokes back-projected with the views' depth). ``progress(n)`` is called as work is done
+    covered by no patch, raises InputError naming it. With ``config.scan_labels`` the scribbles
+    also label the scan's samples (``memory.scribble_parts`` of the strokes back-projected with
+    the views' depth). ``progress(n)`` is called as work is done
     (one unit per instance and per negative instance).
     """
     from vimex_jax import scribbles, visualize
@@ -298,8 +306,9 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
         surface = shape_model((scan.vertices, scan.triangles))
         task.set_shape(name, surface, vertex_descriptors(surface.points, posed, featurizer.patch_size, featurizer.stride),
                        shape_metadata((scan.vertices, scan.triangles), surface, **_antipodal_options(scan)))
-        labels = scribble_parts(surface.points, [np.concatenate(strokes[p]) for p in strokes])
-        task.set_shape_parts(name, dict(zip(strokes, labels)))
+        if config.scan_labels:
+            labels = scribble_parts(surface.points, [np.concatenate(strokes[p]) for p in strokes])
+            task.set_shape_parts(name, dict(zip(strokes, labels)))
         views_of[name] = views
         thumbs[name] = {n: visualize.thumbnail(v.rgb, v.mask(0)) for n, v in zip(image_names, views)}
         if progress:

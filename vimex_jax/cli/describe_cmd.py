@@ -38,10 +38,10 @@ the posed photos of the scanned object and a cameras.json:
                 "world_to_camera": [[..4x4..]]}}, ...]}}
 
 ("mask" is optional; a view may carry its own "intrinsics"; depth is a 16-bit PNG in units of
-depth_scale metres, default millimetres, or a .npy in metres.) When every part is scribbled on
-at least one posed photo (the photo also among --images, its scribble under its file stem), the
-scribbles also label the scan's samples with their parts (`memory.scribble_parts`), which the
-engine then prefers to the samples' descriptors.
+depth_scale metres, default millimetres, or a .npy in metres.) With --label-scan, and every
+part scribbled on at least one posed photo (the photo also among --images, its scribble under
+its file stem), the scribbles also label the scan's samples with their parts
+(`memory.scribble_parts`), which the engine then reads instead of the samples' descriptors.
 
 If --out already holds a task, the object is added to it (or replaced), provided the task was
 built with the same featurizer.
@@ -67,6 +67,8 @@ def register(subparsers) -> None:
     p.add_argument("--negatives", metavar="STORE", help="negative store (from `vimex negatives build`)")
     p.add_argument("--memory", metavar="MESH", help="scanned mesh of the object (.ply/.obj) for memory records")
     p.add_argument("--views", metavar="DIR", help="posed photos of the scanned object (with cameras.json)")
+    p.add_argument("--label-scan", action="store_true",
+                   help="label the scan's samples with their parts from the scribbles on the posed photos")
     add_featurizer_options(p)
     p.add_argument("--object", metavar="NAME", help="object name (default: the --images folder's name)")
     p.add_argument("--k", type=int, help=f"K of the any-top-K rule (default {DEFAULT_K})")
@@ -92,6 +94,8 @@ def run(args) -> int:
         raise InputError("--out TASK is required")
     if bool(args.memory) != bool(args.views):
         raise InputError("--memory MESH and --views DIR go together")
+    if args.label_scan and not (args.memory and args.scribbles):
+        raise InputError("--label-scan needs --memory MESH --views DIR and --scribbles DIR")
     if args.cross_validate and not args.negatives:
         raise InputError("--cross-validate needs a negative store (--negatives STORE)")
     if args.cross_validate and args.k is not None:
@@ -202,12 +206,13 @@ def build(args) -> None:
         records, scan, scan_descriptors, scan_metadata, posed = _memory(featurizer, Path(args.memory), Path(args.views))
         task.set_memory(name, records)
         task.set_shape(name, scan, scan_descriptors, scan_metadata)
-        labels = _scan_labels(layout, posed, scan)
+        labels = _scan_labels(layout, posed, scan) if args.label_scan else None
         if labels is not None:
             task.set_shape_parts(name, labels)
-        elif any(set(files) & set(posed) for files in layout.values()):
-            _warn("some parts are scribbled on no posed photo in --views: the scan's parts are read from its "
-                  "descriptors, not from the scribbles")
+        elif args.label_scan:
+            unposed = [p for p, files in layout.items() if not set(files) & set(posed)]
+            raise InputError(f"--label-scan: part(s) {', '.join(unposed)} are scribbled on no posed photo in "
+                             f"{args.views} (a scribble labels the scan when its image stem is a view's)")
 
     task.save(out)
     obj = task.objects[name]
