@@ -285,14 +285,15 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
             task.add_positive(name, peer_glb, peer_spatial, [f"{other}_view{k}" for k in range(len(peer_views))])
         scan = memory_input(views)
         posed = _posed_views(views, scan, spatial, tr)
-        strokes = {}  # each part's scribbled points on the scan, for its samples' part labels
+        strokes = {}  # with config.scan_labels: each part's scribbled points on the scan
         for part in benchmark_parts(instance):
             descs, strokes[part] = [], []
             for k, v in enumerate(views):
                 if not v.part_mask(0, part).any():
                     continue
                 s = scribbles_from_parts(v, part, seed=config.seed + k)
-                strokes[part].append(scribble_points(posed[k], s))
+                if config.scan_labels:
+                    strokes[part].append(scribble_points(posed[k], s))
                 t = type(tr)(tr.offset[k], tr.scale[k], tr.valid[k])
                 try:
                     descs.append(scribbles.part_descriptors(spatial[k], s, t, geometry, mask=v.mask(0),

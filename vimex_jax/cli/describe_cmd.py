@@ -206,13 +206,8 @@ def build(args) -> None:
         records, scan, scan_descriptors, scan_metadata, posed = _memory(featurizer, Path(args.memory), Path(args.views))
         task.set_memory(name, records)
         task.set_shape(name, scan, scan_descriptors, scan_metadata)
-        labels = _scan_labels(layout, posed, scan) if args.label_scan else None
-        if labels is not None:
-            task.set_shape_parts(name, labels)
-        elif args.label_scan:
-            unposed = [p for p, files in layout.items() if not set(files) & set(posed)]
-            raise InputError(f"--label-scan: part(s) {', '.join(unposed)} are scribbled on no posed photo in "
-                             f"{args.views} (a scribble labels the scan when its image stem is a view's)")
+        if args.label_scan:
+            task.set_shape_parts(name, _scan_labels(layout, posed, scan, args.views))
 
     task.save(out)
     obj = task.objects[name]
@@ -268,16 +263,19 @@ def _memory(featurizer, mesh_path: Path, views_dir: Path):
             memory.shape_metadata(mesh, scan), {Path(e["image"]).stem: v for e, v in zip(entries, views)})
 
 
-def _scan_labels(layout: dict, posed: dict, scan):
+def _scan_labels(layout: dict, posed: dict, scan, views_dir) -> dict:
     """The scan samples' part labels from the scribbles drawn on posed photos (a scribble whose
     image stem is a --views photo's: its strokes are back-projected with that photo's depth,
-    ``memory.scribble_parts``), or None unless every part has one."""
+    ``memory.scribble_parts``). Raises InputError naming the parts scribbled on no posed photo."""
     import numpy as np
 
     from vimex_jax import memory, scribbles
+    from vimex_jax.errors import InputError
 
-    if not layout or any(not set(files) & set(posed) for files in layout.values()):
-        return None
+    unposed = [p for p, files in layout.items() if not set(files) & set(posed)]
+    if unposed:
+        raise InputError(f"--label-scan: part(s) {', '.join(unposed)} are scribbled on no posed photo in "
+                         f"{views_dir} (a scribble labels the scan when its image stem is a view's)")
     strokes = {}
     for part, files in layout.items():
         strokes[part] = np.concatenate([
