@@ -166,8 +166,8 @@ class GraspConfig:
                          90.6 → 89.6 %, seed 1 94.3 → 93.8 %, mean of 4 keys): the blue mug's
                          rim pinches give way to grasps on its handle, whose parts the scan's
                          descriptors read as body. With the scan's parts labelled from the
-                         scribbles instead (an experiment outside the engine) seed 0 reaches
-                         93.8 % (benchmarks/grasp_sim.md).
+                         scribbles instead (``DemoConfig.scan_labels``) seed 0 reaches 93.2 %
+                         and seed 1 falls to 90.6 % (benchmarks/grasp_sim.md).
     """
 
     num_particles: int = 1024
