@@ -32,6 +32,7 @@ from vimex_jax.grasp.particles import (
     SceneCollision,
     mix,
     refine,
+    robust_rank,
 )
 from vimex_jax.grasp.visible import VISIBLE_GRASP, surface_sums, visible_geometry, visible_part_score
 
@@ -199,27 +200,40 @@ def _infer_all_parts(field, scene, key, config):
     context = GraspContext(scene, jnp.int32(0), config)
     sums = surface_sums(field)
     k_vis, k_occ = jax.random.split(key)
-    sets = {}
+    sets, ranks = {}, {}
     for routine, aff, geometry, score, k, n in (
         (VISIBLE, VISIBLE_GRASP, visible_geometry, visible_part_score, k_vis, config.num_visible),
         (OCCLUDED, OCCLUDED_GRASP, occluded_geometry, occluded_part_score, k_occ, config.num_occluded),
     ):
         if n:
+            geometry_aff = Affordance(aff.sample, geometry, aff.name)
+
+            def part_weights(samples, geo, contacts, a, score=score):
+                return geo + jax.vmap(lambda p: score(field, sums, a, p, config))(samples) + _scan_part(
+                    context, contacts, a)
+
             samples = draw(aff, field, context, k, n)
-            geo, contacts = _weigh_geometry(Affordance(aff.sample, geometry, aff.name), field, context, samples)
-            per_part = jax.vmap(
-                lambda a, score=score, samples=samples, contacts=contacts: jax.vmap(
-                    lambda p: score(field, sums, a, p, config))(samples) + _scan_part(context, contacts, a)
-            )(parts)
-            sets[routine] = (samples, geo[None] + per_part)
-    return jax.vmap(lambda a: mix({r: (smp, w[a]) for r, (smp, w) in sets.items()}, a, config.top_k))(parts)
+            geo, contacts = _weigh_geometry(geometry_aff, field, context, samples)
+            per_part = jax.vmap(lambda a, samples=samples, geo=geo, contacts=contacts, f=part_weights: f(
+                samples, geo, contacts, a))(parts)
+            sets[routine] = (samples, per_part)
+            if config.robust_candidates:
+                def reweigh(moved, a, geometry_aff=geometry_aff, f=part_weights):
+                    geo, contacts = _weigh_geometry(geometry_aff, field, context, moved)
+                    return f(moved, geo, contacts, a)
+
+                # Folded off the draw's key, so the particles do not depend on the ranking.
+                ranks[routine] = jax.vmap(lambda a, w, samples=samples, k=k, f=reweigh: robust_rank(
+                    jax.random.fold_in(k, 2), samples, w, lambda m: f(m, a), config))(parts, per_part)
+    return jax.vmap(lambda a: mix({r: (smp, w[a]) for r, (smp, w) in sets.items()}, a, config.top_k,
+                                  {r: w[a] for r, w in ranks.items()} if ranks else None))(parts)
 
 
 @jax.jit
 def _infer_grasps(field, scene, part, key, config):
     context = GraspContext(scene, part, config)
     k_vis, k_occ = jax.random.split(key)
-    sets = {}
+    sets, ranks = {}, {}
     for routine, aff, k, n in (
         (VISIBLE, VISIBLE_GRASP, k_vis, config.num_visible),
         (OCCLUDED, OCCLUDED_GRASP, k_occ, config.num_occluded),
@@ -234,4 +248,7 @@ def _infer_grasps(field, scene, part, key, config):
                     jax.random.fold_in(k, 1), samples, logw, lambda s, aff=aff: _weigh(aff, field, context, s), config
                 )
             sets[routine] = (samples, logw)
-    return mix(sets, part, config.top_k)
+            if config.robust_candidates:
+                ranks[routine] = robust_rank(jax.random.fold_in(k, 2), samples, logw,
+                                             lambda s, aff=aff: _weigh(aff, field, context, s), config)
+    return mix(sets, part, config.top_k, ranks or None)

@@ -50,8 +50,11 @@ _TRACED = (
     "scan_cone_margin",
     "contact_part_weight",
     "scan_cavity_weight",
+    "robust_translation_sigma",
+    "robust_rotation_sigma",
 )
-_STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds", "scan_shift")
+_STATIC = ("num_particles", "visible_fraction", "top_k", "refine_rounds", "scan_shift", "robust_candidates",
+           "robust_moves")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,6 +89,16 @@ class GraspConfig:
                          grasp benchmark 3 mm lifted key 0 (seed 0 91.7 → 93.8 %, seed 1 93.8
                          → 97.9 %), where it was chosen, but not the other three keys (mean of
                          4 keys 90.6 → 91.7 % and 94.3 → 93.8 %; benchmarks/grasp_sim.md).
+      robust_candidates: how many of each routine's heaviest particles the best k are chosen
+                         from by their robust weight (0, the default: the best k are the
+                         heaviest particles). Each candidate is moved ``robust_moves`` times by
+                         ``robust_translation_sigma`` / ``robust_rotation_sigma`` about its
+                         fingertip centre and re-weighed; its robust weight is the mean of the
+                         weights of it and its moves (:func:`robust_rank`), the weight it
+                         expects when the object sits a little off where the scene puts it.
+                         The log-weights stay the importance weights; only ``best`` changes.
+                         Must be at least ``top_k``.
+      robust_moves:      moves per candidate (8).
     Traced (a change reuses the compilation):
       gripper:           the :class:`GripperConfig`.
       clearance:         visible: opening = antipodal distance + clearance (2 cm, 1 cm a side:
@@ -116,6 +129,9 @@ class GraspConfig:
                          0 at best, like every other term.
       refine_translation_sigma: std of a refinement step's fingertip-centre move (2 mm).
       refine_rotation_sigma:    std of a refinement step's rotation angle, radians (0.1).
+      robust_translation_sigma: std of a robust move's fingertip-centre shift (2 mm, a
+                         registration's error).
+      robust_rotation_sigma:    std of a robust move's rotation angle, radians (0.05, 3°).
       support_clearance: every gripper point must stay this far above the support plane of
                          the scene, when it has one (:class:`SceneCollision`; 3 mm).
       slope_weight:      visible weight: scale of the far-contact term ``(cos φ - 1) /
@@ -201,6 +217,10 @@ class GraspConfig:
     scan_shift: float = 0.0
     contact_part_weight: float = 3.0
     scan_cavity_weight: float = 0.0
+    robust_candidates: int = 0
+    robust_moves: int = 8
+    robust_translation_sigma: float = 0.002
+    robust_rotation_sigma: float = 0.05
 
     def __post_init__(self):
         if int(self.num_particles) != self.num_particles or self.num_particles < 1:
@@ -211,6 +231,15 @@ class GraspConfig:
             raise InputError(f"GraspConfig.top_k must be in [1, num_particles={self.num_particles}], got {self.top_k}")
         if int(self.refine_rounds) != self.refine_rounds or self.refine_rounds < 0:
             raise InputError(f"GraspConfig.refine_rounds must be an integer >= 0, got {self.refine_rounds}")
+        for name in ("robust_candidates", "robust_moves"):
+            value = getattr(self, name)
+            if int(value) != value or value < 0:
+                raise InputError(f"GraspConfig.{name} must be an integer >= 0, got {value}")
+        if self.robust_candidates and self.robust_candidates < self.top_k:
+            raise InputError(f"GraspConfig.robust_candidates must be 0 or at least top_k={self.top_k}, "
+                             f"got {self.robust_candidates}")
+        if self.robust_candidates and self.robust_moves < 1:
+            raise InputError("GraspConfig.robust_moves must be at least 1 when robust_candidates is set, got 0")
         for name in (*_TRACED, "scan_shift"):
             value = getattr(self, name)
             # Traced or placeholder leaves appear when JAX rebuilds the config; only check numbers.
@@ -316,16 +345,16 @@ class GraspParticles(NamedTuple):
         return jnp.any(jnp.isfinite(self.log_weight))
 
 
-def perturb(key: PRNGKeyArray, sample: GraspSample, config: GraspConfig) -> GraspSample:
-    """One refinement move of a grasp: rotate about a random axis through the fingertip centre
-    by ``N(0, refine_rotation_sigma²)`` and shift that centre by ``N(0, refine_translation_sigma²)``
-    per axis; width and contact stay (the weights judge the moved pose against them)."""
+def perturb(key: PRNGKeyArray, sample: GraspSample, translation_sigma, rotation_sigma) -> GraspSample:
+    """One random move of a grasp: rotate about a random axis through the fingertip centre by
+    ``N(0, rotation_sigma²)`` and shift that centre by ``N(0, translation_sigma²)`` per axis;
+    width and contact stay (the weights judge the moved pose against them)."""
     k_axis, k_angle, k_shift = jax.random.split(key, 3)
     axis = jax.random.normal(k_axis, (3,))
     axis = axis / jnp.maximum(jnp.linalg.norm(axis), 1e-12)
-    angle = config.refine_rotation_sigma * jax.random.normal(k_angle, ())
+    angle = rotation_sigma * jax.random.normal(k_angle, ())
     rot = se3.rotation_about_axis(axis, angle) @ sample.pose[:3, :3]
-    origin = sample.pose[:3, 3] + config.refine_translation_sigma * jax.random.normal(k_shift, (3,))
+    origin = sample.pose[:3, 3] + translation_sigma * jax.random.normal(k_shift, (3,))
     return GraspSample(se3.pose(rot, origin), sample.width, sample.contact)
 
 
@@ -349,8 +378,9 @@ def refine(
         cdf = jnp.cumsum(jax.nn.softmax(logits))
         u = (jnp.arange(n) + jax.random.uniform(k_pick, ())) / n * cdf[-1]
         pick = jnp.minimum(jnp.searchsorted(cdf, u, side="right"), n - 1)
-        moved = jax.vmap(perturb, in_axes=(0, 0, None))(
-            jax.random.split(k_move, n), jax.tree.map(lambda a: a[pick], samples), config
+        moved = jax.vmap(perturb, in_axes=(0, 0, None, None))(
+            jax.random.split(k_move, n), jax.tree.map(lambda a: a[pick], samples),
+            config.refine_translation_sigma, config.refine_rotation_sigma,
         )
         pooled = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), samples, moved)
         pooled_w = jnp.concatenate([log_weight, reweigh(moved)])
@@ -359,8 +389,41 @@ def refine(
     return samples, log_weight
 
 
+def robust_rank(
+    key: PRNGKeyArray,
+    samples: GraspSample,
+    log_weight: Float[Array, "Pr"],
+    reweigh: Callable[[GraspSample], Float[Array, "M"]],
+    config: GraspConfig,
+) -> Float[Array, "Pr"]:
+    """The robust log-weight of one routine's ``config.robust_candidates`` heaviest particles,
+    ``-inf`` for the others (the ranking :func:`mix` picks the best k by).
+
+    Each candidate g is moved J = ``config.robust_moves`` times (:func:`perturb` with the
+    robust sigmas) and scored ``log((w(g) + Σ_j w(g_j)) / (J + 1))``: the mean of its own and
+    its moves' weights. A grasp at the edge of a constraint (a pad corner at the friction cone's
+    rim, a finger a millimetre off a surface) keeps little of its weight under the moves; one
+    inside its constraints keeps most. A candidate with a finite weight keeps a finite score.
+    """
+    n = log_weight.shape[0]
+    m, moves = min(config.robust_candidates, n), config.robust_moves
+    top = jax.lax.top_k(log_weight, m)[1]
+    candidates = jax.tree.map(lambda a: jnp.repeat(a[top], moves, axis=0), samples)
+    moved = jax.vmap(perturb, in_axes=(0, 0, None, None))(
+        jax.random.split(key, m * moves), candidates, config.robust_translation_sigma, config.robust_rotation_sigma
+    )
+    moved_w = reweigh(moved).reshape(m, moves)
+    pooled = jnp.concatenate([log_weight[top][:, None], moved_w], axis=1)
+    pooled = jnp.where(jnp.isnan(pooled), -jnp.inf, pooled)
+    score = jax.nn.logsumexp(pooled, axis=1) - jnp.log(moves + 1.0)
+    return jnp.full(n, -jnp.inf, log_weight.dtype).at[top].set(jnp.where(jnp.isfinite(log_weight[top]), score, -jnp.inf))
+
+
 def mix(
-    sets: dict[int, tuple[GraspSample, Float[Array, "Pr"]]], part: Int[Array, ""], top_k: int
+    sets: dict[int, tuple[GraspSample, Float[Array, "Pr"]]],
+    part: Int[Array, ""],
+    top_k: int,
+    rank: dict[int, Float[Array, "Pr"]] | None = None,
 ) -> GraspParticles:
     """Concatenate per-routine particles ``{routine: (samples, unnormalised log-weights)}`` and
     normalise them jointly (section 6: "the two particle filters ... are then mixed").
@@ -368,6 +431,8 @@ def mix(
     The routines' shares of the particles are fixed by the config; weights are normalised over
     the union, so a routine whose particles satisfy the loss better carries more of the mass.
     A routine with no admissible particle contributes only ``-inf``; all ``-inf`` stays ``-inf``.
+    ``rank`` ({routine: (Pr,) scores}, e.g. :func:`robust_rank`) orders ``best`` instead of the
+    log-weights.
     """
     pieces = [(routine, s, w) for routine, (s, w) in sorted(sets.items()) if w.shape[0] > 0]
     pose = jnp.concatenate([s.pose for _, s, _ in pieces])
@@ -376,4 +441,5 @@ def mix(
     logw = normalize_log_weights(jnp.concatenate([w for _, _, w in pieces]))
     routine = jnp.concatenate([jnp.full(w.shape, r, jnp.int32) for r, _, w in pieces])
     part_ids = jnp.full(logw.shape, part, jnp.int32)
-    return GraspParticles(pose, width, contact, logw, routine, part_ids, best_indices(logw, top_k))
+    order = logw if rank is None else jnp.concatenate([rank[r] for r, _, _ in pieces])
+    return GraspParticles(pose, width, contact, logw, routine, part_ids, best_indices(order, top_k))
