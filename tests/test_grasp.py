@@ -1,5 +1,7 @@
 """Visible and occluded grasp particle filters on a hand-built box-on-a-table field."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -201,6 +203,105 @@ def test_refine_moves_particles_towards_the_weight_and_keeps_weights_consistent(
     np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rot.shape), atol=1e-5)
     dead, dead_w = refine(jax.random.key(1), samples, jnp.full((n,), -jnp.inf), lambda s: jnp.full((n,), -jnp.inf), cfg)
     assert np.all(np.isneginf(np.asarray(dead_w)))
+
+
+def _toy_wells(sharp, broad):
+    """A toy weight with two wells of the fingertip centre: a sharp one (0.5 mm) that is 0 at
+    its bottom and a broad one (2 cm) that is -0.1 at its bottom."""
+
+    def reweigh(s):
+        o = s.pose[:, :3, 3]
+        w_sharp = -jnp.sum((o - sharp) ** 2, axis=-1) / (2 * 0.0005**2)
+        w_broad = -0.1 - jnp.sum((o - broad) ** 2, axis=-1) / (2 * 0.02**2)
+        return jnp.maximum(w_sharp, w_broad)
+
+    return reweigh
+
+
+def _toy_samples(origins):
+    n = origins.shape[0]
+    pose = jnp.tile(jnp.eye(4), (n, 1, 1)).at[:, :3, 3].set(origins)
+    return GraspSample(pose, jnp.full((n,), 0.03), origins)
+
+
+def test_robust_rank_prefers_the_grasp_that_keeps_its_weight_under_small_moves():
+    """A grasp at the bottom of a sharp well outweighs one in a broad well, but loses nearly all
+    of its weight when moved by 2 mm; the robust score ranks it below. The score is the mean of
+    the weights of the candidate and its moves (recomputed by hand from the same keys), only the
+    ``robust_candidates`` heaviest get one, and an inadmissible candidate stays -inf."""
+    from vimex_jax.grasp.particles import perturb, robust_rank
+
+    sharp, broad = jnp.array([0.0, 0.0, 0.5]), jnp.array([0.1, 0.0, 0.5])
+    reweigh = _toy_wells(sharp, broad)
+    origins = jnp.stack([sharp, broad, broad + 0.05, broad - 0.08, broad + 0.3])
+    samples = _toy_samples(origins)
+    logw = reweigh(samples).at[4].set(-jnp.inf)
+    assert float(logw[0]) > float(logw[1])  # by weight alone the sharp grasp is best
+    cfg = GraspConfig(top_k=2, robust_candidates=3, robust_moves=16)
+    key = jax.random.key(2)
+    score = np.asarray(jax.jit(lambda k, s, w: robust_rank(k, s, w, reweigh, cfg))(key, samples, logw))
+    assert score[1] > score[0], "the broad well's grasp must rank first"
+    assert np.isneginf(score[3]) and np.isneginf(score[4]), "only the 3 heaviest are candidates"
+    # By hand: candidate c (heaviest first) takes keys c * J .. c * J + J - 1.
+    J = cfg.robust_moves
+    keys = jax.random.split(key, 3 * J)
+    for c, i in enumerate(np.argsort(-np.asarray(logw), kind="stable")[:3]):
+        one = jax.tree.map(lambda a: a[i], samples)
+        moved = [perturb(keys[c * J + j], one, cfg.robust_translation_sigma, cfg.robust_rotation_sigma) for j in range(J)]
+        weights = np.concatenate([[float(logw[i])], np.asarray(reweigh(jax.tree.map(lambda *a: jnp.stack(a), *moved)))])
+        want = np.log(np.mean(np.exp(weights.astype(np.float64))))
+        np.testing.assert_allclose(score[i], want, rtol=1e-4, atol=1e-5)
+    # Nothing admissible: nothing ranked.
+    dead = robust_rank(key, samples, jnp.full((5,), -jnp.inf), lambda s: jnp.full((s.pose.shape[0],), -jnp.inf), cfg)
+    assert np.all(np.isneginf(np.asarray(dead)))
+
+
+def test_mix_orders_the_best_by_the_rank_and_keeps_the_importance_weights():
+    from vimex_jax.grasp.particles import mix
+
+    samples = _toy_samples(jnp.zeros((4, 3)))
+    logw = jnp.array([0.0, -1.0, -2.0, -jnp.inf])
+    rank = jnp.array([-3.0, -0.5, -1.0, -jnp.inf])
+    plain = mix({grasp.VISIBLE: (samples, logw)}, jnp.int32(0), 2)
+    ranked = mix({grasp.VISIBLE: (samples, logw)}, jnp.int32(0), 2, {grasp.VISIBLE: rank})
+    np.testing.assert_array_equal(plain.best, [0, 1])
+    np.testing.assert_array_equal(ranked.best, [1, 2])
+    np.testing.assert_allclose(ranked.log_weight, plain.log_weight)
+
+
+def test_robust_ranking_reorders_only_the_best(field, table):
+    """With ``robust_candidates`` the particles and their weights are those of the default run;
+    the best k are admissible particles, ordered by the robust score (not by weight, on this
+    box), and infer_grasps_all_parts ranks each part as infer_grasps does."""
+    from vimex_jax.grasp import infer_grasps_all_parts
+
+    key = jax.random.key(4)
+    cfg = GraspConfig(num_particles=256, visible_fraction=0.5, top_k=8, refine_rounds=0)
+    robust = dataclasses.replace(cfg, robust_candidates=32)
+    plain = infer_grasps(field, *table, 0, key, cfg)
+    ranked = infer_grasps(field, *table, 0, key, robust)
+    np.testing.assert_allclose(ranked.pose, plain.pose)
+    np.testing.assert_allclose(ranked.log_weight, plain.log_weight)
+    best = np.asarray(ranked.best)
+    assert np.all(np.isfinite(np.asarray(ranked.log_weight)[best]))
+    assert not np.array_equal(best, np.asarray(plain.best)), "the moves should reorder some of the best"
+    # Every best particle is among its routine's 32 heaviest.
+    for i in best:
+        r = int(ranked.routine[i])
+        assert i in _best_of(ranked, r, 32)
+    together = infer_grasps_all_parts(field, *table, key, robust)
+    np.testing.assert_array_equal(together.best[0], best)
+
+
+def test_robust_ranking_config_errors_name_the_field(field, table):
+    with pytest.raises(InputError, match="robust_candidates"):
+        GraspConfig(top_k=16, robust_candidates=8)
+    with pytest.raises(InputError, match="robust_candidates"):
+        GraspConfig(robust_candidates=-1)
+    with pytest.raises(InputError, match="robust_moves"):
+        GraspConfig(robust_candidates=32, robust_moves=0)
+    with pytest.raises(InputError, match="robust_translation_sigma"):
+        GraspConfig(robust_translation_sigma=float("nan"))
 
 
 def test_part_term_is_the_normalised_surface_share(field):
