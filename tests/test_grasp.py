@@ -226,8 +226,8 @@ def _toy_samples(origins):
 
 def test_robust_rank_prefers_the_grasp_that_keeps_its_weight_under_small_moves():
     """A grasp at the bottom of a sharp well outweighs one in a broad well, but loses nearly all
-    of its weight when moved by 2 mm; the robust score ranks it below. The score is the mean of
-    the weights of the candidate and its moves (recomputed by hand from the same keys), only the
+    of its weight when moved by 2 mm; the robust score ranks it below. The score is the median of
+    the log-weights of the candidate and its moves (recomputed by hand from the same keys), only the
     ``robust_candidates`` heaviest get one, and an inadmissible candidate stays -inf."""
     from vimex_jax.grasp.particles import perturb, robust_rank
 
@@ -249,7 +249,7 @@ def test_robust_rank_prefers_the_grasp_that_keeps_its_weight_under_small_moves()
         one = jax.tree.map(lambda a: a[i], samples)
         moved = [perturb(keys[c * J + j], one, cfg.robust_translation_sigma, cfg.robust_rotation_sigma) for j in range(J)]
         weights = np.concatenate([[float(logw[i])], np.asarray(reweigh(jax.tree.map(lambda *a: jnp.stack(a), *moved)))])
-        want = np.log(np.mean(np.exp(weights.astype(np.float64))))
+        want = np.sort(weights)[J // 2]
         np.testing.assert_allclose(score[i], want, rtol=1e-4, atol=1e-5)
     # Nothing admissible: nothing ranked.
     dead = robust_rank(key, samples, jnp.full((5,), -jnp.inf), lambda s: jnp.full((s.pose.shape[0],), -jnp.inf), cfg)

@@ -93,9 +93,9 @@ class GraspConfig:
                          from by their robust weight (0, the default: the best k are the
                          heaviest particles). Each candidate is moved ``robust_moves`` times by
                          ``robust_translation_sigma`` / ``robust_rotation_sigma`` about its
-                         fingertip centre and re-weighed; its robust weight is the mean of the
-                         weights of it and its moves (:func:`robust_rank`), the weight it
-                         expects when the object sits a little off where the scene puts it.
+                         fingertip centre and re-weighed; its robust weight is the median of
+                         the log-weights of it and its moves (:func:`robust_rank`), the weight
+                         it keeps when the object sits a little off where the scene puts it.
                          The log-weights stay the importance weights; only ``best`` changes.
                          Must be at least ``top_k``.
       robust_moves:      moves per candidate (8).
@@ -400,10 +400,12 @@ def robust_rank(
     ``-inf`` for the others (the ranking :func:`mix` picks the best k by).
 
     Each candidate g is moved J = ``config.robust_moves`` times (:func:`perturb` with the
-    robust sigmas) and scored ``log((w(g) + Σ_j w(g_j)) / (J + 1))``: the mean of its own and
-    its moves' weights. A grasp at the edge of a constraint (a pad corner at the friction cone's
-    rim, a finger a millimetre off a surface) keeps little of its weight under the moves; one
-    inside its constraints keeps most. A candidate with a finite weight keeps a finite score.
+    robust sigmas) and scored by the median of the J + 1 log-weights of it and its moves (the
+    lower median when J + 1 is even): the weight it keeps in at least half of them. A grasp at
+    the edge of a constraint (a pad corner at the friction cone's rim, a finger a millimetre off
+    a surface) loses it in most moves, and scores -inf when more than half are refused; one
+    inside its constraints keeps most of it. (The mean of the weights, ``log Σ exp / (J+1)``,
+    would follow the heaviest move instead: the weights span orders of magnitude.)
     """
     n = log_weight.shape[0]
     m, moves = min(config.robust_candidates, n), config.robust_moves
@@ -415,7 +417,7 @@ def robust_rank(
     moved_w = reweigh(moved).reshape(m, moves)
     pooled = jnp.concatenate([log_weight[top][:, None], moved_w], axis=1)
     pooled = jnp.where(jnp.isnan(pooled), -jnp.inf, pooled)
-    score = jax.nn.logsumexp(pooled, axis=1) - jnp.log(moves + 1.0)
+    score = jnp.sort(pooled, axis=1)[:, moves // 2]
     return jnp.full(n, -jnp.inf, log_weight.dtype).at[top].set(jnp.where(jnp.isfinite(log_weight[top]), score, -jnp.inf))
 
 
