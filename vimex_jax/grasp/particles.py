@@ -97,7 +97,10 @@ class GraspConfig:
                          the log-weights of it and its moves (:func:`robust_rank`), the weight
                          it keeps when the object sits a little off where the scene puts it.
                          The log-weights stay the importance weights; only ``best`` changes.
-                         Must be at least ``top_k``.
+                         Must be at least ``top_k``. On the grasp benchmark 64 moved the
+                         mean of 4 keys from 90.6 to 91.1 % (seed 0) and from 94.3 to 90.6 %
+                         (seed 1; benchmarks/grasp_sim.md): the misses left are biases of the
+                         model, which keep their weight under the moves.
       robust_moves:      moves per candidate (8).
     Traced (a change reuses the compilation):
       gripper:           the :class:`GripperConfig`.
