@@ -214,8 +214,7 @@ def _infer_all_parts(field, scene, key, config):
 
             samples = draw(aff, field, context, k, n)
             geo, contacts = _weigh_geometry(geometry_aff, field, context, samples)
-            per_part = jax.vmap(lambda a, samples=samples, geo=geo, contacts=contacts, f=part_weights: f(
-                samples, geo, contacts, a))(parts)
+            per_part = jax.vmap(part_weights, in_axes=(None, None, None, 0))(samples, geo, contacts, parts)
             sets[routine] = (samples, per_part)
             if config.robust_candidates:
                 def reweigh(moved, a, geometry_aff=geometry_aff, f=part_weights):
