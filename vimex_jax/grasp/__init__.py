@@ -217,13 +217,15 @@ def _infer_all_parts(field, scene, key, config):
             per_part = jax.vmap(part_weights, in_axes=(None, None, None, 0))(samples, geo, contacts, parts)
             sets[routine] = (samples, per_part)
             if config.robust_candidates:
-                def reweigh(moved, a, geometry_aff=geometry_aff, f=part_weights):
-                    geo, contacts = _weigh_geometry(geometry_aff, field, context, moved)
-                    return f(moved, geo, contacts, a)
+                def rank_part(a, w, samples=samples, k=k, geometry_aff=geometry_aff, f=part_weights):
+                    def reweigh(moved):
+                        geo, contacts = _weigh_geometry(geometry_aff, field, context, moved)
+                        return f(moved, geo, contacts, a)
 
-                # Folded off the draw's key, so the particles do not depend on the ranking.
-                ranks[routine] = jax.vmap(lambda a, w, samples=samples, k=k, f=reweigh: robust_rank(
-                    jax.random.fold_in(k, 2), samples, w, lambda m: f(m, a), config))(parts, per_part)
+                    # Folded off the draw's key, so the particles do not depend on the ranking.
+                    return robust_rank(jax.random.fold_in(k, 2), samples, w, reweigh, config)
+
+                ranks[routine] = jax.vmap(rank_part)(parts, per_part)
     return jax.vmap(lambda a: mix({r: (smp, w[a]) for r, (smp, w) in sets.items()}, a, config.top_k,
                                   {r: w[a] for r, w in ranks.items()} if ranks else None))(parts)
 

@@ -412,16 +412,15 @@ def robust_rank(
     """
     n = log_weight.shape[0]
     m, moves = min(config.robust_candidates, n), config.robust_moves
-    top = jax.lax.top_k(log_weight, m)[1]
+    top_w, top = jax.lax.top_k(log_weight, m)
     candidates = jax.tree.map(lambda a: jnp.repeat(a[top], moves, axis=0), samples)
     moved = jax.vmap(perturb, in_axes=(0, 0, None, None))(
         jax.random.split(key, m * moves), candidates, config.robust_translation_sigma, config.robust_rotation_sigma
     )
-    moved_w = reweigh(moved).reshape(m, moves)
-    pooled = jnp.concatenate([log_weight[top][:, None], moved_w], axis=1)
+    pooled = jnp.concatenate([top_w[:, None], reweigh(moved).reshape(m, moves)], axis=1)
     pooled = jnp.where(jnp.isnan(pooled), -jnp.inf, pooled)
-    score = jnp.sort(pooled, axis=1)[:, moves // 2]
-    return jnp.full(n, -jnp.inf, log_weight.dtype).at[top].set(jnp.where(jnp.isfinite(log_weight[top]), score, -jnp.inf))
+    score = jnp.where(jnp.isfinite(top_w), jnp.sort(pooled, axis=1)[:, moves // 2], -jnp.inf)
+    return jnp.full(n, -jnp.inf, log_weight.dtype).at[top].set(score)
 
 
 def mix(
