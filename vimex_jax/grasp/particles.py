@@ -153,7 +153,9 @@ class GraspConfig:
                          (``SceneCollision.surface``): scale of the friction-cone term of both
                          fingers' contacts on it, ``-Σ max(0, cos atan(μ) - cos θ) /
                          align_temperature`` (:func:`~vimex_jax.grasp.contacts.scan_contact_term`;
-                         1; 0 turns it off).
+                         4; 0 turns it off). The term is linear in the cosine, which is flat
+                         near the cone's edge: at weight 1 a pad 5° outside the cone cost 0.5
+                         of log-weight, less than the spread between the best particles.
       scan_contact_depth: how far behind a pad's first touch the scan's samples still belong to
                          its contact patch (0.5 mm). A flat pad inside a concave wall touches
                          with its corners first, where the wall turns away from the closing
@@ -167,10 +169,12 @@ class GraspConfig:
                          where the wall is nearer square. A margin of about half the spacing
                          finds a sample at the corner's angle or past it.
       scan_cone_margin:  radians kept in hand on the friction cone of the scan's contacts
-                         (0.035, 2°): a contact counts as holding within ``atan(μ) -
+                         (0.087, 5°): a contact counts as holding within ``atan(μ) -
                          scan_cone_margin`` of the inward normal. A registration is good to a
                          few degrees, and a grasp planned at the cone's edge slips when the fit
-                         is off by one.
+                         is off by one; a stretched scan reads a pad's corner in a concave wall
+                         squarer than the wall it stands for (the blue mug's inner wall, by
+                         3–5° at the benchmark's rim pinches).
       contact_part_weight: both routines, when the registered scan carries part probabilities
                          (``ContactSurface.part_prob``): scale of the term that asks both
                          fingers' contacts on the scan to lie on the target part
@@ -213,10 +217,10 @@ class GraspConfig:
     slope_weight: float = 0.0
     cavity_weight: float = 3.0
     friction: float = 0.4
-    scan_contact_weight: float = 1.0
+    scan_contact_weight: float = 4.0
     scan_contact_depth: float = 0.0005
     scan_pad_margin: float = 0.0015
-    scan_cone_margin: float = 0.035
+    scan_cone_margin: float = 0.087
     scan_shift: float = 0.0
     contact_part_weight: float = 3.0
     scan_cavity_weight: float = 0.0
