@@ -62,11 +62,12 @@ def test_scan_term_is_zero_inside_the_cone_and_grows_outside(slab):
     # atan(0.4) = 21.8°: 0° and 15° are inside the cone, 35° and 50° outside, 50° worse.
     np.testing.assert_allclose(term[:2], 0.0, atol=1e-6)
     limit = 1 / np.sqrt(1 + 0.4**2)
-    np.testing.assert_allclose(term[2], -2 * (limit - np.cos(np.radians(35))) / config.align_temperature, rtol=0.15)
+    w = config.scan_contact_weight
+    np.testing.assert_allclose(term[2], -w * 2 * (limit - np.cos(np.radians(35))) / config.align_temperature, rtol=0.15)
     assert term[3] < term[2] < 0
     # The weight scales it; an empty surface (a refused registration) weighs nothing.
     half = np.asarray(scan_contact_term(slab, poses, widths, dataclasses.replace(BARE, scan_contact_weight=0.5)))
-    np.testing.assert_allclose(half, 0.5 * term, rtol=1e-5)
+    np.testing.assert_allclose(half, 0.5 / w * term, rtol=1e-5)
     empty = slab._replace(valid=jnp.zeros_like(slab.valid))
     np.testing.assert_array_equal(np.asarray(scan_contact_term(empty, poses, widths, config)), 0.0)
 
@@ -79,7 +80,7 @@ def test_the_cone_margin_and_the_pad_margin_make_the_scan_term_stricter(slab):
     turned = jnp.asarray(_about_z(20)[None])
     np.testing.assert_allclose(np.asarray(scan_contact_term(slab, turned, widths, BARE)), 0.0, atol=1e-6)
     kept = np.asarray(scan_contact_term(slab, turned, widths, dataclasses.replace(BARE, scan_cone_margin=np.radians(2.0))))
-    expected = -2 * (np.cos(np.arctan(0.4) - np.radians(2.0)) - np.cos(np.radians(20))) / GraspConfig().align_temperature
+    expected = -BARE.scan_contact_weight * 2 * (np.cos(np.arctan(0.4) - np.radians(2.0)) - np.cos(np.radians(20))) / BARE.align_temperature
     np.testing.assert_allclose(kept, expected, rtol=0.3)
     assert kept[0] < 0
     # The slab's edge at y = -0.04 sits 1 mm beyond the pad's edge at y = -0.01.
@@ -87,7 +88,7 @@ def test_the_cone_margin_and_the_pad_margin_make_the_scan_term_stricter(slab):
     bare = np.asarray(scan_contact_term(slab, beside, widths, BARE))
     wide = np.asarray(scan_contact_term(slab, beside, widths, dataclasses.replace(BARE, scan_pad_margin=0.0015)))
     limit = 1 / np.sqrt(1 + 0.4**2)
-    np.testing.assert_allclose(bare, -2 * (limit + 1) / GraspConfig().align_temperature, rtol=1e-4)
+    np.testing.assert_allclose(bare, -BARE.scan_contact_weight * 2 * (limit + 1) / BARE.align_temperature, rtol=1e-4)
     assert wide[0] > bare[0] + 10
 
 
@@ -305,8 +306,9 @@ def test_a_pad_moved_across_its_width_turns_a_concave_contact_and_not_a_convex_o
     limit = np.cos(np.arctan(0.27))
     term = float(scan_contact_term(surface, pose[None], width[None], config)[0])
     judged = float(scan_contact_term(surface, pose[None], width[None], dataclasses.replace(config, scan_shift=0.003))[0])
-    np.testing.assert_allclose(term, -(limit - np.cos(np.radians(planned[0]))) / config.align_temperature, rtol=1e-3)
-    np.testing.assert_allclose(judged, -(limit - np.cos(np.radians(moved[0]))) / config.align_temperature, rtol=1e-3)
+    w = config.scan_contact_weight
+    np.testing.assert_allclose(term, -w * (limit - np.cos(np.radians(planned[0]))) / config.align_temperature, rtol=1e-3)
+    np.testing.assert_allclose(judged, -w * (limit - np.cos(np.radians(moved[0]))) / config.align_temperature, rtol=1e-3)
     assert judged < term - 1.0
     # A static number: it fixes how many sweeps are compiled; a negative one is refused.
     with pytest.raises(InputError, match="scan_shift"):
