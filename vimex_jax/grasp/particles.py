@@ -154,7 +154,7 @@ class GraspConfig:
                          fingers' contacts on it, ``-Σ max(0, cos atan(μ) - cos θ) /
                          align_temperature`` (:func:`~vimex_jax.grasp.contacts.scan_contact_term`;
                          4; 0 turns it off). The term is linear in the cosine, which is flat
-                         near the cone's edge: at weight 1 a pad 5° outside the cone cost 0.5
+                         near the cone's edge: at weight 1 a pad 5° past the kept cone cost 0.7
                          of log-weight, less than the spread between the best particles.
       scan_contact_depth: how far behind a pad's first touch the scan's samples still belong to
                          its contact patch (0.5 mm). A flat pad inside a concave wall touches
