@@ -173,8 +173,8 @@ class GraspConfig:
                          scan_cone_margin`` of the inward normal. A registration is good to a
                          few degrees, and a grasp planned at the cone's edge slips when the fit
                          is off by one; a stretched scan reads a pad's corner in a concave wall
-                         squarer than the wall it stands for (the blue mug's inner wall, by
-                         3–5° at the benchmark's rim pinches).
+                         squarer than the wall it stands for (the blue mug's inner wall, by up
+                         to 5° at the benchmark's rim pinches).
       contact_part_weight: both routines, when the registered scan carries part probabilities
                          (``ContactSurface.part_prob``): scale of the term that asks both
                          fingers' contacts on the scan to lie on the target part
@@ -188,7 +188,8 @@ class GraspConfig:
                          turns it off). On the grasp benchmark 3 alone costs a point (seed 0
                          90.6 → 89.6 %, seed 1 94.3 → 93.8 %, mean of 4 keys): the blue mug's
                          rim pinches give way to grasps on its handle, whose parts the scan's
-                         descriptors read as body. With the scan's parts labelled from the
+                         descriptors read as body (measured with 2° kept on the cones, weight
+                         1). With the scan's parts labelled from the
                          scribbles instead (``DemoConfig.scan_labels``) seed 0 reaches 93.2 %
                          and seed 1 falls to 90.6 % (benchmarks/grasp_sim.md).
     """
