@@ -228,10 +228,9 @@ def test_near_tie_goes_to_the_object_whose_scan_fits(setup, two_object_scene):
     assert np.array_equal(settled.object, np.asarray(slots.object)) and not moved.any() and not fits.ok.any()
 
 
-def test_the_scans_part_labels_replace_its_descriptors_reading(setup):
-    engine, negatives = setup
-    names = engine.task.object_names()
-    mug, pan = names.index(SCANNED), names.index("pan_black")
+def _labelled_scan_arrays(engine, negatives):
+    """The engine's arrays with the scanned mug's samples labelled (upper half its first part,
+    lower half its second, 0.8 each)."""
     task = copy.deepcopy(engine.task)
     scan = task.objects[SCANNED].shape
     parts = list(task.objects[SCANNED].parts)
@@ -239,11 +238,44 @@ def test_the_scans_part_labels_replace_its_descriptors_reading(setup):
     labels = {p: (0.8 * upper if j == 0 else 0.8 * (1.0 - upper)) for j, p in enumerate(parts)}
     task.set_shape_parts(SCANNED, labels)
     arrays, _ = E.build_arrays(task, engine.config, negatives)
+    return arrays, scan, parts, labels
+
+
+def test_the_scans_part_labels_replace_its_descriptors_reading(setup):
+    engine, negatives = setup
+    names = engine.task.object_names()
+    mug, pan = names.index(SCANNED), names.index("pan_black")
+    arrays, scan, parts, labels = _labelled_scan_arrays(engine, negatives)
     got, read = np.asarray(arrays.shape_parts), np.asarray(engine.arrays.shape_parts)
     s, n = len(scan.valid), len(parts)
     np.testing.assert_array_equal(got[mug, :n, :s], np.stack([labels[p] for p in parts]))
     assert np.abs(read[mug, :n, :s] - got[mug, :n, :s]).max() > 0.3  # the descriptors read otherwise
     np.testing.assert_array_equal(got[pan], read[pan])  # an object without labels keeps its reading
+    np.testing.assert_array_equal(np.asarray(arrays.shape_parts_read), read)  # the reading is kept beside
+
+
+def test_the_scans_labels_ride_only_a_fit_that_barely_stretches_it(setup):
+    engine, negatives = setup
+    names = engine.task.object_names()
+    mug, pan = names.index(SCANNED), names.index("pan_black")
+    arrays, _, _, _ = _labelled_scan_arrays(engine, negatives)
+    config = dataclasses.replace(engine.config, scan_label_stretch=0.05)
+    fit = E._no_fit()
+
+    def parts_of(o, scale):
+        return np.asarray(E.scan_sample_parts_of(config, arrays, o, fit._replace(scale=jnp.asarray(scale))))
+
+    labels, read = np.asarray(arrays.shape_parts[mug]), np.asarray(arrays.shape_parts_read[mug])
+    assert np.abs(labels - read).max() > 0.3
+    np.testing.assert_array_equal(parts_of(mug, [1.0, 1.0, 1.0]), labels)  # a rigid fit: the scanned instance
+    np.testing.assert_array_equal(parts_of(mug, [1.04, 0.97, 1.0]), labels)
+    np.testing.assert_array_equal(parts_of(mug, [1.0, 1.0, 0.93]), read)  # stretched 7 %: another instance
+    np.testing.assert_array_equal(parts_of(mug, [1.2, 1.0, 1.0]), read)
+    np.testing.assert_array_equal(parts_of(pan, [1.0, 1.0, 1.0]), np.asarray(arrays.shape_parts_read[pan]))
+    rigid_only = dataclasses.replace(config, scan_label_stretch=0.0)
+    assert np.array_equal(np.asarray(E.scan_sample_parts_of(rigid_only, arrays, mug, fit)), labels)
+    assert np.array_equal(np.asarray(E.scan_sample_parts_of(rigid_only, arrays, mug, fit._replace(
+        scale=jnp.asarray([1.01, 1.0, 1.0])))), read)
 
 
 def test_the_scans_hollows_are_measured_only_for_an_engine_that_fits_scans(setup):
@@ -408,6 +440,8 @@ def test_config_checks():
         E.EngineConfig(max_proposals=4, max_detections=5)
     with pytest.raises(InputError, match="working_set"):
         E.EngineConfig(working_set=0)
+    with pytest.raises(InputError, match="scan_label_stretch"):
+        E.EngineConfig(scan_label_stretch=-0.1)
 
 
 @pytest.mark.slow

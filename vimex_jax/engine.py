@@ -129,6 +129,12 @@ class EngineConfig:
                      parts are its labels where ``set_shape_parts`` gave them), each
                      voxel's part probabilities are multiplied by the scan's near it, raised to
                      this power; 0 leaves the fields to the view alone.
+    scan_label_stretch: the most a fit may stretch the scan along any of its axes (``|scale −
+                     1|``, :class:`~vimex_jax.geometry.register.Registration`) for the scan's
+                     part labels (``set_shape_parts``) to be read on it; a fit stretched further
+                     is of another instance, whose parts the labels' borders miss, and reads
+                     the samples' descriptors instead. The annotated instance fits within 1.3 %
+                     on the grasp benchmark, the second instances stretch by 7 % or more.
     scan_metadata_weight: where the task gives the scan's samples their own metadata
                      (``set_shape(..., metadata=memory.shape_metadata(...))``), each surface
                      voxel of a fitted detection takes this share of its metadata from the
@@ -193,6 +199,7 @@ class EngineConfig:
     scan_part_weight: float = 1.0
     scan_metadata_weight: float = 0.0
     scan_part_radius: float = 0.005
+    scan_label_stretch: float = 0.05
     shape_tie_margin: float = 0.05
     collision_points: int = 256
     collision_stride: int = 4
@@ -227,6 +234,8 @@ class EngineConfig:
             raise InputError(f"EngineConfig.scan_metadata_weight must be in [0, 1], got {self.scan_metadata_weight}")
         if not self.shape_tie_margin >= 0:
             raise InputError(f"EngineConfig.shape_tie_margin must be >= 0, got {self.shape_tie_margin}")
+        if not self.scan_label_stretch >= 0:
+            raise InputError(f"EngineConfig.scan_label_stretch must be >= 0, got {self.scan_label_stretch}")
         if not self.scan_part_radius > 0:
             raise InputError(f"EngineConfig.scan_part_radius must be > 0 metres, got {self.scan_part_radius}")
         if not self.slack >= 0:
@@ -280,6 +289,8 @@ class EngineArrays(NamedTuple):
                    descriptors (:func:`~vimex_jax.fields.scan_sample_parts`; uniform where an
                    object has no scan), for the field's parts from a registered scan and the
                    grasps' contacts on it.
+    shape_parts_read: (O, N, M) the descriptors' reading alone, for a fit stretched past
+                   ``EngineConfig.scan_label_stretch`` (:func:`scan_sample_parts_of`).
     shape_cavity:  (O, M) each scan sample's empty width in front of it
                    (:func:`~vimex_jax.grasp.contacts.cavity_widths`; ``inf`` where open), for
                    the grasps' pads pressed into its hollows.
@@ -293,6 +304,7 @@ class EngineArrays(NamedTuple):
     ws_spatial: Float[Array, "O W P D"]
     ws_valid: Bool[Array, "O W"]
     shape_parts: Float[Array, "O N M"]
+    shape_parts_read: Float[Array, "O N M"]
     shape_cavity: Float[Array, "O M"]
 
 
@@ -718,7 +730,8 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, fields: ObjectF
         inside = subsample(model, config.shape_completion.inside_points)
         field = complete_field(_slice(fields, slot), inside, fit)
         if config.scan_part_weight > 0:  # the scan's parts, where its samples carry descriptors
-            field = scan_parts(field, model, arrays.shape_parts[o].T, t.shape_seen[o], fit, config.scan_part_radius,
+            field = scan_parts(field, model, scan_sample_parts_of(config, arrays, o, fit).T, t.shape_seen[o], fit,
+                               config.scan_part_radius,
                                config.scan_part_weight)
         if config.scan_metadata_weight > 0:  # the scan's own antipodal distances, where it carries them
             field = scan_metadata(field, model, t.shape_metadata[o], fit, config.scan_part_radius,
@@ -728,6 +741,14 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, fields: ObjectF
     has_scan = jnp.any(t.shape.valid[jnp.maximum(slots.object, 0)], axis=1) & slots.valid
     return jax.lax.map(lambda i: jax.lax.cond(has_scan[i], complete, lambda j: _slice(fields, j), i), jnp.arange(
         slots.valid.shape[0]))
+
+
+def scan_sample_parts_of(config: EngineConfig, arrays: EngineArrays, o, fit: Registration) -> Float[Array, "N M"]:
+    """Object ``o``'s scan samples' parts as they ride ``fit``: its labels while the fit
+    stretches the scan by at most ``config.scan_label_stretch`` along every axis, the
+    descriptors' reading beyond (and for an object without labels)."""
+    near = jnp.max(jnp.abs(fit.scale - 1.0)) <= config.scan_label_stretch
+    return jnp.where(near, arrays.shape_parts[o], arrays.shape_parts_read[o])
 
 
 def _no_fit() -> Registration:
@@ -757,7 +778,7 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
             fit = _slice(shapes, slot)
             # The scan's parts ride with the fit: each finger's contact says which part it is on.
             surface = posed_surface(model.points, model.normals, model.valid, fit.pose, fit.ok, fit.scale,
-                                    arrays.shape_parts[o], arrays.shape_cavity[o])
+                                    scan_sample_parts_of(config, arrays, o, fit), arrays.shape_cavity[o])
         g = _only_where(slots.valid[slot], lambda: infer_grasps_all_parts(field, scene_pts, scene_ok, keys[slot],
                                                                           config.grasp, support, surface))
         return g._replace(log_weight=jnp.where(part_valid[slot][:, None], g.log_weight, -jnp.inf))
@@ -929,6 +950,7 @@ def build_arrays(task, config: EngineConfig, negatives=None) -> tuple[EngineArra
         ws_spatial=jnp.asarray(ws_spatial, dtype),
         ws_valid=jnp.asarray(ws_valid),
         shape_parts=shape_parts,
+        shape_parts_read=read,
         shape_cavity=_shape_cavities(config, task_arrays.shape),
     )
     return arrays, sources
