@@ -30,7 +30,7 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
     python benchmarks/grasp_sim.py --no-shape-completion   # one-view fields only
     python benchmarks/grasp_sim.py --register scale_range=0   # rigid scan fits
     python benchmarks/grasp_sim.py --engine scan_part_weight=0   # no parts read on the scan
-    python benchmarks/grasp_sim.py --scan-labels --grasp scan_cavity_weight=3   # scan parts from the scribbles
+    python benchmarks/grasp_sim.py --no-scan-labels   # scan parts from the descriptors alone
 
 Shape completion (``EngineConfig.shape_completion``, on here as in the demo): the task keeps the
 annotated instance's mesh, the engine registers it to each detection and, where the fit passes,
@@ -40,7 +40,10 @@ and weighs both fingers' contacts on the posed scan against the friction cone
 the scan by up to 20 % along each of its axes (``RegisterConfig.scale_range``, the demo's
 ``DEMO_SCALE_RANGE``), so a second instance of other proportions can be fitted too;
 ``--register scale_range=0`` keeps it rigid. The "scan fitted" column says where a fit passed;
-elsewhere the detection keeps the one-view field.
+elsewhere the detection keeps the one-view field. The scan's samples carry part labels from the
+scribbles (``DemoConfig.scan_labels``), which the engine reads where a fit barely stretches the
+scan (``EngineConfig.scan_label_stretch``: the annotated instance) and the samples' descriptors
+elsewhere.
 
 ``--ceilings`` asks where the misses come from. For the first key it judges every particle with a
 finite weight, heaviest first, and reports three rates besides the real one:
@@ -156,9 +159,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-shape-completion", action="store_true",
                     help="grasp from the one-view fields alone: do not register the annotated "
                          "instance's scan to the detections (EngineConfig.shape_completion = None)")
-    ap.add_argument("--scan-labels", action="store_true",
-                    help="label the scans' samples with their parts from the scribbles (DemoConfig.scan_labels) "
-                         "instead of reading them from their descriptors")
+    ap.add_argument("--scan-labels", action=argparse.BooleanOptionalAction, default=True,
+                    help="label the scans' samples with their parts from the scribbles (DemoConfig.scan_labels, "
+                         "the default); --no-scan-labels reads them from their descriptors everywhere")
     ap.add_argument("--name", default="grasp_sim", help="results file stem (default grasp_sim)")
     args = ap.parse_args(argv)
     if args.keys < 1:

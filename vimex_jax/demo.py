@@ -58,9 +58,11 @@ class DemoConfig:
     scan_labels:    also label the scan's samples with their parts from the scribbles
                     (``memory.scribble_parts`` of the strokes back-projected with the views'
                     depth; ``TaskDescription.set_shape_parts``), which the engine then reads
-                    instead of the samples' descriptors. Off by default: on the grasp benchmark
-                    (with ``GraspConfig.scan_cavity_weight=3``) it lifts seed 0 and lowers seed
-                    1 (``benchmarks/grasp_sim.md``).
+                    instead of the samples' descriptors where a fit barely stretches the scan
+                    (``EngineConfig.scan_label_stretch``: the annotated instance itself). On
+                    the grasp benchmark this lifts seed 0 from 92.2 % to 94.3 % (the red
+                    drill's handle, grasped off its part at every key without them) and
+                    lowers seed 1 from 95.8 % to 94.8 % (``benchmarks/grasp_sim.md``).
     """
 
     instances: tuple[str, ...] = ("mug_red", "drill_red")
@@ -74,7 +76,7 @@ class DemoConfig:
     k: int = 3
     seed: int = 0
     category_positives: bool = False
-    scan_labels: bool = False
+    scan_labels: bool = True
 
     def __post_init__(self):
         from vimex_jax.sim import CATALOG
