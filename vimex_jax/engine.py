@@ -133,8 +133,9 @@ class EngineConfig:
                      1|``, :class:`~vimex_jax.geometry.register.Registration`) for the scan's
                      part labels (``set_shape_parts``) to be read on it; a fit stretched further
                      is of another instance, whose parts the labels' borders miss, and reads
-                     the samples' descriptors instead. The annotated instance fits within 1.3 %
-                     on the grasp benchmark, the second instances stretch by 7 % or more.
+                     the samples' descriptors instead. On the grasp benchmark the annotated
+                     instance's fits stretch by 1.3 % at most, the second instances' by 9 % or
+                     more. A rigid fit (``RegisterConfig.scale_range`` 0) always reads them.
     scan_metadata_weight: where the task gives the scan's samples their own metadata
                      (``set_shape(..., metadata=memory.shape_metadata(...))``), each surface
                      voxel of a fitted detection takes this share of its metadata from the

@@ -190,8 +190,8 @@ class GraspConfig:
                          rim pinches give way to grasps on its handle, whose parts the scan's
                          descriptors read as body (measured with 2° kept on the cones, weight
                          1). With the scan's parts labelled from the
-                         scribbles instead (``DemoConfig.scan_labels``) seed 0 reaches 93.2 %
-                         and seed 1 falls to 90.6 % (benchmarks/grasp_sim.md).
+                         scribbles and read on every fit, stretched ones too, seed 0 reaches
+                         93.2 % and seed 1 falls to 90.6 % (benchmarks/grasp_sim.md).
     """
 
     num_particles: int = 1024
