@@ -41,7 +41,8 @@ the posed photos of the scanned object and a cameras.json:
 depth_scale metres, default millimetres, or a .npy in metres.) With --label-scan, and every
 part scribbled on at least one posed photo (the photo also among --images, its scribble under
 its file stem), the scribbles also label the scan's samples with their parts
-(`memory.scribble_parts`), which the engine then reads instead of the samples' descriptors.
+(`memory.scribble_parts`), which the engine then reads instead of the samples' descriptors
+where a fit barely stretches the scan (`EngineConfig.scan_label_stretch`).
 
 If --out already holds a task, the object is added to it (or replaced), provided the task was
 built with the same featurizer.
