@@ -731,8 +731,8 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, fields: ObjectF
         inside = subsample(model, config.shape_completion.inside_points)
         field = complete_field(_slice(fields, slot), inside, fit)
         if config.scan_part_weight > 0:  # the scan's parts, where its samples carry descriptors
-            field = scan_parts(field, model, scan_sample_parts_of(config, arrays, o, fit).T, t.shape_seen[o], fit,
-                               config.scan_part_radius,
+            parts = scan_sample_parts_of(config, arrays, o, fit)
+            field = scan_parts(field, model, parts.T, t.shape_seen[o], fit, config.scan_part_radius,
                                config.scan_part_weight)
         if config.scan_metadata_weight > 0:  # the scan's own antipodal distances, where it carries them
             field = scan_metadata(field, model, t.shape_metadata[o], fit, config.scan_part_radius,
