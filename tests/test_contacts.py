@@ -233,7 +233,7 @@ def test_the_scan_part_term_reads_the_part_under_each_pad(slab):
     np.testing.assert_allclose([on0[2], on1[2]], [-w / 2, -w / 2], atol=1e-5)
     # The contacts' friction-cone term is scan_contact_term's.
     np.testing.assert_allclose(np.asarray(contacts.term), np.asarray(scan_contact_term(labelled, poses, widths, BARE)))
-    half = np.asarray(scan_part_term(labelled, contacts, jnp.int32(1), dataclasses.replace(BARE, contact_part_weight=1.5)))
+    half = np.asarray(scan_part_term(labelled, contacts, jnp.int32(1), dataclasses.replace(BARE, contact_part_weight=w / 2)))
     np.testing.assert_allclose(half, 0.5 * on1, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(scan_part_term(slab, contacts, jnp.int32(1), BARE)), 0.0)
     refused = labelled._replace(valid=jnp.zeros_like(slab.valid))

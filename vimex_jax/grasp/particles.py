@@ -178,8 +178,12 @@ class GraspConfig:
       contact_part_weight: both routines, when the registered scan carries part probabilities
                          (``ContactSurface.part_prob``): scale of the term that asks both
                          fingers' contacts on the scan to lie on the target part
-                         (:func:`~vimex_jax.grasp.contacts.scan_part_term`; 3, as
-                         ``mass_weight``; 0 turns it off).
+                         (:func:`~vimex_jax.grasp.contacts.scan_part_term`; 0 turns it
+                         off). 6, twice ``mass_weight``: with the annotated instance's scan
+                         labelled from the scribbles (``DemoConfig.scan_labels``) the pads'
+                         parts are sharper than the field's, and on the grasp benchmark 6
+                         against 3 takes seed 0 from 94.3 % to 95.3 % (the red drill's handle
+                         and top at every key) and leaves seed 1 at 94.8 %.
       scan_cavity_weight: both routines, when the registered scan carries its cavity widths
                          (``ContactSurface.cavity``): scale of the term that charges each pad
                          pressed into a hollow of the scan as ``cavity_weight`` charges the
@@ -223,7 +227,7 @@ class GraspConfig:
     scan_pad_margin: float = 0.0015
     scan_cone_margin: float = 0.087
     scan_shift: float = 0.0
-    contact_part_weight: float = 3.0
+    contact_part_weight: float = 6.0
     scan_cavity_weight: float = 0.0
     robust_candidates: int = 0
     robust_moves: int = 8
