@@ -60,9 +60,10 @@ class DemoConfig:
                     depth; ``TaskDescription.set_shape_parts``), which the engine then reads
                     instead of the samples' descriptors where a fit barely stretches the scan
                     (``EngineConfig.scan_label_stretch``: the annotated instance itself). On
-                    the grasp benchmark this lifts seed 0 from 92.2 % to 94.3 % (the red
-                    drill's handle, grasped off its part at every key without them) and
-                    lowers seed 1 from 95.8 % to 94.8 % (``benchmarks/grasp_sim.md``).
+                    the grasp benchmark (``GraspConfig.contact_part_weight`` 3) this lifts seed
+                    0 from 92.2 % to 94.3 % (the red drill's handle, grasped off its part at
+                    every key without them) and lowers seed 1 from 95.8 % to 94.8 %
+                    (``benchmarks/grasp_sim.md``).
     """
 
     instances: tuple[str, ...] = ("mug_red", "drill_red")
