@@ -51,7 +51,9 @@ def test_pads_meet_the_slab_faces_at_the_closing_angle(slab):
         assert not found[row].any() and np.all(cos[row] == -1.0)
 
 
-BARE = GraspConfig(scan_cone_margin=0.0, scan_pad_margin=0.0, scan_shift=0.0)  # the cone and the pad as they are
+# The cone and the pad as they are, and no charge for the scan inside the gripper: the slab's
+# grasps sit their palm 5 mm into it, which the cone tests do not care about.
+BARE = GraspConfig(scan_cone_margin=0.0, scan_pad_margin=0.0, scan_shift=0.0, scan_collision_weight=0.0)
 
 
 def test_scan_term_is_zero_inside_the_cone_and_grows_outside(slab):
@@ -187,6 +189,57 @@ def test_scan_contacts_agree_with_the_mesh_referee(name):
     assert 0.15 < theirs.mean() < 0.85  # the grasps are a real mix of both verdicts
     assert np.mean(ours == theirs) > 0.9
     assert np.mean(ours[theirs]) > 0.8  # most of the referee's antipodal grasps are ours too
+
+
+def test_a_scan_through_the_gripper_is_charged():
+    """A plate 4 cm thick and 3 cm tall between the fingers: a pad 1 mm into its face touches
+    (inside the inset), one 3 mm in pierces it, and so does the palm lowered onto its edge; a
+    pierced grasp's term is lower by exactly ``scan_collision_weight``, and 0 charges nothing."""
+    from vimex_jax.grasp.contacts import scan_contacts
+
+    box = o3d.geometry.TriangleMesh.create_box(0.04, 0.08, 0.03).translate((-0.02, -0.04, -0.015))
+    m = shape_model(box, 20000)
+    plate = posed_surface(jnp.asarray(m.points), jnp.asarray(m.normals), jnp.asarray(m.valid), jnp.eye(4),
+                          jnp.bool_(True))
+    # Widths 6 cm (clear), 3.8 cm (pads 1 mm in), 3.4 cm (3 mm in); then 6 cm with the palm
+    # 3 cm higher, its face 2 cm into the plate from below.
+    poses = jnp.asarray(np.stack([_about_z(0)] * 3 + [_about_z(0, (0, 0, 0.03))]))
+    widths = jnp.asarray([0.06, 0.038, 0.034, 0.06], jnp.float32)
+    charged = dataclasses.replace(BARE, scan_collision_weight=3.0)
+    hit = scan_contacts(plate, poses, widths, charged)
+    np.testing.assert_array_equal(np.asarray(hit.pierced), [False, False, True, True])
+    free = scan_contacts(plate, poses, widths, BARE)
+    np.testing.assert_array_equal(np.asarray(free.pierced), np.asarray(hit.pierced))
+    np.testing.assert_allclose(np.asarray(hit.term), np.asarray(free.term) - 3.0 * np.asarray(hit.pierced), atol=1e-5)
+    # A deeper inset lets the 3 mm pads through; a refused fit pierces nothing.
+    deep = scan_contacts(plate, poses, widths, dataclasses.replace(charged, scan_collision_inset=0.004))
+    np.testing.assert_array_equal(np.asarray(deep.pierced), [False, False, False, True])
+    refused = plate._replace(valid=jnp.zeros_like(plate.valid))
+    assert not np.asarray(scan_contacts(refused, poses, widths, charged).pierced).any()
+
+
+def test_the_scan_inside_the_gripper_agrees_with_the_referees_collisions():
+    """On the red mug's own scan at its true pose, grasps the scan pierces are the ones the
+    referee finds inside the mug (sim.GraspEvaluator, gripper points inside the mesh)."""
+    from vimex_jax.grasp.contacts import scan_contacts
+
+    name = "mug_red"
+    scene = make_scene([name], seed=2)
+    placed = scene.objects[0]
+    model = shape_model((make_object(name).vertices, make_object(name).triangles))
+    surface = posed_surface(jnp.asarray(model.points), jnp.asarray(model.normals), jnp.asarray(model.valid),
+                            jnp.asarray(placed.object_to_camera, jnp.float32), jnp.bool_(True))
+    rng = np.random.default_rng(1)
+    poses = _grasps_around(placed.object_to_camera, np.asarray(model.points), rng, 400)
+    poses[:, :3, 3] -= poses[:, :3, 2] * rng.uniform(0.0, 0.1, (len(poses), 1))  # backed off along the approach
+    widths = rng.uniform(0.02, 0.08, len(poses))
+    referee = GraspEvaluator(scene).evaluate(poses, widths, 0, make_object(name).part_names[0])
+    ours = np.asarray(scan_contacts(surface, jnp.asarray(poses, jnp.float32), jnp.asarray(widths, jnp.float32),
+                                    GraspConfig()).pierced)
+    inside = np.asarray(referee.colliding_points) > 0
+    assert 0.15 < inside.mean() < 0.85  # a real mix of both verdicts
+    assert np.mean(ours == inside) > 0.9
+    assert np.mean(ours[np.asarray(referee.colliding_points) >= 3]) > 0.9  # the deep ones are all found
 
 
 def test_a_bad_surface_is_refused_by_name(slab):

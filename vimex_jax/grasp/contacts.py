@@ -21,6 +21,11 @@ pad pressed into a concave wall touches with a corner whose angle turns by about
 millimetre the wall sits off the pad's middle, so a contact that holds only where the fit is
 exact then does not count as holding.
 
+The same sweep says whether the scan passes through the gripper: a valid sample inside a
+finger or the palm, more than ``GraspConfig.scan_collision_inset`` from the box's faces, is a
+collision the field's voxels can miss (a finger grazing a thin wall between its sample points),
+and :func:`scan_contacts` charges it ``GraspConfig.scan_collision_weight``.
+
 When the scan's samples carry part probabilities (``ContactSurface.part_prob``), the contact
 samples also say which part each pad presses on: :func:`scan_contacts` returns them with the
 cone term, and :func:`scan_part_term` weighs them for a part. The parts move with the fit, so
@@ -37,7 +42,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from vimex_jax.geometry.register import ShapeModel, place
-from vimex_jax.grasp.gripper import GripperConfig
+from vimex_jax.grasp.gripper import GripperConfig, gripper_boxes
 from vimex_jax.grasp.particles import GraspConfig
 from vimex_jax.grasp.visible import log_spread
 
@@ -126,12 +131,14 @@ def pad_contacts(
     return found[0], cos[0]
 
 
-def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.0):
+def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.0, inset=None):
     """:func:`pad_contacts` of B grasps: found, cos (B, 2), and the index of each finger's
     contact sample (B, 2; 0 where none). ``shift`` > 0 also sweeps both pads moved by
     ``±shift`` along the gripper's y axis (across the pads' width) and returns, as ``cos``,
     each finger's worst cosine of the three sweeps (-1 where any of them meets nothing);
-    ``found`` and the index are the unmoved pads'."""
+    ``found`` and the index are the unmoved pads'. With ``inset`` (metres) a fourth output,
+    ``pierced`` (B,): whether a valid sample lies inside a finger or the palm shrunk by
+    ``inset`` on every side (:func:`~vimex_jax.grasp.gripper.gripper_boxes`)."""
     m = surface.points.shape[0]
     # Every grasp's gripper-frame sample coordinates and normal component along its closing
     # axis, as one (M, 7) @ (7, 4B) product: [p, 1, n] against [Rᵀ, -Rᵀt, 0] and [0, 0, x̂].
@@ -165,20 +172,35 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.
         found.append(hit)
         cos.append(c)
         index.append(i)
-    return jnp.stack(found, 1), jnp.stack(cos, 1), jnp.stack(index, 1)
+    out = jnp.stack(found, 1), jnp.stack(cos, 1), jnp.stack(index, 1)
+    if inset is None:
+        return out
+    boxes = jax.vmap(lambda w: gripper_boxes(gripper, w))(widths)  # lo, hi: (B, 3 boxes, 3 axes)
+    pierced = jnp.zeros(lx.shape, bool)
+    for b in range(3):
+        inside = surface.valid
+        for axis, coord in enumerate((lx, ly, lz)):
+            lo, hi = boxes.lo[:, b, axis, None] + inset, boxes.hi[:, b, axis, None] - inset
+            inside = inside & (coord > lo) & (coord < hi)
+        pierced = pierced | inside
+    return (*out, jnp.any(pierced, axis=1))
 
 
 class ScanContacts(NamedTuple):
     """Both fingers' contacts of P grasps on a :class:`ContactSurface` (:func:`scan_contacts`).
 
-    term:  (P,) the friction-cone log-weight term (:func:`scan_contact_term`).
-    index: (P, 2) each finger's contact sample (0 where it meets nothing).
-    found: (P, 2) whether the finger meets the surface at all.
+    term:    (P,) the friction-cone log-weight term (:func:`scan_contact_term`), less
+             ``GraspConfig.scan_collision_weight`` for a pierced grasp.
+    index:   (P, 2) each finger's contact sample (0 where it meets nothing).
+    found:   (P, 2) whether the finger meets the surface at all.
+    pierced: (P,) whether the scan passes through the gripper: a valid sample inside a finger
+             or the palm, deeper than ``GraspConfig.scan_collision_inset`` from its faces.
     """
 
     term: Float[Array, "P"]
     index: Int[Array, "P 2"]
     found: Bool[Array, "P 2"]
+    pierced: Bool[Array, "P"]
 
 
 def scan_contacts(
@@ -195,20 +217,23 @@ def scan_contacts(
         poses_b = jnp.concatenate([poses, jnp.broadcast_to(jnp.eye(4, dtype=poses.dtype), (pad, 4, 4))])
         widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
         # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
-        found, cos, index = jax.lax.map(
+        found, cos, index, pierced = jax.lax.map(
             lambda a: _block_contacts(surface, a[0], a[1], config.gripper, config.scan_contact_depth,
-                                      config.scan_pad_margin, config.scan_shift),
+                                      config.scan_pad_margin, config.scan_shift, config.scan_collision_inset),
             (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
         )  # a finger that meets nothing has cos = -1, the worst angle
         found, cos, index = (a.reshape(-1, 2)[:n] for a in (found, cos, index))
+        pierced = pierced.reshape(-1)[:n]
         limit = jnp.cos(jnp.maximum(jnp.arctan(config.friction) - config.scan_cone_margin, 0.0))
         term = -config.scan_contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
+        term = term - jnp.where(pierced, config.scan_collision_weight, 0.0)
         if surface.cavity is not None:  # a pad pressed into a hollow touches with its corners
             term = term + scan_cavity_term(surface, index, found, config)
-        return ScanContacts(term, index, found)
+        return ScanContacts(term, index, found, pierced)
 
     def none():
-        return ScanContacts(jnp.zeros((n,), poses.dtype), jnp.zeros((n, 2), jnp.int32), jnp.zeros((n, 2), bool))
+        return ScanContacts(jnp.zeros((n,), poses.dtype), jnp.zeros((n, 2), jnp.int32), jnp.zeros((n, 2), bool),
+                            jnp.zeros((n,), bool))
 
     # A refused registration (no valid sample) skips the work (under vmap both sides run).
     return jax.lax.cond(jnp.any(surface.valid), sweep, none)

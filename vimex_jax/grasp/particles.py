@@ -50,6 +50,8 @@ _TRACED = (
     "scan_cone_margin",
     "contact_part_weight",
     "scan_cavity_weight",
+    "scan_collision_weight",
+    "scan_collision_inset",
     "robust_translation_sigma",
     "robust_rotation_sigma",
 )
@@ -196,6 +198,16 @@ class GraspConfig:
                          1). With the scan's parts labelled from the
                          scribbles and read on every fit, stretched ones too, seed 0 reaches
                          93.2 % and seed 1 falls to 90.6 % (benchmarks/grasp_sim.md).
+      scan_collision_weight: both routines, when the scene gives a registered scan: log-weight
+                         charged to a grasp the scan passes through, a valid sample inside a
+                         finger or the palm (``ScanContacts.pierced``; 4; 0 turns it off). The
+                         field's voxels (4 mm on the benchmark) let a finger graze a 5 mm wall
+                         or the palm clip a rim between its sample points; the scan's samples are
+                         tested against the gripper's boxes themselves. Soft, not a constraint:
+                         a stretched fit can put a sample a few millimetres off the instance.
+      scan_collision_inset: metres a sample must lie inside a box, from its faces, to count
+                         (1.5 mm): a pad touching the scan, or a fit a millimetre off, is not a
+                         collision.
     """
 
     num_particles: int = 1024
@@ -229,6 +241,8 @@ class GraspConfig:
     scan_shift: float = 0.0
     contact_part_weight: float = 6.0
     scan_cavity_weight: float = 0.0
+    scan_collision_weight: float = 4.0
+    scan_collision_inset: float = 0.0015
     robust_candidates: int = 0
     robust_moves: int = 8
     robust_translation_sigma: float = 0.002
