@@ -192,9 +192,10 @@ def test_scan_contacts_agree_with_the_mesh_referee(name):
 
 
 def test_a_scan_through_the_gripper_is_charged():
-    """A plate 4 cm thick and 3 cm tall between the fingers: a pad 1 mm into its face touches
-    (inside the inset), one 3 mm in pierces it, and so does the palm lowered onto its edge; a
-    pierced grasp's term is lower by exactly ``scan_collision_weight``, and 0 charges nothing."""
+    """A plate 4 cm thick and 3 cm tall between the fingers: a pad 1 mm into its face pierces
+    it, unless the inset forgives 1.5 mm; one 3 mm in pierces it, and so does the palm lowered
+    onto its edge; a pierced grasp's term is lower by exactly ``scan_collision_weight``, and 0
+    charges nothing."""
     from vimex_jax.grasp.contacts import scan_contacts
 
     box = o3d.geometry.TriangleMesh.create_box(0.04, 0.08, 0.03).translate((-0.02, -0.04, -0.015))
@@ -205,10 +206,12 @@ def test_a_scan_through_the_gripper_is_charged():
     # 3 cm higher, its face 2 cm into the plate from below.
     poses = jnp.asarray(np.stack([_about_z(0)] * 3 + [_about_z(0, (0, 0, 0.03))]))
     widths = jnp.asarray([0.06, 0.038, 0.034, 0.06], jnp.float32)
-    charged = dataclasses.replace(BARE, scan_collision_weight=3.0)
+    charged = dataclasses.replace(BARE, scan_collision_weight=3.0, scan_collision_inset=0.0)
     hit = scan_contacts(plate, poses, widths, charged)
-    np.testing.assert_array_equal(np.asarray(hit.pierced), [False, False, True, True])
-    free = scan_contacts(plate, poses, widths, BARE)
+    np.testing.assert_array_equal(np.asarray(hit.pierced), [False, True, True, True])
+    forgiving = scan_contacts(plate, poses, widths, dataclasses.replace(charged, scan_collision_inset=0.0015))
+    np.testing.assert_array_equal(np.asarray(forgiving.pierced), [False, False, True, True])
+    free = scan_contacts(plate, poses, widths, dataclasses.replace(charged, scan_collision_weight=0.0))
     np.testing.assert_array_equal(np.asarray(free.pierced), np.asarray(hit.pierced))
     np.testing.assert_allclose(np.asarray(hit.term), np.asarray(free.term) - 3.0 * np.asarray(hit.pierced), atol=1e-5)
     # A deeper inset lets the 3 mm pads through; a refused fit pierces nothing.

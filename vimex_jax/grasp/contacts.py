@@ -22,9 +22,10 @@ millimetre the wall sits off the pad's middle, so a contact that holds only wher
 exact then does not count as holding.
 
 The same sweep says whether the scan passes through the gripper: a valid sample inside a
-finger or the palm, more than ``GraspConfig.scan_collision_inset`` from the box's faces, is a
-collision the field's voxels can miss (a finger grazing a thin wall between its sample points),
-and :func:`scan_contacts` charges it ``GraspConfig.scan_collision_weight``.
+finger or the palm (deeper than ``GraspConfig.scan_collision_inset`` from the box's faces, 0 by
+default) is a collision the field's voxels can miss (the palm resting a millimetre into a rim
+between its sample points), and :func:`scan_contacts` charges it
+``GraspConfig.scan_collision_weight``.
 
 When the scan's samples carry part probabilities (``ContactSurface.part_prob``), the contact
 samples also say which part each pad presses on: :func:`scan_contacts` returns them with the
