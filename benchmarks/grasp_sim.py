@@ -35,9 +35,10 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
 Shape completion (``EngineConfig.shape_completion``, on here as in the demo): the task keeps the
 annotated instance's mesh, the engine registers it to each detection and, where the fit passes,
 fills in the field's hidden side, so the far finger is tested against the far side it will meet,
-and weighs both fingers' contacts on the posed scan against the friction cone
-(``grasp.contacts``; ``--grasp scan_contact_weight=0`` turns that term off). The fit may stretch
-the scan by up to 20 % along each of its axes (``RegisterConfig.scale_range``, the demo's
+weighs both fingers' contacts on the posed scan against the friction cone (``grasp.contacts``;
+``--grasp scan_contact_weight=0`` turns that term off) and charges a grasp the posed scan passes
+through (``--grasp scan_collision_weight=0`` turns that off). The fit may stretch the scan by up
+to 20 % along each of its axes (``RegisterConfig.scale_range``, the demo's
 ``DEMO_SCALE_RANGE``), so a second instance of other proportions can be fitted too;
 ``--register scale_range=0`` keeps it rigid. The "scan fitted" column says where a fit passed;
 elsewhere the detection keeps the one-view field. The scan's samples carry part labels from the
