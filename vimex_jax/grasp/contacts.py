@@ -23,8 +23,8 @@ exact then does not count as holding.
 
 The same sweep says whether the scan passes through the gripper: a valid sample inside a
 finger or the palm (deeper than ``GraspConfig.scan_collision_inset`` from the box's faces, 0 by
-default) is a collision the field's voxels can miss (the palm resting a millimetre into a rim
-between its sample points), and :func:`scan_contacts` charges it
+default) is a collision the field's voxels can miss (the palm resting a millimetre into a
+rim), and :func:`scan_contacts` charges it
 ``GraspConfig.scan_collision_weight``.
 
 When the scan's samples carry part probabilities (``ContactSurface.part_prob``), the contact

@@ -202,8 +202,8 @@ class GraspConfig:
                          charged to a grasp the scan passes through, a valid sample inside a
                          finger or the palm (``ScanContacts.pierced``; 4; 0 turns it off). The
                          field's voxels (4 mm on the benchmark) let the palm settle a millimetre
-                         or two onto a mug's rim or a pan's wall between its sample points; the
-                         scan's samples are tested against the gripper's boxes themselves. Soft,
+                         or two into a mug's rim or a pan's wall; the scan's samples are tested
+                         against the gripper's boxes themselves. Soft,
                          not a constraint: a stretched fit can put a sample a few millimetres off
                          the instance. On the grasp benchmark it takes seed 1 from 94.8 % to
                          95.8 % (the first mug's and the first pan's bodies at every key) and
