@@ -168,15 +168,22 @@ def test_a_pad_inside_a_concave_wall_touches_with_its_corners():
         assert (angle[0] < np.degrees(np.arctan(0.4))) == square
 
 
-@pytest.mark.parametrize("name", ["mug_red", "drill_red"])
-def test_scan_contacts_agree_with_the_mesh_referee(name):
-    """On the object's own scan at its true pose, the antipodal verdict of the two pads agrees
-    with the referee's ray-cast one (sim.GraspEvaluator) on most grasps."""
+def _own_scan(name):
+    """A scene of the one object ``name``, and its scan posed where the object stands: the
+    scene, its placed object, the scan (``memory.shape_model``) and the posed surface."""
     scene = make_scene([name], seed=2)
     placed = scene.objects[0]
     model = shape_model((make_object(name).vertices, make_object(name).triangles))
     surface = posed_surface(jnp.asarray(model.points), jnp.asarray(model.normals), jnp.asarray(model.valid),
                             jnp.asarray(placed.object_to_camera, jnp.float32), jnp.bool_(True))
+    return scene, placed, model, surface
+
+
+@pytest.mark.parametrize("name", ["mug_red", "drill_red"])
+def test_scan_contacts_agree_with_the_mesh_referee(name):
+    """On the object's own scan at its true pose, the antipodal verdict of the two pads agrees
+    with the referee's ray-cast one (sim.GraspEvaluator) on most grasps."""
+    scene, placed, model, surface = _own_scan(name)
     rng = np.random.default_rng(0)
     poses = _grasps_around(placed.object_to_camera, np.asarray(model.points), rng, 400)
     widths = np.full(len(poses), 0.08)
@@ -227,11 +234,7 @@ def test_the_scan_inside_the_gripper_agrees_with_the_referees_collisions():
     from vimex_jax.grasp.contacts import scan_contacts
 
     name = "mug_red"
-    scene = make_scene([name], seed=2)
-    placed = scene.objects[0]
-    model = shape_model((make_object(name).vertices, make_object(name).triangles))
-    surface = posed_surface(jnp.asarray(model.points), jnp.asarray(model.normals), jnp.asarray(model.valid),
-                            jnp.asarray(placed.object_to_camera, jnp.float32), jnp.bool_(True))
+    scene, placed, model, surface = _own_scan(name)
     rng = np.random.default_rng(1)
     poses = _grasps_around(placed.object_to_camera, np.asarray(model.points), rng, 400)
     poses[:, :3, 3] -= poses[:, :3, 2] * rng.uniform(0.0, 0.1, (len(poses), 1))  # backed off along the approach

@@ -24,8 +24,7 @@ exact then does not count as holding.
 The same sweep says whether the scan passes through the gripper: a valid sample inside a
 finger or the palm (deeper than ``GraspConfig.scan_collision_inset`` from the box's faces, 0 by
 default) is a collision the field's voxels can miss (the palm resting a millimetre into a
-rim), and :func:`scan_contacts` charges it
-``GraspConfig.scan_collision_weight``.
+rim), and :func:`scan_contacts` charges it ``GraspConfig.scan_collision_weight``.
 
 When the scan's samples carry part probabilities (``ContactSurface.part_prob``), the contact
 samples also say which part each pad presses on: :func:`scan_contacts` returns them with the
@@ -247,7 +246,8 @@ def scan_contact_term(
     with w = ``config.scan_contact_weight``, μ = ``config.friction`` and m =
     ``config.scan_cone_margin``, each pad widened by ``config.scan_pad_margin`` and ``θ_f`` the
     worst angle of finger f's pad as planned and moved by ``±config.scan_shift`` across its
-    width; 0 for every grasp when ``surface`` has no valid sample."""
+    width, less ``config.scan_collision_weight`` where the scan passes through the gripper
+    (``ScanContacts.pierced``); 0 for every grasp when ``surface`` has no valid sample."""
     return scan_contacts(surface, poses, widths, config).term
 
 
