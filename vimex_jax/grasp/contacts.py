@@ -127,18 +127,18 @@ def pad_contacts(
     Finger 0 is the -x finger (closing along +x), finger 1 the +x finger. ``shift`` > 0: ``cos``
     is each finger's worst over its pad as planned and moved ``±shift`` along y (-1 where one of
     them meets nothing)."""
-    found, cos, _ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth, shift=shift)
+    found, cos, _, _ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth, shift=shift)
     return found[0], cos[0]
 
 
-def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.0, inset=None):
+def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.0, inset=0.0):
     """:func:`pad_contacts` of B grasps: found, cos (B, 2), and the index of each finger's
     contact sample (B, 2; 0 where none). ``shift`` > 0 also sweeps both pads moved by
     ``±shift`` along the gripper's y axis (across the pads' width) and returns, as ``cos``,
     each finger's worst cosine of the three sweeps (-1 where any of them meets nothing);
-    ``found`` and the index are the unmoved pads'. With ``inset`` (metres) a fourth output,
-    ``pierced`` (B,): whether a valid sample lies inside a finger or the palm shrunk by
-    ``inset`` on every side (:func:`~vimex_jax.grasp.gripper.gripper_boxes`)."""
+    ``found`` and the index are the unmoved pads'. Fourth, ``pierced`` (B,): whether a valid
+    sample lies inside a finger or the palm shrunk by ``inset`` metres on every side
+    (:func:`~vimex_jax.grasp.gripper.gripper_boxes`)."""
     m = surface.points.shape[0]
     # Every grasp's gripper-frame sample coordinates and normal component along its closing
     # axis, as one (M, 7) @ (7, 4B) product: [p, 1, n] against [Rᵀ, -Rᵀt, 0] and [0, 0, x̂].
@@ -172,9 +172,6 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.
         found.append(hit)
         cos.append(c)
         index.append(i)
-    out = jnp.stack(found, 1), jnp.stack(cos, 1), jnp.stack(index, 1)
-    if inset is None:
-        return out
     boxes = jax.vmap(lambda w: gripper_boxes(gripper, w))(widths)  # lo, hi: (B, 3 boxes, 3 axes)
     pierced = jnp.zeros(lx.shape, bool)
     for b in range(3):
@@ -183,7 +180,7 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0, shift=0.
             lo, hi = boxes.lo[:, b, axis, None] + inset, boxes.hi[:, b, axis, None] - inset
             inside = inside & (coord > lo) & (coord < hi)
         pierced = pierced | inside
-    return (*out, jnp.any(pierced, axis=1))
+    return jnp.stack(found, 1), jnp.stack(cos, 1), jnp.stack(index, 1), jnp.any(pierced, axis=1)
 
 
 class ScanContacts(NamedTuple):

@@ -203,11 +203,11 @@ class GraspConfig:
                          finger or the palm (``ScanContacts.pierced``; 4; 0 turns it off). The
                          field's voxels (4 mm on the benchmark) let the palm settle a millimetre
                          or two into a mug's rim or a pan's wall; the scan's samples are tested
-                         against the gripper's boxes themselves. Soft,
-                         not a constraint: a stretched fit can put a sample a few millimetres off
-                         the instance. On the grasp benchmark it takes seed 1 from 94.8 % to
-                         95.8 % (the first mug's and the first pan's bodies at every key) and
-                         leaves seed 0 at 95.3 %.
+                         against the gripper's boxes themselves. Soft, not a constraint: a
+                         stretched fit can put a sample a few millimetres off the instance. On
+                         the grasp benchmark it takes seed 1 from 94.8 % to 95.8 % (the first
+                         mug's and the first pan's bodies at every key) and leaves seed 0 at
+                         95.3 %.
       scan_collision_inset: metres a sample must lie inside a box, from its faces, to count
                          (0: any sample inside). The referee counts a gripper point a
                          millimetre inside the mesh; with 1.5 mm forgiven, the palm faces
