@@ -29,3 +29,62 @@ _MAX_WORKERS = 4
 
 def pytest_xdist_auto_num_workers(config):
     return max(1, min(os.cpu_count() or 1, _MAX_WORKERS))
+
+
+# -- crash injection into vimex_jax.storage ------------------------------------------------------
+#
+# vimex_jax.storage calls ``_crash_point(stage)`` (a no-op) at each stage of an atomic write:
+# "payload", "staged", "aside". These fixtures replace it, so a test can stop a write exactly at
+# one stage: in this process with an exception (``fail_at``), or by killing a child process
+# there (``crash_at``), which is what a power loss or SIGKILL leaves behind.
+
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+CRASH_EXIT_CODE = 86
+_CRASH_PRELUDE = """\
+import os as _os
+from vimex_jax import storage as _storage
+def _crash(stage, _at={stage!r}):
+    if stage == _at:
+        _os._exit({code})
+_storage._crash_point = _crash
+"""
+
+
+@pytest.fixture
+def fail_at(monkeypatch):
+    """``fail_at(stage, error)``: the next write that reaches ``stage`` raises ``error``."""
+
+    def install(stage: str, error: BaseException) -> None:
+        from vimex_jax import storage
+
+        def hook(reached: str) -> None:
+            if reached == stage:
+                raise error
+
+        monkeypatch.setattr(storage, "_crash_point", hook)
+
+    return install
+
+
+@pytest.fixture
+def crash_at():
+    """``crash_at(script, stage, *args)``: run ``script`` in a fresh Python whose storage writes
+    exit at once (``os._exit``, no cleanup) with CRASH_EXIT_CODE on reaching ``stage``; returns
+    the CompletedProcess."""
+    import os
+
+    root = str(Path(__file__).resolve().parents[1])
+
+    def run(script: str, stage: str, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+        code = _CRASH_PRELUDE.format(stage=stage, code=CRASH_EXIT_CODE) + script
+        env = {**os.environ, "PYTHONPATH": root, "JAX_PLATFORMS": "cpu"}
+        return subprocess.run([sys.executable, "-c", code, *map(str, args)], env=env,
+                              capture_output=True, text=True, timeout=timeout)
+
+    run.exit_code = CRASH_EXIT_CODE
+    return run

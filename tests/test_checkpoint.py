@@ -9,6 +9,7 @@ import jax
 import numpy as np
 import pytest
 
+from vimex_jax import storage
 from vimex_jax.backbone import checkpoint, convert, dinov2
 from vimex_jax.errors import FileFormatError
 
@@ -108,15 +109,12 @@ def test_overwrite_is_atomic_and_replaces(converted, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w"]
 
 
-def test_failed_save_leaves_the_old_directory(converted, tmp_path, monkeypatch):
+@pytest.mark.parametrize("stage", ["payload", "staged", "aside"])
+def test_failed_save_leaves_the_old_directory(converted, tmp_path, monkeypatch, fail_at, stage):
     src, config, params = converted
     out = checkpoint.save_params(tmp_path / "w", config, params, source_path=src)
     before = json.loads((out / checkpoint.METADATA_FILE).read_text())
-
-    def boom(*a, **k):
-        raise RuntimeError("disk full")
-
-    monkeypatch.setattr(checkpoint, "_files_table", boom)
+    fail_at(stage, RuntimeError("disk full"))
     with pytest.raises(RuntimeError, match="disk full"):
         checkpoint.save_params(out, config, jax.tree.map(lambda x: x * 3, params), source_path=src)
     assert json.loads((out / checkpoint.METADATA_FILE).read_text()) == before
@@ -124,6 +122,29 @@ def test_failed_save_leaves_the_old_directory(converted, tmp_path, monkeypatch):
     monkeypatch.undo()
     _, back, _ = checkpoint.load_params(out)
     assert leaves_equal(params, back)
+
+
+CRASH_SCRIPT = """
+import sys
+import jax
+from vimex_jax.backbone import checkpoint
+config, params, _ = checkpoint.load_params(sys.argv[1])
+checkpoint.save_params(sys.argv[1], config, jax.tree.map(lambda x: x * 3, params))
+print("save finished", flush=True)
+"""
+
+
+@pytest.mark.parametrize("stage", ["payload", "staged", "aside"])
+def test_crash_mid_save_leaves_the_old_directory(converted, tmp_path, crash_at, stage):
+    src, config, params = converted
+    out = checkpoint.save_params(tmp_path / "w", config, params, source_path=src)
+    proc = crash_at(CRASH_SCRIPT, stage, out)
+    assert proc.returncode == crash_at.exit_code, proc.stderr
+    # A crash between the renames leaves only the aside copy; loading moves it back.
+    _, back, meta = checkpoint.load_params(out)
+    assert leaves_equal(params, back) and meta["source"]["name"] == src.name
+    checkpoint.save_params(out, config, params)  # the next save clears what the crash left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w"]
 
 
 def _largest_data_file(out):
@@ -188,5 +209,8 @@ def test_params_that_do_not_fit_the_config_are_refused(converted, tmp_path):
     meta = json.loads(meta_path.read_text())
     meta["config"]["depth"] = 3  # the stored tree has two blocks
     meta_path.write_text(json.dumps(meta))
+    with pytest.raises(FileFormatError, match=f"{checkpoint.METADATA_FILE}: checksum mismatch"):
+        checkpoint.load_params(out)
+    storage.write_manifest(meta_path, meta)  # consistent metadata that disagrees with the params
     with pytest.raises(FileFormatError, match=f"{checkpoint.PARAMS_DIR}: cannot restore"):
         checkpoint.load_params(out)

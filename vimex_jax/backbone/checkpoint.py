@@ -7,47 +7,37 @@ A weights directory holds::
                              sha256 of every file under params/
     DIR/params/              orbax StandardCheckpointer tree of the converted parameters
 
-It is written into a temporary sibling directory and renamed into place, so a crash leaves
-either the old directory or the new one, never half of one. Loading checks the format version,
-every file's size and (by default) sha256, and the restored tree against the model's own
-parameter shapes; any damage raises :class:`~vimex_jax.errors.FileFormatError` naming the file.
+It is written with :func:`vimex_jax.storage.atomic_directory` (a temporary sibling directory
+renamed into place), so a crash leaves either the old directory or the new one, never half of
+one. Loading checks the metadata (format version, its own checksum), every file's size and (by
+default) sha256, and the restored tree against the model's own parameter shapes; any damage
+raises :class:`~vimex_jax.errors.FileFormatError` naming the file.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
-import hashlib
 import importlib
-import json
 import os
-import shutil
-import uuid
 from pathlib import Path
 from typing import Any
 
+from vimex_jax import storage
 from vimex_jax.errors import FileFormatError, InputError
+from vimex_jax.storage import sha256_file
 
 FORMAT_VERSION = 1
 METADATA_FILE = "vimex_weights.json"
 PARAMS_DIR = "params"
 KIND = "vimex_jax.dinov2_params"
+_MANIFEST = storage.ManifestKind(
+    file=METADATA_FILE, noun="weights directory", format_key="kind", format=KIND,
+    version_key="format_version", version=FORMAT_VERSION,
+    missing_hint="; convert one with `vimex weights convert`", version_hint="; convert the weights again",
+)
 
-
-def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file, read in 1 MiB chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _files_table(root: Path) -> dict[str, dict]:
-    table = {}
-    for f in sorted(p for p in root.rglob("*") if p.is_file()):
-        table[f.relative_to(root).as_posix()] = {"size": f.stat().st_size, "sha256": sha256_file(f)}
-    return table
+__all__ = ["FORMAT_VERSION", "METADATA_FILE", "PARAMS_DIR", "load_params", "read_metadata", "save_params", "sha256_file"]
 
 
 def _plain(value: Any) -> Any:
@@ -92,9 +82,7 @@ def save_params(
     import orbax.checkpoint as ocp
 
     target = Path(directory).expanduser().absolute()
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.parent / f".{target.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
+    with storage.atomic_directory(target) as tmp:
         with ocp.StandardCheckpointer() as ckpt:
             ckpt.save(tmp / PARAMS_DIR, params)
             ckpt.wait_until_finished()
@@ -102,65 +90,35 @@ def save_params(
         if source_path is not None:
             src = Path(source_path)
             source = {"name": src.name, "sha256": sha256_file(src), "size": src.stat().st_size}
-        variant = getattr(config, "variant", None)
         meta = {
             "kind": KIND,
             "format_version": FORMAT_VERSION,
-            "variant": variant,
+            "variant": getattr(config, "variant", None),
             "config_class": f"{type(config).__module__}.{type(config).__qualname__}",
             "config": _config_to_json(config),
             "interpolation": _plain(getattr(config, "interpolation", None)),
             "source": source,
-            "files": _files_table(tmp / PARAMS_DIR),
+            "files": storage.files_table(tmp / PARAMS_DIR),
         }
-        (tmp / METADATA_FILE).write_text(json.dumps(meta, indent=2) + "\n")
-        old = None
-        if target.exists():
-            old = target.parent / f".{target.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(target, old)
-        os.replace(tmp, target)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        storage.write_manifest(tmp / METADATA_FILE, meta)
     return target
 
 
 def read_metadata(directory: str | os.PathLike) -> dict:
-    """The metadata JSON of a weights directory, checked for kind and format version."""
-    d = Path(directory).expanduser()
-    path = d / METADATA_FILE
-    if not d.is_dir():
-        raise FileFormatError(f"{d}: no such weights directory")
-    if not path.is_file():
-        raise FileFormatError(f"{d}: not a vimex weights directory (no {METADATA_FILE}); convert one with `vimex weights convert`")
-    try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise FileFormatError(f"{path}: corrupt metadata ({err})") from None
-    if not isinstance(meta, dict) or meta.get("kind") != KIND:
-        raise FileFormatError(f"{path}: not vimex DINOv2 weights metadata")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise FileFormatError(
-            f"{path}: weights format version {meta.get('format_version')}, this vimex_jax reads "
-            f"version {FORMAT_VERSION}; convert the weights again"
-        )
-    return meta
+    """The metadata JSON of a weights directory, checked for kind, format version and checksum.
+
+    A crash between an overwrite's two renames is repaired first (the previous copy returns).
+    """
+    d = storage.recover(Path(directory).expanduser(), METADATA_FILE)
+    return storage.read_manifest(d, _MANIFEST)
 
 
 def _check_files(d: Path, meta: dict, verify: bool) -> None:
-    root = d / PARAMS_DIR
-    for rel, info in meta.get("files", {}).items():
-        f = root / rel
-        if not f.is_file():
-            raise FileFormatError(f"{f}: missing from the checkpoint")
-        if f.stat().st_size != info["size"]:
-            raise FileFormatError(
-                f"{f}: truncated or altered ({f.stat().st_size} bytes, expected {info['size']})"
-            )
-        if verify and sha256_file(f) != info["sha256"]:
-            raise FileFormatError(f"{f}: corrupt (sha256 differs from the one recorded at conversion)")
+    try:
+        table = {rel: (int(info["size"]), info["sha256"] if verify else None) for rel, info in meta["files"].items()}
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise FileFormatError(f"{d / METADATA_FILE}: incomplete metadata ({type(err).__name__}: {err})") from None
+    storage.check_files(d / PARAMS_DIR, table, "checkpoint")
 
 
 def _abstract_params(config: Any):
@@ -181,7 +139,7 @@ def load_params(directory: str | os.PathLike, *, verify: bool = True) -> tuple[A
 
     d = Path(directory).expanduser().absolute()
     meta = read_metadata(d)
-    config = _config_from_json(meta["config_class"], meta["config"], d / METADATA_FILE)
+    config = _config_from_json(str(meta.get("config_class")), meta.get("config") or {}, d / METADATA_FILE)
     _check_files(d, meta, verify)
     abstract = _abstract_params(config)
     try:
