@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vimex_jax import storage
 from vimex_jax import task as task_mod
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.geometry.register import ShapeModel
@@ -22,6 +23,12 @@ from vimex_jax.task import NegativeRef, TaskCapacity, TaskDescription
 
 IDENT = {"name": "fake-v1", "dim": 8, "patch_size": 14, "stride": 14, "image_size": 28, "grid": [2, 2]}
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def write_older_manifest(task_dir, manifest):
+    """Rewrite a task's manifest as an older vimex_jax wrote it: without its own checksum."""
+    manifest = {k: v for k, v in manifest.items() if k != storage.SELF_HASH_KEY}
+    (task_dir / "manifest.json").write_text(json.dumps(manifest))
 
 
 def descs(rng, n, d=8, p=4):
@@ -198,12 +205,12 @@ def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
                                                   "part_labels": None}
     assert manifest["objects"][1]["shape"] is None
     del manifest["objects"][0]["shape"]["descriptors"]
-    (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
+    write_older_manifest(tmp_path / "cup.task", manifest)
     older = TaskDescription.load(tmp_path / "cup.task").objects["cup"]
     assert older.shape is not None and older.shape_descriptors is None and older.shape_seen is None
     for o in manifest["objects"]:
         del o["shape"]
-    (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
+    write_older_manifest(tmp_path / "cup.task", manifest)
     assert TaskDescription.load(tmp_path / "cup.task").objects["cup"].shape is None
     t.set_shape("cup", None)
     assert t.objects["cup"].shape is None and t.objects["cup"].shape_descriptors is None
@@ -243,7 +250,7 @@ def test_a_scans_own_metadata_is_checked_padded_and_saved(tmp_path):
     manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
     assert manifest["objects"][0]["shape"]["metadata"] is True
     del manifest["objects"][0]["shape"]["metadata"]
-    (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
+    write_older_manifest(tmp_path / "cup.task", manifest)
     older = TaskDescription.load(tmp_path / "cup.task").objects["cup"]
     assert older.shape is not None and older.shape_descriptors is not None and older.shape_metadata is None
 
@@ -290,7 +297,7 @@ def test_a_scans_part_labels_are_checked_padded_saved_and_follow_the_parts(tmp_p
     manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
     assert manifest["objects"][0]["shape"]["part_labels"] == ["rim", "handle"]
     del manifest["objects"][0]["shape"]["part_labels"]
-    (tmp_path / "cup.task" / "manifest.json").write_text(json.dumps(manifest))
+    write_older_manifest(tmp_path / "cup.task", manifest)
     assert TaskDescription.load(tmp_path / "cup.task").objects["cup"].shape_part_prob is None
 
 
@@ -372,21 +379,18 @@ from vimex_jax import task
 t = task.TaskDescription.load(sys.argv[1])
 t.remove_part("cup", "rim")
 t.set_k("cup", 9)
-task._CRASH_AT = sys.argv[2]
 t.save(sys.argv[1])
 print("save finished", flush=True)
 """
 
 
-@pytest.mark.parametrize("stage", ["arrays", "manifest", "aside"])
-def test_crash_mid_save_leaves_the_previous_version(tmp_path, stage):
+@pytest.mark.parametrize("stage", ["payload", "staged", "aside"])
+def test_crash_mid_save_leaves_the_previous_version(tmp_path, crash_at, stage):
     v1 = build()
     out = tmp_path / "cup.task"
     v1.save(out)
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
-    proc = subprocess.run([sys.executable, "-c", CRASH_SCRIPT, str(out), stage], env=env,
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 86, proc.stderr
+    proc = crash_at(CRASH_SCRIPT, stage, out)
+    assert proc.returncode == crash_at.exit_code, proc.stderr
     assert "save finished" not in proc.stdout
     assert_same(v1, TaskDescription.load(out))
     # The next save cleans up what the crash left behind.

@@ -19,26 +19,23 @@ On disk a task is a directory::
                          the shape and dtype of every array, the sha256 of every array file
     TASK/arrays/         an orbax-checkpoint (StandardCheckpointer) of the non-empty arrays
 
-Saving is atomic: everything is written into ``.TASK.tmp-*`` next to the target and fsynced;
-an existing task is renamed aside to ``.TASK.old-*``, the new one renamed into place, and the
-old one removed. A crash at any point leaves the previous version loadable (a crash between the
-two renames is repaired by :meth:`TaskDescription.load`, which moves the aside copy back).
+Saving is atomic (:func:`vimex_jax.storage.atomic_directory`): everything is written into
+``.TASK.tmp-*`` next to the target and fsynced; an existing task is renamed aside to
+``.TASK.old-*``, the new one renamed into place, and the old one removed. A crash at any point
+leaves the previous version loadable (a crash between the two renames is repaired by
+:meth:`TaskDescription.load`, which moves the aside copy back).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
-import os
-import shutil
-import uuid
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from vimex_jax import storage
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.fields import PartSet
 from vimex_jax.geometry.register import ShapeModel
@@ -54,9 +51,8 @@ DEFAULT_K = 5
 DECISIONS = ("keep", "positive", "remove")
 MANIFEST = "manifest.json"
 ARRAYS = "arrays"
-
-# Test hook: the name of a save stage at which the process os._exit()s, to simulate a crash.
-_CRASH_AT: str | None = None
+_MANIFEST = storage.ManifestKind(file=MANIFEST, noun="task description", format_key="format", format=FORMAT,
+                                 version_key="format_version", version=FORMAT_VERSION, version_error=MismatchError)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -679,15 +675,9 @@ class TaskDescription:
         Refuses (InputError) to replace a directory that is not a task description.
         """
         path = Path(path)
-        parent = path.parent.resolve()
-        parent.mkdir(parents=True, exist_ok=True)
         if path.exists() and not (path / MANIFEST).is_file():
             raise InputError(f"{path} exists and is not a task description; refusing to replace it")
-        for stale in parent.glob(f".{path.name}.tmp-*"):
-            shutil.rmtree(stale, ignore_errors=True)
-        tmp = parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-        tmp.mkdir()
-        try:
+        with storage.atomic_directory(path) as tmp:
             flat = self._array_tree()
             stored = {k: v for k, v in flat.items() if v.size}  # orbax refuses zero-size arrays
             if stored:
@@ -697,27 +687,9 @@ class TaskDescription:
                 with ocp.StandardCheckpointer() as ckpt:
                     ckpt.save((tmp / ARRAYS).resolve(), _nest(tree))
                     ckpt.wait_until_finished()
-            _crash_point("arrays")
             manifest = self._manifest(flat)
-            manifest["files"] = _hash_tree(tmp / ARRAYS, tmp)
-            _write_synced(tmp / MANIFEST, json.dumps(manifest, indent=1, sort_keys=False).encode())
-            _fsync_tree(tmp)
-            _crash_point("manifest")
-            if path.exists():
-                old = parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
-                os.rename(path, old)
-                _crash_point("aside")
-                os.rename(tmp, path)
-                _fsync_dir(parent)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.rename(tmp, path)
-                _fsync_dir(parent)
-            for stale in parent.glob(f".{path.name}.old-*"):
-                shutil.rmtree(stale, ignore_errors=True)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+            manifest["files"] = {rel: v["sha256"] for rel, v in storage.files_table(tmp / ARRAYS, tmp).items()}
+            storage.write_manifest(tmp / MANIFEST, manifest)
         return path
 
     @classmethod
@@ -726,19 +698,9 @@ class TaskDescription:
         (``Featurizer.identity()``) — another featurizer or descriptor size (MismatchError); a
         missing, corrupt or truncated file raises FileFormatError naming it.
         """
-        path = _recover(Path(path))
+        path = storage.recover(Path(path), MANIFEST)
         mpath = path / MANIFEST
-        if not mpath.is_file():
-            raise FileFormatError(f"{path}: not a task description (no {MANIFEST})")
-        try:
-            manifest = json.loads(mpath.read_text())
-            if manifest.get("format") != FORMAT:
-                raise ValueError(f"format is {manifest.get('format')!r}, not {FORMAT!r}")
-        except (OSError, UnicodeDecodeError, ValueError, AttributeError) as err:
-            raise FileFormatError(f"{mpath}: not a readable task manifest ({err})") from None
-        version = manifest.get("format_version")
-        if version != FORMAT_VERSION:
-            raise MismatchError(f"{path}: task format version {version}, this vimex_jax reads version {FORMAT_VERSION}")
+        manifest = storage.read_manifest(path, _MANIFEST)
         saved = manifest["featurizer"]
         if expect_featurizer is not None:
             if int(saved.get("dim", -1)) != int(expect_featurizer.get("dim", -2)):
@@ -813,11 +775,6 @@ def _norm(v):
     return list(v) if isinstance(v, tuple) else v
 
 
-def _crash_point(stage: str) -> None:
-    if _CRASH_AT == stage:
-        os._exit(86)
-
-
 def _nest(flat: dict[str, np.ndarray]) -> dict:
     tree: dict = {}
     for key, v in flat.items():
@@ -837,69 +794,13 @@ def _flatten(tree, prefix: str = "") -> dict[str, np.ndarray]:
     return out
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _hash_tree(root: Path, base: Path) -> dict[str, str]:
-    if not root.exists():
-        return {}
-    return {str(p.relative_to(base)): _sha256(p) for p in sorted(root.rglob("*")) if p.is_file()}
-
-
-def _write_synced(path: Path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_tree(root: Path) -> None:
-    for p in sorted(root.rglob("*"), reverse=True):
-        if p.is_file():
-            with open(p, "rb") as f:
-                os.fsync(f.fileno())
-        else:
-            _fsync_dir(p)
-    _fsync_dir(root)
-
-
-def _recover(path: Path) -> Path:
-    """A crash between save's two renames leaves only ``.NAME.old-*``: move it back into place."""
-    if path.exists():
-        return path
-    aside = sorted(path.parent.glob(f".{path.name}.old-*"), key=lambda p: p.stat().st_mtime)
-    aside = [p for p in aside if (p / MANIFEST).is_file()]
-    if not aside:
-        raise FileFormatError(f"{path}: no such task description")
-    os.rename(aside[-1], path)
-    return path
-
-
 def _read_arrays(path: Path, manifest: dict) -> dict[str, np.ndarray]:
     try:
         specs = {k: (tuple(s["shape"]), np.dtype(s["dtype"])) for k, s in manifest["arrays"].items()}
         files = dict(manifest["files"])
     except (KeyError, TypeError, AttributeError) as err:
         raise FileFormatError(f"{path / MANIFEST}: incomplete task manifest ({err})") from None
-    for rel, digest in files.items():
-        f = path / rel
-        if not f.is_file():
-            raise FileFormatError(f"{f}: missing from the task description")
-        if _sha256(f) != digest:
-            raise FileFormatError(f"{f}: checksum mismatch (truncated or corrupt)")
+    storage.check_files(path, {rel: (None, digest) for rel, digest in files.items()}, "task description")
     stored = {k for k, (shape, _) in specs.items() if int(np.prod(shape))}
     flat: dict[str, np.ndarray] = {}
     if stored:
