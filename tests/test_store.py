@@ -155,7 +155,12 @@ def test_manifest_problems(tmp_path):
     json.dump(dict(man, version=99), open(man_path, "w"))
     with pytest.raises(FileFormatError, match="version 99"):
         NegativeStore.open(root)
-    json.dump(dict(man, status="building"), open(man_path, "w"))
+    # Any other edit by hand is caught by the manifest's own checksum...
+    json.dump(dict(man, count=7), open(man_path, "w"))
+    with pytest.raises(FileFormatError, match="manifest.json: checksum mismatch"):
+        NegativeStore.open(root)
+    # ... and a consistent manifest of an interrupted build asks to resume it.
+    store.write_manifest(root, dict(man, status="building"))
     with pytest.raises(FileFormatError, match="incomplete.*resume"):
         NegativeStore.open(root)
 
@@ -253,3 +258,105 @@ def test_any_topk_over_the_store_equals_in_memory(tmp_path):
         assert a.label == b.label
         np.testing.assert_array_equal(a.ids, b.ids)
         np.testing.assert_allclose(a.distances, b.distances, atol=1e-6)
+
+
+def _planned_store(root, n=3):
+    plan = store.plan_manifest(
+        featurizer_identity=IDENT, dim=D, grid=(2, 2), global_dtype="float16", chunk_size=n,
+        planned_count=n, source_fingerprint="x", source_description="",
+    )
+    os.makedirs(root)
+    store.write_manifest(root, plan)
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda g, z: g.__setitem__((1, 2), np.nan), "image 1 has global NaN"),
+    (lambda g, z: z.__setitem__((2, 3, 0), np.nan), "image 2 has spatial NaN"),
+    (lambda g, z: g.__setitem__(0, g[0] * 9.0), "image 0 has global a descriptor of norm 9"),
+    (lambda g, z: z.__setitem__((1, 0), 0.0), "image 1 has spatial a descriptor of norm 0"),
+])
+def test_write_chunk_refuses_nan_and_non_unit_descriptors(tmp_path, damage, message):
+    root = str(tmp_path / "s")
+    _planned_store(root)
+    rng = np.random.default_rng(2)
+    g, z = unit(rng.normal(size=(3, D))), unit(rng.normal(size=(3, P, D)))
+    damage(g, z)
+    with pytest.raises(InputError, match=message):
+        store.write_chunk(root, 0, 0, g, z, np.arange(3), ["a", "b", "c"], stats.NegativeStats.empty(D), "float16")
+    assert not os.path.exists(store.chunk_dir(root, 0))  # nothing written
+
+
+def test_write_chunk_refuses_sizes_that_disagree(tmp_path):
+    root = str(tmp_path / "s")
+    _planned_store(root)
+    rng = np.random.default_rng(3)
+    g, z = unit(rng.normal(size=(3, D))), unit(rng.normal(size=(3, P, D)))
+    with pytest.raises(InputError, match="same descriptor size"):
+        store.write_chunk(root, 0, 0, unit(g[:, :4]), unit(z[..., :5]), np.arange(3), list("abc"),
+                          stats.NegativeStats.empty(D), "float16")
+    with pytest.raises(InputError, match="same descriptor size"):
+        store.write_chunk(root, 0, 0, g, unit(z[..., :4]), np.arange(3), list("abc"), stats.NegativeStats.empty(D), "float16")
+    with pytest.raises(InputError, match="must agree"):
+        store.write_chunk(root, 0, 0, g[:2], z, np.arange(3), list("abc"), stats.NegativeStats.empty(D), "float16")
+
+
+def test_from_arrays_equals_a_chunked_build(tmp_path):
+    glb, spatial, ids, sources = make_raw_store(str(tmp_path / "ref"), sizes=(3, 3, 2), dtype="float32")
+    s = NegativeStore.from_arrays(tmp_path / "new", glb, spatial.reshape(8, 2, 2, D), featurizer=IDENT,
+                                  ids=ids, sources=sources, dtype="float32", chunk_size=3)
+    ref = NegativeStore.open(str(tmp_path / "ref"), verify=True)
+    NegativeStore.open(s.root, verify=True)
+    assert (len(s), s.grid, len(s.manifest["chunks"])) == (8, (2, 2), 3)
+    np.testing.assert_array_equal(s.global_chunk(0, 8), ref.global_chunk(0, 8))
+    np.testing.assert_array_equal(s.spatial(np.arange(8)), ref.spatial(np.arange(8)))
+    assert list(s.ids) == list(ids) and s.sources == sources
+    np.testing.assert_allclose(s.c_mean, ref.c_mean, rtol=1e-12)
+    with pytest.raises(InputError, match="not empty"):
+        NegativeStore.from_arrays(tmp_path / "new", glb, spatial, featurizer=IDENT)
+    with pytest.raises(InputError, match="unique"):
+        NegativeStore.from_arrays(tmp_path / "dup", glb, spatial, featurizer=IDENT, ids=np.zeros(8, int))
+    with pytest.raises(InputError, match="grid"):
+        NegativeStore.from_arrays(tmp_path / "g", glb, spatial, featurizer={"name": "x"}, grid=(3, 1))
+    bad = glb.copy()
+    bad[5] = np.nan
+    with pytest.raises(InputError, match="image 5 has global NaN"):
+        NegativeStore.from_arrays(tmp_path / "nan", bad, spatial, featurizer=IDENT)
+
+
+def test_cli_builds_a_store_from_npz(tmp_path, capsys):
+    from vimex_jax import cli
+
+    rng = np.random.default_rng(4)
+    glb, spatial = unit(rng.normal(size=(5, D))), unit(rng.normal(size=(5, P, D)))
+    np.savez(tmp_path / "d.npz", **{"global": glb, "spatial": spatial, "featurizer": json.dumps(IDENT),
+                                    "sources": np.array([f"x{i}" for i in range(5)])})
+    assert cli.main(["negatives", "build", "--from-npz", str(tmp_path / "d.npz"), "--out", str(tmp_path / "s"),
+                     "--chunk", "2"]) == 0
+    s = NegativeStore.open(tmp_path / "s", verify=True)
+    assert s.featurizer_identity == IDENT and s.sources[4] == "x4" and len(s.manifest["chunks"]) == 3
+    np.testing.assert_array_equal(s.global_chunk(0, 5), glb.astype(np.float16))
+    np.savez(tmp_path / "bad.npz", glb=glb, spatial=spatial)
+    assert cli.main(["negatives", "build", "--from-npz", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "t")]) != 0
+    err = capsys.readouterr().err
+    assert "missing key(s) ['global']" in err and "unknown key(s) ['glb']" in err
+
+
+def test_truncation_under_an_open_store_is_an_error_not_a_crash(tmp_path):
+    """A file cut short after the store was opened (and read) raises FileFormatError on the next
+    read, with or without lazy verification, instead of faulting a memory map (SIGBUS)."""
+    root = str(tmp_path / "s")
+    glb, spatial, *_ = make_raw_store(root)
+    opened = [NegativeStore.open(root, lazy_verify=lazy) for lazy in (True, False)]
+    for s in opened:
+        np.testing.assert_array_equal(s.global_chunk(0, 8), glb.astype(np.float16))
+        np.testing.assert_array_equal(s.spatial(np.arange(8)), spatial.astype(np.float16))
+    with open(os.path.join(root, store.GLOBAL_FILE), "r+b") as f:
+        f.truncate(7 * D * 2)
+    with open(os.path.join(root, "chunks", "000001", "spatial.npy"), "r+b") as f:
+        f.truncate(200)
+    for s in opened:
+        np.testing.assert_array_equal(s.global_chunk(0, 6), glb[:6].astype(np.float16))  # still there
+        with pytest.raises(FileFormatError, match="global.bin: truncated"):
+            s.global_chunk(6, 8)
+        with pytest.raises(FileFormatError, match="000001/spatial.npy: truncated"):
+            s.spatial(np.array([4]))

@@ -34,9 +34,23 @@ the same command continues where it stopped and gives the same store as an unint
 It uses every local device; for several processes or hosts start one copy per process with
 --coordinator/--num-processes/--process-id (jax.distributed), all writing to the same --out.
 
+--from-npz FILE makes a store from descriptors computed elsewhere (no featurizing). The .npz
+holds (np.savez):
+  global      (M, D) float, unit-norm global descriptors
+  spatial     (M, P, D) or (M, h, w, D) float, unit-norm spatial descriptors
+  ids         optional (M,) unique integers (default 0..M-1)
+  sources     optional (M,) strings naming each image (default "array:i")
+  featurizer  optional 0-d string: the JSON identity of what made them
+              (Featurizer.identity()); without it the identity is that of --featurizer,
+              --weights, --stride, --image-size, whose D and grid must match the arrays
+  grid        optional (2,) integers h, w with h*w = P (default: from a 4-D spatial, the
+              identity's grid, or the square root of P)
+NaN, non-unit descriptors or mismatched sizes are refused, naming the image.
+
 examples:
   vimex negatives build photos/ --out negs.store
   vimex negatives build --coco ann.json --images imgs/ --out coco.store --limit 10000
+  vimex negatives build --from-npz my_descriptors.npz --out mine.store
   # two processes on one machine:
   vimex negatives build photos/ --out negs.store --coordinator 127.0.0.1:12345 --num-processes 2 --process-id 0 &
   vimex negatives build photos/ --out negs.store --coordinator 127.0.0.1:12345 --num-processes 2 --process-id 1
@@ -64,6 +78,7 @@ def register(subparsers) -> None:
     b.add_argument("--out", required=True, metavar="STORE", help="store directory to create or resume")
     b.add_argument("--coco", metavar="ANNOTATIONS.json", help="COCO-style annotation file: one crop per instance mask")
     b.add_argument("--images", metavar="DIR", help="image folder of --coco (default: SOURCE)")
+    b.add_argument("--from-npz", metavar="FILE", help="descriptors computed elsewhere (keys: see above)")
     add_featurizer_options(b)
     _add_batching_args(b)
     b.add_argument("--chunk", type=int, default=1024, help="images per chunk file (default: %(default)s)")
@@ -112,6 +127,10 @@ def _build(args) -> int:
     from vimex_jax.errors import InputError
     from vimex_jax.recognition import build, sharding
 
+    if args.from_npz:
+        if args.source or args.coco:
+            raise InputError("--from-npz takes no SOURCE folder or --coco: the file holds the descriptors")
+        return _build_from_npz(args)
     if args.coordinator:
         sharding.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
     elif args.num_processes != 1:
@@ -136,6 +155,52 @@ def _build(args) -> int:
         f"{result.path}{where}: {result.count} images, {result.chunks_written} chunks written, "
         f"{result.chunks_skipped} already done, {result.images_per_second:.1f} images/s"
     )
+    return 0
+
+
+_NPZ_KEYS = ("global", "spatial", "ids", "sources", "featurizer", "grid")
+
+
+def _build_from_npz(args) -> int:
+    import numpy as np
+
+    from vimex_jax.errors import FileFormatError, InputError, MismatchError
+    from vimex_jax.recognition.store import NegativeStore
+
+    try:
+        with np.load(args.from_npz, allow_pickle=False) as npz:
+            data = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError, EOFError) as err:
+        raise FileFormatError(f"{args.from_npz}: not a readable .npz file ({err})") from None
+    missing = [k for k in ("global", "spatial") if k not in data]
+    unknown = sorted(set(data) - set(_NPZ_KEYS))
+    if missing or unknown:
+        raise InputError(f"{args.from_npz}: " + "; ".join(
+            ([f"missing key(s) {missing}"] if missing else []) + ([f"unknown key(s) {unknown}"] if unknown else []))
+            + f" (keys: {', '.join(_NPZ_KEYS)})")
+    glb, spatial = data["global"], data["spatial"]
+    if "featurizer" in data:
+        try:
+            ident = json.loads(str(data["featurizer"]))
+        except ValueError as err:
+            raise InputError(f"{args.from_npz}: 'featurizer' is not a JSON identity ({err})") from None
+    else:
+        featurizer = _featurizer(args.featurizer, args.weights, args.stride, args.image_size)
+        ident = featurizer.identity()
+        p = spatial.shape[1] * (spatial.shape[2] if spatial.ndim == 4 else 1)
+        if glb.ndim != 2 or glb.shape[1] != featurizer.dim or p != featurizer.grid[0] * featurizer.grid[1]:
+            raise MismatchError(
+                f"{args.from_npz}: descriptors {glb.shape} / {spatial.shape} do not come from featurizer "
+                f"{ident.get('name')!r} (D = {featurizer.dim}, grid {featurizer.grid}); store the identity "
+                "under the 'featurizer' key or pass the matching --featurizer/--stride/--image-size"
+            )
+    s = NegativeStore.from_arrays(
+        args.out, glb, spatial, featurizer=ident,
+        grid=tuple(int(v) for v in data["grid"]) if "grid" in data else None,
+        ids=data.get("ids"), sources=[str(x) for x in data["sources"]] if "sources" in data else None,
+        dtype=args.dtype, chunk_size=args.chunk,
+    )
+    print(f"{s.root}: {len(s)} images from {args.from_npz}, {len(s.manifest['chunks'])} chunks")
     return 0
 
 

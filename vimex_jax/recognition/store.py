@@ -1,98 +1,57 @@
-"""The on-disk negative store: descriptors of up to ~10⁶ negative crops (paper sections 4 and 7).
+"""Writing negative stores: planned builds chunk by chunk, appends, and stores made from arrays.
 
-Format: memory-mapped NumPy arrays plus a JSON manifest, in one directory::
+The layout and its guarantees are in :mod:`vimex_jax.recognition.store_format`; reading is
+:class:`~vimex_jax.recognition.store_reader.NegativeStore` (re-exported here, with the layout's
+names, so ``store.NegativeStore``, ``store.MANIFEST``, ``store.read_manifest`` keep working).
 
-    STORE/
-      manifest.json          format, version, featurizer identity, dims, dtypes, chunk records,
-                             the running sums of the statistics (count, Σ m_a, Σ |m_a|²)
-      global.bin             (M, D) global descriptors, C order, float16 or float32, no header
-      chunks/000000/         one directory per chunk of ``chunk_size`` images
-        spatial.npy          (n, P, D) float16 spatial descriptors
-        ids.npy              (n,) int64 per-image ids
-        sources.json         [n] source strings (file path, COCO annotation)
-        stats.npy            (D + 2,) float64 [count, Σ |m_a|², Σ m_a ...] of this chunk
-        record.json          sizes and sha256 of the files above (written last: commit marker)
-
-Why this format rather than tensorstore/zarr: the two access patterns are (1) one matmul over
-all global descriptors and (2) gathering the spatial descriptors of a candidate set. A single
-raw C-order file opened with ``np.memmap`` gives (1) as a zero-copy ``(M, D)`` view, and
-appending user negatives is appending bytes, which never moves existing rows. Per-chunk ``.npy``
-files give (2) with one memmap per chunk, and a chunk is the unit that is written atomically
-(temporary directory + rename), hashed, resumed and appended. Zarr/tensorstore would add a
-dependency and a chunk layout we do not control (its chunk files are rewritten in place), for
-no gain here; ``.npy`` and raw memmaps are readable by any NumPy without this package.
-
-Integrity, and what opening costs: ``open`` always reads the manifest and stats every file
-(presence and exact byte size: a few thousand ``stat`` calls for 10⁶ images, milliseconds).
-Content hashes (sha256 per chunk file, and per chunk's byte range of ``global.bin``) are
-checked in full with ``verify=True`` (reads everything: ~2 GB per 10⁶ fp16 globals plus the
-spatial files), and otherwise lazily: the first read that touches a chunk hashes that chunk's
-file once per open store (``lazy_verify=False`` turns this off for trusted local stores). A
-mismatch raises :class:`FileFormatError` naming the chunk file.
-
-Atomicity: chunks land as whole directories (rename); the manifest is replaced by rename;
-``global.bin`` only grows, and readers trust only the first ``count`` rows that the manifest
-names, so a crash at any point leaves the previous store intact. Writers take an advisory
-lock (``STORE/.lock``); concurrent readers need none.
+Every chunk is validated before it is written: global and spatial descriptors must agree with
+the store's D and P, be finite and be unit vectors (within :data:`UNIT_TOLERANCE`); a NaN row
+would silently drop out of every search and a non-unit one would give distances outside
+[0, 2], so both are refused with InputError naming the chunk and the row.
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
-import functools
 import hashlib
 import io
 import json
 import os
 import shutil
-import threading
-import uuid
-from typing import Any, Iterable
 
 import numpy as np
 from jaxtyping import Float, Int
 
+from vimex_jax import storage
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.recognition import stats as stats_lib
 from vimex_jax.recognition.stats import NegativeStats
+from vimex_jax.recognition.store_format import (  # noqa: F401  (re-exported)
+    CHUNK_DIR,
+    CHUNK_FILES,
+    FORMAT,
+    FORMAT_VERSION,
+    GLOBAL_DTYPES,
+    GLOBAL_FILE,
+    MANIFEST,
+    RECORD,
+    SPATIAL_DTYPE,
+    chunk_dir,
+    merge_all,
+    read_manifest,
+    stats_from_array,
+    stats_from_json,
+    stats_json,
+    stats_to_array,
+    write_json_atomic,
+    write_manifest,
+    writer_lock,
+)
+from vimex_jax.recognition.store_reader import NegativeStore  # noqa: F401  (re-exported)
 
-FORMAT = "vimex-negative-store"
-FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
-GLOBAL_FILE = "global.bin"
-CHUNK_DIR = "chunks"
-CHUNK_FILES = ("spatial.npy", "ids.npy", "sources.json", "stats.npy")
-RECORD = "record.json"
-GLOBAL_DTYPES = ("float16", "float32")
-SPATIAL_DTYPE = "float16"
-_HASH_BLOCK = 1 << 24
-
-
-# -- small file helpers ------------------------------------------------------------------------
-
-
-def _fsync_dir(path: str) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_bytes(path: str, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def write_json_atomic(path: str, obj: Any) -> None:
-    """Write JSON to ``path`` through a unique temporary file and a rename."""
-    tmp = f"{path}.tmp-{uuid.uuid4().hex}"
-    _write_bytes(tmp, json.dumps(obj, indent=1, sort_keys=True).encode())
-    os.replace(tmp, path)
-    _fsync_dir(os.path.dirname(os.path.abspath(path)))
+# |‖x‖ - 1| above this is refused: float16 rounding of a unit vector stays well below 1e-2.
+UNIT_TOLERANCE = 1e-2
+_CHECK_ROWS = 64  # rows per block when validating (bounds the float32 temporaries)
 
 
 def _npy_bytes(arr: np.ndarray) -> bytes:
@@ -101,83 +60,37 @@ def _npy_bytes(arr: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _sha256_file(path: str, offset: int = 0, length: int | None = None) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        f.seek(offset)
-        left = os.path.getsize(path) - offset if length is None else length
-        while left > 0:
-            block = f.read(min(_HASH_BLOCK, left))
-            if not block:
-                break
-            h.update(block)
-            left -= len(block)
-    return h.hexdigest()
+def _first_bad_row(x: np.ndarray) -> tuple[int, str] | None:
+    """(row, what is wrong) of the first row of ``x`` (n, ..., D) with a non-finite or non-unit vector."""
+    for lo in range(0, len(x), _CHECK_ROWS):
+        block = np.asarray(x[lo : lo + _CHECK_ROWS], np.float32)
+        finite = np.isfinite(block).reshape(len(block), -1).all(axis=1)
+        if not finite.all():
+            return lo + int(np.argmin(finite)), "NaN or inf values"
+        norm = np.sqrt(np.square(block).sum(axis=-1)).reshape(len(block), -1)
+        off = np.abs(norm - 1.0).max(axis=1)
+        if (off > UNIT_TOLERANCE).any():
+            r = int(np.argmax(off > UNIT_TOLERANCE))
+            worst = norm[r][np.argmax(np.abs(norm[r] - 1.0))]
+            return lo + r, f"a descriptor of norm {worst:.4g} (descriptors must be unit vectors: L2-normalise them)"
+    return None
 
 
-@contextlib.contextmanager
-def writer_lock(root: str):
-    """Advisory exclusive lock on a store directory (appends and finalisation)."""
-    os.makedirs(root, exist_ok=True)
-    with open(os.path.join(root, ".lock"), "a+") as f:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
-
-
-def chunk_dir(root: str, index: int) -> str:
-    return os.path.join(root, CHUNK_DIR, f"{index:06d}")
-
-
-def read_manifest(root: str) -> dict:
-    """The manifest of the store at ``root``; FileFormatError when missing or of another format."""
-    path = os.path.join(root, MANIFEST)
-    if not os.path.isdir(root):
-        raise FileFormatError(f"negative store {root!r} does not exist")
-    if not os.path.isfile(path):
-        raise FileFormatError(f"{root!r} is not a negative store: {MANIFEST} is missing")
-    try:
-        with open(path, "rb") as f:
-            man = json.loads(f.read())
-    except (OSError, ValueError) as err:
-        raise FileFormatError(f"{path}: unreadable manifest ({err})") from None
-    if not isinstance(man, dict) or man.get("format") != FORMAT:
-        raise FileFormatError(f"{path}: not a {FORMAT} manifest")
-    if man.get("version") != FORMAT_VERSION:
-        raise FileFormatError(
-            f"{path}: store format version {man.get('version')}, this vimex_jax reads version "
-            f"{FORMAT_VERSION}"
+def check_chunk_arrays(where: str, glb, spatial, dim: int, num_patches: int) -> None:
+    """Raise InputError naming ``where`` unless (n, D) ``glb`` and (n, P, D) ``spatial`` fit
+    the store's D = ``dim`` and P = ``num_patches`` and hold finite unit vectors."""
+    glb, spatial = np.asarray(glb), np.asarray(spatial)
+    if glb.ndim != 2 or spatial.ndim != 3 or glb.shape[0] != spatial.shape[0]:
+        raise InputError(f"{where}: global descriptors must be (n, D) and spatial (n, P, D), got {glb.shape} and {spatial.shape}")
+    if glb.shape[1] != dim or spatial.shape[1:] != (num_patches, dim):
+        raise InputError(
+            f"{where}: global descriptors {glb.shape} and spatial {spatial.shape} do not fit the store's "
+            f"D = {dim}, P = {num_patches} (global and spatial must have the same descriptor size)"
         )
-    return man
-
-
-# -- stats ---------------------------------------------------------------------------------------
-
-
-def stats_to_array(stats: NegativeStats) -> np.ndarray:
-    return np.concatenate([[float(stats.count), float(stats.sum_sq)], stats.sum_mean]).astype(np.float64)
-
-
-def stats_from_array(arr: np.ndarray) -> NegativeStats:
-    return NegativeStats(int(arr[0]), np.asarray(arr[2:], np.float64), float(arr[1]))
-
-
-def _stats_json(stats: NegativeStats) -> dict:
-    return {"count": int(stats.count), "sum_sq": float(stats.sum_sq), "sum_mean": [float(v) for v in stats.sum_mean]}
-
-
-def _stats_from_json(obj: dict) -> NegativeStats:
-    return NegativeStats(int(obj["count"]), np.asarray(obj["sum_mean"], np.float64), float(obj["sum_sq"]))
-
-
-def merge_all(parts: Iterable[NegativeStats], dim: int) -> NegativeStats:
-    """Sum of per-chunk statistics, in the order given (chunk order keeps builds reproducible)."""
-    return functools.reduce(stats_lib.merge, parts, NegativeStats.empty(dim))
-
-
-# -- writing -------------------------------------------------------------------------------------
+    for name, x in (("global", glb), ("spatial", spatial)):
+        bad = _first_bad_row(x)
+        if bad is not None:
+            raise InputError(f"{where}: image {bad[0]} has {name} {bad[1]}")
 
 
 def plan_manifest(
@@ -227,18 +140,23 @@ def write_chunk(
     """Write one chunk directory atomically; returns its record.
 
     The chunk's global rows go to ``global.npy`` inside the chunk until the store is finalised
-    (or the append completes), when they move into ``global.bin``.
+    (or the append completes), when they move into ``global.bin``. Raises InputError when the
+    arrays do not fit the store's manifest or hold NaN or non-unit descriptors (module
+    docstring), before anything is written.
     """
     n = len(ids)
-    if glb.shape[0] != n or spatial.shape[0] != n or len(sources) != n:
+    if len(glb) != n or len(spatial) != n or len(sources) != n:
         raise InputError(
-            f"chunk {index}: {glb.shape[0]} global, {spatial.shape[0]} spatial, {n} ids and "
+            f"chunk {index}: {len(glb)} global, {len(spatial)} spatial, {n} ids and "
             f"{len(sources)} sources must agree"
         )
+    man = read_manifest(root)
     glb = np.ascontiguousarray(glb, dtype=global_dtype)
+    spatial = np.ascontiguousarray(spatial, dtype=SPATIAL_DTYPE)
+    check_chunk_arrays(f"chunk {index} of negative store {root!r}", glb, spatial, man["dim"], man["num_patches"])
     payload = {
         "global.npy": _npy_bytes(glb),
-        "spatial.npy": _npy_bytes(np.asarray(spatial, SPATIAL_DTYPE)),
+        "spatial.npy": _npy_bytes(spatial),
         "ids.npy": _npy_bytes(np.asarray(ids, np.int64)),
         "sources.json": json.dumps(list(sources)).encode(),
         "stats.npy": _npy_bytes(stats_to_array(stats)),
@@ -254,23 +172,15 @@ def write_chunk(
             if name != "global.npy"
         },
     }
-    base = os.path.join(root, CHUNK_DIR)
-    os.makedirs(base, exist_ok=True)
-    final = chunk_dir(root, index)
-    tmp = os.path.join(base, f".{index:06d}.tmp-{uuid.uuid4().hex}")
-    os.makedirs(tmp)
-    for name, data in payload.items():
-        _write_bytes(os.path.join(tmp, name), data)
-    _write_bytes(os.path.join(tmp, RECORD), json.dumps(record, indent=1).encode())
-    _fsync_dir(tmp)
     try:
-        os.rename(tmp, final)
-    except OSError:
+        with storage.atomic_directory(chunk_dir(root, index), replace=False) as tmp:
+            for name, data in payload.items():
+                storage.write_synced(tmp / name, data)
+            storage.write_synced(tmp / RECORD, json.dumps(record, indent=1).encode())
+    except FileExistsError:
         # Another process finished the same chunk first; a valid one stays, ours goes.
-        shutil.rmtree(tmp, ignore_errors=True)
         if read_chunk_record(root, index) is None:
             raise
-    _fsync_dir(base)
     return record
 
 
@@ -366,9 +276,9 @@ def finalize(root: str) -> dict:
             status="complete",
             count=int(sum(r["count"] for r in records)),
             chunks=[_public_record(r) for r in records],
-            stats=_stats_json(merge_all(parts, man["dim"])),
+            stats=stats_json(merge_all(parts, man["dim"])),
         )
-        write_json_atomic(os.path.join(root, MANIFEST), man)
+        write_manifest(root, man)
         _drop_chunk_globals(root, records)
         return man
 
@@ -424,215 +334,74 @@ def append_chunk(
         man = dict(man)
         man["chunks"] = man["chunks"] + [_public_record(rec)]
         man["count"] = man["count"] + n
-        man["stats"] = _stats_json(merge_all([_stats_from_json(man["stats"]), stats], man["dim"]))
+        man["stats"] = stats_json(merge_all([stats_from_json(man["stats"]), stats], man["dim"]))
         man["appended"] = man.get("appended", 0) + n
-        write_json_atomic(os.path.join(root, MANIFEST), man)
+        write_manifest(root, man)
         _drop_chunk_globals(root, [rec])
         return man
 
 
-# -- reading -------------------------------------------------------------------------------------
 
 
-class NegativeStore:
-    """A complete negative store opened for reading; implements ``DescriptorSource``.
+def write_arrays(
+    path: str | os.PathLike,
+    glb: Float[np.ndarray, "M D"],
+    spatial: Float[np.ndarray, "M P D"],
+    *,
+    featurizer: dict,
+    grid: tuple[int, int] | None = None,
+    ids: Int[np.ndarray, " M"] | None = None,
+    sources: list[str] | None = None,
+    dtype: str = "float16",
+    chunk_size: int = 1024,
+) -> NegativeStore:
+    """Make a complete store at ``path`` from descriptors computed elsewhere; returns it opened.
 
-    Use :meth:`open`. ``global_chunk`` returns zero-copy views into ``global.bin``; ``spatial``
-    gathers rows chunk by chunk. Thread-safe for reading.
+    ``glb`` (M, D) and ``spatial`` (M, P, D) or (M, h, w, D) unit descriptors; ``featurizer``
+    the identity dict of what made them (``Featurizer.identity()``: tasks and appends compare
+    it); ``grid`` (h, w) with h·w = P (default: from a 4-D ``spatial``, the identity's
+    ``grid``, or the square root of P); ``ids`` default 0..M-1; ``sources`` default
+    ``"array:i"``. Raises InputError for an existing non-empty ``path``, inconsistent shapes,
+    duplicate ids or NaN / non-unit descriptors.
     """
-
-    def __init__(self, root: str, manifest: dict, lazy_verify: bool):
-        self.root = root
-        self.manifest = manifest
-        self.dim: int = manifest["dim"]
-        self.num_patches: int = manifest["num_patches"]
-        self.grid: tuple[int, int] = tuple(manifest["grid"])
-        self.global_dtype = np.dtype(manifest["global_dtype"])
-        self.featurizer_identity: dict = manifest["featurizer"]
-        self.stats: NegativeStats = _stats_from_json(manifest["stats"])
-        self._chunks: list[dict] = manifest["chunks"]
-        self._starts = np.asarray([c["start"] for c in self._chunks], np.int64)
-        self._count = int(manifest["count"])
-        self._lazy = lazy_verify
-        self._checked: set[tuple[int, str]] = set()
-        self._lock = threading.Lock()
-        self._spatial_maps: dict[int, np.ndarray] = {}
-        self._ids: np.ndarray | None = None
-        self._sources: list[str] | None = None
-        path = os.path.join(root, GLOBAL_FILE)
-        self._global = (
-            np.memmap(path, dtype=self.global_dtype, mode="r", shape=(self._count, self.dim))
-            if self._count
-            else np.zeros((0, self.dim), self.global_dtype)
-        )
-
-    @classmethod
-    def open(cls, path: str | os.PathLike, verify: bool = False, lazy_verify: bool = True) -> "NegativeStore":
-        """Open the store at ``path``.
-
-        Always checks the manifest, and that every chunk file exists with its recorded size.
-        ``verify=True`` also checks every sha256 now; otherwise, with ``lazy_verify``, each chunk
-        file is hashed on the first read that touches it. Raises FileFormatError naming the
-        missing, truncated or damaged file, or an unfinished build.
-        """
-        root = os.fspath(path)
-        man = read_manifest(root)
-        if man.get("status") != "complete":
-            raise FileFormatError(
-                f"negative store {root!r} is incomplete (the build was interrupted); rerun the same "
-                "`vimex negatives build` command to resume it"
-            )
-        row_bytes = man["dim"] * np.dtype(man["global_dtype"]).itemsize
-        gpath = os.path.join(root, GLOBAL_FILE)
-        have = os.path.getsize(gpath) if os.path.isfile(gpath) else -1
-        if have < man["count"] * row_bytes:
-            raise FileFormatError(
-                f"{gpath}: {'missing' if have < 0 else f'{have} bytes'}, the manifest needs "
-                f"{man['count'] * row_bytes} bytes for {man['count']} global descriptors"
-            )
-        for rec in man["chunks"]:
-            d = chunk_dir(root, rec["index"])
-            for name, meta in rec["files"].items():
-                p = os.path.join(d, name)
-                if not os.path.isfile(p):
-                    raise FileFormatError(f"{p}: chunk {rec['index']} file is missing")
-                if os.path.getsize(p) != meta["bytes"]:
-                    raise FileFormatError(
-                        f"{p}: chunk {rec['index']} file has {os.path.getsize(p)} bytes, the manifest "
-                        f"records {meta['bytes']} (truncated or damaged)"
-                    )
-        store = cls(root, man, lazy_verify)
-        if verify:
-            store.verify()
-        return store
-
-    # -- DescriptorSource ------------------------------------------------------------------------
-    def __len__(self) -> int:
-        return self._count
-
-    @property
-    def ids(self) -> Int[np.ndarray, " M"]:
-        """(M,) int64 per-image ids, in store order."""
-        if self._ids is None:
-            parts = [np.load(io.BytesIO(self._read_checked(c, "ids.npy"))) for c in self._chunks]
-            self._ids = np.concatenate(parts) if parts else np.zeros(0, np.int64)
-        return self._ids
-
-    @property
-    def sources(self) -> list[str]:
-        """Source strings (file path, COCO annotation) of every image, in store order."""
-        if self._sources is None:
-            out: list[str] = []
-            for c in self._chunks:
-                out.extend(json.loads(self._read_checked(c, "sources.json")))
-            self._sources = out
-        return self._sources
-
-    def global_chunk(self, start: int, stop: int) -> Float[np.ndarray, "n D"]:
-        """Global descriptors of images ``start:stop`` as a zero-copy (n, D) view, unit norm."""
-        if not 0 <= start <= stop <= self._count:
-            raise InputError(f"global_chunk({start}, {stop}) is outside the store's {self._count} images")
-        if self._lazy and stop > start:
-            k0, k1 = self._chunk_of(np.asarray([start, stop - 1]))
-            for k in range(int(k0), int(k1) + 1):
-                self._check_global(k)
-        return np.asarray(self._global[start:stop])
-
-    def spatial(self, idx: Int[np.ndarray, " n"]) -> Float[np.ndarray, "n P D"]:
-        """Spatial descriptors (len(idx), P, D) float16 of images ``idx`` (any order, repeats ok)."""
-        idx = np.asarray(idx)
-        if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
-            raise InputError(f"spatial() takes a 1-D integer index array, got {idx.dtype} {idx.shape}")
-        if idx.size and (idx.min() < 0 or idx.max() >= self._count):
-            raise InputError(f"spatial(): indices must lie in [0, {self._count}), got {idx.min()}..{idx.max()}")
-        out = np.empty((idx.size, self.num_patches, self.dim), np.float16)
-        # Group by chunk, rows ascending inside each, so every memmap is read front to back once.
-        chunk = self._chunk_of(idx)
-        order = np.lexsort((idx, chunk))
-        bounds = np.flatnonzero(np.diff(chunk[order])) + 1
-        for sel in np.split(order, bounds) if idx.size else ():
-            k = int(chunk[sel[0]])
-            out[sel] = self._spatial_map(k)[idx[sel] - self._starts[k]]
-        return out
-
-    # -- integrity -------------------------------------------------------------------------------
-    def verify(self) -> None:
-        """Check every sha256 in the manifest; FileFormatError naming the first damaged file."""
-        for k in range(len(self._chunks)):
-            self._check_global(k)
-            for name in self._chunks[k]["files"]:
-                self._check_file(k, name)
-
-    def _chunk_of(self, idx: np.ndarray) -> np.ndarray:
-        return np.searchsorted(self._starts, idx, side="right") - 1
-
-    def _check_global(self, k: int) -> None:
-        key = (k, GLOBAL_FILE)
-        if key in self._checked:
-            return
-        rec = self._chunks[k]
-        row_bytes = self.dim * self.global_dtype.itemsize
-        got = _sha256_file(os.path.join(self.root, GLOBAL_FILE), rec["start"] * row_bytes, rec["count"] * row_bytes)
-        if got != rec["global_sha256"]:
-            raise FileFormatError(
-                f"{os.path.join(self.root, GLOBAL_FILE)}: checksum mismatch in rows "
-                f"{rec['start']}:{rec['start'] + rec['count']} (chunk {k} is damaged)"
-            )
-        with self._lock:
-            self._checked.add(key)
-
-    def _check_file(self, k: int, name: str, data: bytes | None = None) -> None:
-        key = (k, name)
-        if key in self._checked:
-            return
-        rec = self._chunks[k]
-        path = os.path.join(chunk_dir(self.root, rec["index"]), name)
-        got = hashlib.sha256(data).hexdigest() if data is not None else _sha256_file(path)
-        if got != rec["files"][name]["sha256"]:
-            raise FileFormatError(f"{path}: checksum mismatch (chunk {k} is damaged)")
-        with self._lock:
-            self._checked.add(key)
-
-    def _read_checked(self, rec: dict, name: str) -> bytes:
-        path = os.path.join(chunk_dir(self.root, rec["index"]), name)
-        with open(path, "rb") as f:
-            data = f.read()
-        # The bytes are in memory anyway, so hashing them costs nothing extra.
-        self._check_file(rec["index"], name, data)
-        return data
-
-    def _spatial_map(self, k: int) -> np.ndarray:
-        mm = self._spatial_maps.get(k)
-        if mm is None:
-            if self._lazy:
-                self._check_file(k, "spatial.npy")
-            path = os.path.join(chunk_dir(self.root, self._chunks[k]["index"]), "spatial.npy")
-            try:
-                mm = np.load(path, mmap_mode="r")
-            except ValueError as err:
-                raise FileFormatError(f"{path}: not a .npy array ({err})") from None
-            want = (self._chunks[k]["count"], self.num_patches, self.dim)
-            if mm.shape != want:
-                raise FileFormatError(f"{path}: shape {mm.shape}, the manifest says {want}")
-            with self._lock:
-                self._spatial_maps[k] = mm
-        return mm
-
-    # -- summaries -------------------------------------------------------------------------------
-    @property
-    def c_mean(self) -> float:
-        """Mean descriptor inner product between two different negative images (exact, M >= 2)."""
-        return stats_lib.c_mean(self.stats)
-
-    def size_on_disk(self) -> int:
-        """Bytes of all files in the store directory."""
-        total = 0
-        for dirpath, _, files in os.walk(self.root):
-            total += sum(os.path.getsize(os.path.join(dirpath, f)) for f in files)
-        return total
-
-    def __repr__(self) -> str:
-        return (
-            f"NegativeStore({self.root!r}, {self._count} images, D={self.dim}, P={self.num_patches}, "
-            f"featurizer={self.featurizer_identity.get('name')!r})"
-        )
+    root = os.fspath(path)
+    if os.path.exists(root) and (not os.path.isdir(root) or os.listdir(root)):
+        raise InputError(f"{root!r} exists and is not empty; choose a new store path")
+    if not isinstance(featurizer, dict):
+        raise InputError(f"featurizer must be an identity dict (Featurizer.identity()), got {type(featurizer).__name__}")
+    glb, spatial = np.asarray(glb), np.asarray(spatial)
+    if spatial.ndim == 4:
+        grid = grid or spatial.shape[1:3]
+        spatial = spatial.reshape(spatial.shape[0], -1, spatial.shape[-1])
+    if glb.ndim != 2 or spatial.ndim != 3 or len(glb) != len(spatial) or glb.shape[1] != spatial.shape[2]:
+        raise InputError(f"global descriptors {glb.shape} and spatial {spatial.shape} must be (M, D) and (M, P, D)")
+    m, p, d = spatial.shape
+    if m == 0:
+        raise InputError("no descriptors: a store needs at least one image")
+    if grid is None:
+        grid = featurizer.get("grid") or ((int(round(p**0.5)),) * 2 if round(p**0.5) ** 2 == p else None)
+    if grid is None or len(grid) != 2 or int(grid[0]) * int(grid[1]) != p:
+        raise InputError(f"grid {grid} does not give the P = {p} spatial descriptors per image; pass grid=(h, w)")
+    ids = np.arange(m, dtype=np.int64) if ids is None else np.asarray(ids)
+    if ids.shape != (m,) or not np.issubdtype(ids.dtype, np.integer) or len(np.unique(ids)) != m:
+        raise InputError(f"ids must be {m} unique integers, got {ids.dtype} {ids.shape}")
+    sources = [f"array:{i}" for i in range(m)] if sources is None else [str(x) for x in sources]
+    if len(sources) != m:
+        raise InputError(f"sources must name all {m} images, got {len(sources)}")
+    check_chunk_arrays("descriptors", glb, spatial, d, p)
+    fingerprint = hashlib.sha256()
+    for a in (glb, spatial, ids):
+        fingerprint.update(np.ascontiguousarray(a).tobytes())
+    plan = plan_manifest(
+        featurizer_identity=featurizer, dim=d, grid=(int(grid[0]), int(grid[1])), global_dtype=dtype,
+        chunk_size=chunk_size, planned_count=m, source_fingerprint=fingerprint.hexdigest(),
+        source_description=f"{m} descriptor arrays",
+    )
+    os.makedirs(root, exist_ok=True)
+    write_manifest(root, plan)
+    for k, lo in enumerate(range(0, m, chunk_size)):
+        sl = slice(lo, min(m, lo + chunk_size))
+        st = stats_lib.accumulate(NegativeStats.empty(d), np.asarray(spatial[sl], np.float32))
+        write_chunk(root, k, lo, glb[sl], spatial[sl], ids[sl], sources[sl], st, dtype)
+    finalize(root)
+    return NegativeStore.open(root)
