@@ -2,6 +2,7 @@
 
 import atexit
 import base64
+import contextlib
 import functools
 import http.client
 import json
@@ -19,7 +20,7 @@ import numpy as np
 import pytest
 
 from vimex_jax import scribbles
-from vimex_jax.annotate import MAX_BODY_BYTES, make_server, open_workspace
+from vimex_jax.annotate import MAX_BODY_BYTES, TOKEN_HEADER, make_server, open_workspace
 from vimex_jax.annotate.server import part_overlay
 from vimex_jax.fields import PartSet, part_probability_2d
 from vimex_jax.recognition.mining import mine_negatives
@@ -102,13 +103,19 @@ def start(ws):
 
 
 class Client:
-    def __init__(self, server):
+    """Requests to a server as a script would make them: with the run's token in X-Vimex-Token
+    unless ``token`` is None (or another value)."""
+
+    def __init__(self, server, token=...):
         self.host, self.port = server.server_address[:2]
+        self.token = server.token if token is ... else token
 
     def request(self, method, path, body=None, headers=None, raw=None):
         conn = http.client.HTTPConnection(self.host, self.port, timeout=60)
         data = raw if raw is not None else (json.dumps(body).encode() if body is not None else None)
         hdrs = {"Content-Type": "application/json"} if data is not None else {}
+        if self.token is not None:
+            hdrs[TOKEN_HEADER] = self.token
         hdrs.update(headers or {})
         conn.request(method, path, body=data, headers=hdrs)
         res = conn.getresponse()
@@ -410,24 +417,41 @@ def test_overlay_reads_patch_probabilities_bilinearly():
     assert (out[28:, :, 3] == 0).all() and (out[:, 28:, 3] == 0).all()  # beyond the 28-pixel crop
 
 
-def test_cli_reopens_the_saved_workspace(env):
-    """`vimex annotate PHOTOS` in a subprocess: prints its 127.0.0.1 address, shows saved parts."""
-    root = env[0]
-    proc = subprocess.Popen([sys.executable, "-m", "vimex_jax", "annotate", str(root / "photos/mug"), "--port", "0",
-                             "--scenes", str(root / "scenes")],
+@contextlib.contextmanager
+def cli_server(*args):
+    """`vimex annotate ARGS --port 0` in a subprocess; yields (process, the printed address split
+    by urllib, its token) and stops the process afterwards (its stderr is then in ``.stderr_text``)."""
+    proc = subprocess.Popen([sys.executable, "-m", "vimex_jax", "annotate", *map(str, args), "--port", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "JAX_PLATFORMS": "cpu"}, cwd=Path(__file__).parents[1])
     try:
         line = proc.stdout.readline()
         assert line.startswith("serving on http://127.0.0.1:"), (line, proc.stderr.read() if proc.poll() is not None else "")
         url = urllib.parse.urlsplit(line.split()[2])
-        conn = http.client.HTTPConnection(url.hostname, url.port, timeout=30)
-        conn.request("GET", "/api/state")
-        state = json.loads(conn.getresponse().read())
-        assert state["objects"][0]["parts"] and state == env[4].get("/api/state")[1]
+        yield proc, url, urllib.parse.parse_qs(url.query)["token"][0]
     finally:
         proc.terminate()
-        proc.wait(timeout=30)
+        proc.stderr_text = proc.communicate(timeout=30)[1]
+
+
+def test_cli_reopens_the_saved_workspace(env):
+    """`vimex annotate PHOTOS` in a subprocess: prints its 127.0.0.1 address with the run's token,
+    shows the saved parts to that token and to nothing else."""
+    root = env[0]
+    with cli_server(root / "photos/mug", "--scenes", root / "scenes") as (proc, url, token):
+        assert url.path == "/" and len(token) >= 32 and token != env[4].token
+
+        def get_state(headers):
+            conn = http.client.HTTPConnection(url.hostname, url.port, timeout=30)
+            conn.request("GET", "/api/state", headers=headers)
+            res = conn.getresponse()
+            return res.status, json.loads(res.read())
+
+        status, state = get_state({TOKEN_HEADER: token})
+        assert status == 200 and state["objects"][0]["parts"] and state == env[4].get("/api/state")[1]
+        status, refused = get_state({})
+        assert status == 403 and set(refused) == {"error"} and "token" in refused["error"]
+    assert token not in proc.stderr_text
 
 
 def test_cli_refuses_bad_paths(tmp_path, capsys):

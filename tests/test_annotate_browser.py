@@ -1,4 +1,5 @@
-"""`vimex annotate` end to end in headless Chromium (Selenium): draw, save, reload, decide.
+"""`vimex annotate` end to end in headless Chromium (Selenium), opened through the printed
+address with its token: draw, save, reload, decide.
 
 Needs Debian's ``chromium`` and ``chromium-driver`` (``apt-get install -y chromium
 chromium-driver``) and ``pip install selenium``; without them this test fails, it does not skip.
@@ -52,8 +53,16 @@ def test_draw_save_reload_and_move_negative(tmp_path):
     wait = WebDriverWait(driver, 30)
     status = lambda: driver.find_element(By.ID, "status").text  # noqa: E731
     try:
+        # The printed address carries the token; the page drops it from the address bar and
+        # keeps it in an HttpOnly cookie that its scripts cannot read but their fetches send.
+        assert "?token=" in server.url
         driver.get(server.url)
         wait.until(lambda d: d.execute_script("return document.body.dataset.ready === '1'"))
+        base = server.url.split("?")[0]
+        assert driver.current_url == base
+        (cookie,) = driver.get_cookies()
+        assert cookie["value"] == server.token and cookie["httpOnly"] and cookie["sameSite"] == "Strict"
+        assert server.token not in driver.execute_script("return document.cookie + location.href")
         driver.find_element(By.ID, "new-part").send_keys("handle")
         driver.find_element(By.CSS_SELECTOR, "#add-part button").click()
         wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#parts li.active[data-part=handle]") and "1 part(s)" in status())
@@ -121,6 +130,13 @@ def test_draw_save_reload_and_move_negative(tmp_path):
         assert obj.decisions == {index: "positive"}
         assert obj.image_names[-1] == f"store:{index}" and len(obj.image_names) == 4
         assert list(obj.parts) == ["handle"]
+
+        # Without the cookie (another browser, or after the server restarted) the bare address
+        # says what to open instead.
+        driver.delete_all_cookies()
+        driver.get(base)
+        assert "token" in driver.find_element(By.TAG_NAME, "body").text
+        assert driver.execute_script("return fetch('/api/state').then(r => r.status)") == 403
     finally:
         driver.quit()
         server.shutdown()

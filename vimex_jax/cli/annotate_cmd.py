@@ -29,8 +29,17 @@ PHOTOS/scribbles; running the same command again reopens it. For a task, the pho
 up in --images (default: the task's parent folder; IMAGES/<object>/ is tried first) and the
 scribbles default to TASK/../scribbles.
 
-The server binds 127.0.0.1 (this machine only) unless --host says otherwise; it is meant for
-one user and has no authentication, so do not expose it to a network you do not trust.
+The printed address carries a token that is new every run (http://127.0.0.1:PORT/?token=...):
+open that address, not a bare http://127.0.0.1:PORT/. The first load stores the token as a
+cookie of that browser and drops it from the address bar; a reload or a new tab on the same
+address keeps working while the server runs. Requests without the token, with a Host other
+than this server's (127.0.0.1, localhost, [::1] or --host, at --port) or, for edits, from
+another site's page are refused with 403, so web pages in the same browser cannot read or
+change the task. Scripts send the token as the X-Vimex-Token header.
+
+The server binds 127.0.0.1 (this machine only) unless --host says otherwise; --host 0.0.0.0
+serves every network this machine is on (a warning says so) and still needs the token, which
+travels unencrypted over plain HTTP: use it only on a network you trust.
 
 examples:
   vimex annotate photos/cup                      # creates photos/cup/task, prints the address
@@ -44,7 +53,7 @@ def register(subparsers) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("path", metavar="TASK_OR_IMAGES_DIR", help="a task description, or a folder of exemplar photos")
     p.add_argument("--port", type=int, default=8765, help="port to listen on (default: %(default)s; 0 = any free port)")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: %(default)s, this machine only)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: %(default)s, this machine only; 0.0.0.0 = every network, with a warning)")
     p.add_argument("--task", metavar="DIR", help="where to create the task for a photo folder (default: IMAGES_DIR/task)")
     p.add_argument("--images", metavar="DIR", help="exemplar photos of a task (default: the task's parent folder)")
     p.add_argument("--masks", metavar="DIR", help="object masks, same file stems as the photos (default: whole image)")
@@ -70,9 +79,28 @@ def run(args) -> int:
                         featurizer=args.featurizer, weights=args.weights)
     server = make_server(ws, args.host, args.port, verbose=args.verbose)
     print(f"vimex annotate: task {ws.task_path}, scribbles {ws.scribbles}", file=sys.stderr)
+    if not _loopback(args.host):
+        port = server.guard.port
+        print(f"warning: --host {args.host} serves beyond this machine: anyone who can reach port {port} "
+              "and learns the token can read and edit this task, and plain HTTP sends the token unencrypted; "
+              f"Host names accepted: {', '.join(server.guard.allowed_hosts)}"
+              f"{f' and any IP address at port {port}' if server.guard.wildcard else ''}", file=sys.stderr)
     print(f"serving on {server.url}  (Ctrl+C to stop)", flush=True)
     try:
         server.serve_forever()
     finally:
         server.server_close()
     return 0
+
+
+def _loopback(host: str) -> bool:
+    """Whether ``host`` (an address or name to bind) stays on this machine."""
+    import ipaddress
+
+    host = host.strip("[]")
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
