@@ -29,7 +29,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
+
+from vimex_jax.errors import InputError
 
 
 class KernelSinkhornOutput(NamedTuple):
@@ -39,12 +41,14 @@ class KernelSinkhornOutput(NamedTuple):
     cost:            <P, C>, the transport cost without the entropy term.
     marginal_error:  |P1 - a|_1 + |P^T1 - b|_1 of the returned plan; +inf if any value is not
                      finite (scaling overflow), so a caller taking a maximum never misses it.
+    iterations:      (g, f) update pairs run (int32; below the cap when the tolerance stopped it).
     """
 
     f: Float[Array, " N"]
     g: Float[Array, " M"]
     cost: Float[Array, ""]
     marginal_error: Float[Array, ""]
+    iterations: Int[Array, ""]
 
 
 def c_transform_init(
@@ -82,22 +86,42 @@ def sinkhorn_kernel(
     epsilon: float,
     iterations: int,
     momentum: float = 1.0,
+    tolerance: float = 0.0,
+    check_every: int = 5,
 ) -> KernelSinkhornOutput:
     """Entropic OT between marginals ``a`` and ``b`` (each summing to 1) by Sinkhorn-Knopp.
 
-    cost:       (N, M) float32, any finite values (the kernel is built stabilised, see module).
-    a, b:       non-negative weights summing to 1; zero entries receive no mass (padding).
-    epsilon:    absolute entropic regularisation (static Python float).
-    iterations: fixed number of (g, f) update pairs (static; a ``fori_loop``, vmap-friendly).
-    momentum:   over-relaxation weight in (0, 2) applied to both scalings (ott ``Momentum``);
-                1.0 is plain Sinkhorn-Knopp. The last f update is always plain, so the rows of
-                the returned plan match ``a`` exactly and the error left is in the columns.
+    cost:        (N, M) float32, any finite values (the kernel is built stabilised, see module).
+    a, b:        non-negative weights summing to 1; zero entries receive no mass (padding).
+    epsilon:     absolute entropic regularisation (static Python float).
+    iterations:  the most (g, f) update pairs run (static). With ``tolerance`` 0 exactly this
+                 many run (a ``fori_loop``).
+    momentum:    over-relaxation weight in (0, 2) applied to both scalings (ott ``Momentum``);
+                 1.0 is plain Sinkhorn-Knopp. The last f update is always plain, so the rows of
+                 the returned plan match ``a`` exactly and the error left is in the columns.
+    tolerance:   stop once ``marginal_error`` (L1, rows + columns; the masses sum to 1, so this
+                 is also the relative error) is <= this, tested every ``check_every``
+                 iterations; 0 never stops early. The test is on the very plan that would be
+                 returned, so a solve stopped at iteration n returns exactly the fixed-n result.
+    check_every: iterations between two tests (static). A test costs one extra matvec (half an
+                 iteration); stops fall on iterations ``iterations - j * check_every``, so the
+                 cap itself is always a test point and shapes never depend on the data.
+
+    Early stopping is one ``lax.while_loop`` over blocks of ``check_every`` iterations. Under
+    ``vmap`` JAX runs such a loop until every pair of the batch has stopped and keeps the state
+    of a stopped pair unchanged (its batching rule selects the old carry where the predicate is
+    false), so each pair's result and ``iterations`` are the same as when solved alone.
 
     Whenever a scaling leaves ``exp(±ABSORB_LOG_SCALING)`` it is folded into the potentials and
     the kernel rebuilt (one exp pass, a ``lax.cond``: a real branch per pair under ``lax.map``,
     both sides evaluated under ``vmap``, which is correct but slower). Over-relaxed iterates
     swing widely early on, and columns with no close row need potentials far from the start.
     """
+    if iterations < 1 or check_every < 1:
+        raise InputError(
+            f"sinkhorn_kernel: iterations ({iterations}) and check_every ({check_every}) must be >= 1")
+    if not tolerance >= 0:
+        raise InputError(f"sinkhorn_kernel: tolerance must be >= 0, got {tolerance}")
     f0, g0 = c_transform_init(cost, a, b)
 
     def kernel_of(f, g):
@@ -111,27 +135,47 @@ def sinkhorn_kernel(
     def log_range(x):
         return jnp.max(jnp.abs(jnp.where(x > 0, jnp.log(jnp.where(x > 0, x, 1.0)), 0.0)))
 
-    def absorb(state):
-        f, g, _, u, v = state
+    def absorb(pot):
+        f, g, _, u, v = pot
         f = f + epsilon * jnp.log(u)
         g = g + epsilon * jnp.log(v)
         return f, g, kernel_of(f, g), jnp.ones_like(u), jnp.ones_like(v)
 
-    def body(_, state):
-        f, g, kernel, u, v = state
+    def restabilise(pot, allowed):
+        far = allowed & (jnp.maximum(log_range(pot[3]), log_range(pot[4])) > ABSORB_LOG_SCALING)
+        return jax.lax.cond(far, absorb, lambda s: s, pot)
+
+    def body(_, pot):
+        f, g, kernel, u, v = pot
         v = _relax(v, scale(b, u @ kernel), momentum)
         u = _relax(u, scale(a, kernel @ v), momentum)
-        far = jnp.maximum(log_range(u), log_range(v)) > ABSORB_LOG_SCALING
-        return jax.lax.cond(far, absorb, lambda s: s, (f, g, kernel, u, v))
+        return restabilise((f, g, kernel, u, v), True)
+
+    def block(state, size):
+        """``size - 1`` plain iterations, then one whose f update is also tried plain: its
+        plan's marginal error decides whether to stop (keep the plain f) or go on (relaxed f)."""
+        pot, done, _, count = state
+        f, g, kernel, u, v = jax.lax.fori_loop(0, size - 1, body, pot)
+        v = _relax(v, scale(b, u @ kernel), momentum)
+        kv = kernel @ v
+        u_plain = scale(a, kv)
+        error = jnp.sum(jnp.abs(u_plain * kv - a)) + jnp.sum(jnp.abs(v * (u_plain @ kernel) - b))
+        error = jnp.where(jnp.isfinite(error), error, jnp.inf)
+        count = count + size
+        stop = (error <= tolerance) | (count >= iterations)
+        u = jnp.where(stop, u_plain, _relax(u, u_plain, momentum))
+        return restabilise((f, g, kernel, u, v), ~stop), stop, error, count
 
     ones_a, ones_b = jnp.ones_like(a), jnp.ones_like(b)
-    state = (f0, g0, kernel_of(f0, g0), ones_a, ones_b)
-    f, g, kernel, u, v = jax.lax.fori_loop(0, iterations - 1, body, state)
-    v = _relax(v, scale(b, u @ kernel), momentum)
-    kv = kernel @ v
-    u = scale(a, kv)
-    plan_cols = v * (u @ kernel)
+    pot = (f0, g0, kernel_of(f0, g0), ones_a, ones_b)
+    every = check_every if tolerance > 0 else iterations
+    blocks = -(-iterations // every)
+    state = (pot, jnp.array(False), jnp.array(jnp.inf, cost.dtype), jnp.array(0, jnp.int32))
+    state = block(state, iterations - every * (blocks - 1))  # the cap stays a test point
+    if blocks > 1:
+        state = jax.lax.while_loop(lambda s: ~s[1], lambda s: block(s, every), state)
+    (f, g, kernel, u, v), _, error, count = state
     total = jnp.sum(u[:, None] * kernel * v[None, :] * cost)
-    error = jnp.sum(jnp.abs(u * kv - a)) + jnp.sum(jnp.abs(plan_cols - b))
-    error = jnp.where(jnp.isfinite(error) & jnp.isfinite(total), error, jnp.inf)
-    return KernelSinkhornOutput(f + epsilon * jnp.log(u), g + epsilon * jnp.log(v), total, error)
+    error = jnp.where(jnp.isfinite(total), error, jnp.inf)
+    return KernelSinkhornOutput(
+        f + epsilon * jnp.log(u), g + epsilon * jnp.log(v), total, error, count)

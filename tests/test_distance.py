@@ -1,4 +1,5 @@
-"""OT distance: equal to POT, vmap equal to a loop, zero weights ignored, bounds hold."""
+"""OT distance: equal to POT, vmap equal to a loop, zero weights ignored, bounds hold, early
+stopping gives the fixed-iteration answers."""
 
 import dataclasses
 
@@ -28,7 +29,7 @@ def sets():
     return [clustered_set(rng, n, 32, centres) for n in (24, 17, 24, 30)]
 
 
-TIGHT = dist.SinkhornConfig(epsilon=0.02, iterations=600)
+TIGHT = dist.SinkhornConfig(epsilon=0.02, iterations=600, tolerance=0.0)  # the reference solve
 # Pure functions are jitted by their caller; eager ott would retrace every call.
 d_ot = jax.jit(dist.d_ot, static_argnames="config")
 distance = jax.jit(dist.distance, static_argnames="config")
@@ -137,6 +138,12 @@ def test_bad_inputs_raise_input_error():
         dist.SinkhornConfig(epsilon=0.0)
     with pytest.raises(InputError, match="backend"):
         dist.SinkhornConfig(backend="pot")
+    with pytest.raises(InputError, match="tolerance"):
+        dist.SinkhornConfig(tolerance=1e-2)  # above the converged threshold
+    with pytest.raises(InputError, match="tolerance"):
+        dist.SinkhornConfig(tolerance=-1.0)
+    with pytest.raises(InputError, match="check_every"):
+        dist.SinkhornConfig(check_every=0)
     with pytest.raises(InputError, match="spatial"):
         dist.check_descriptors("positives", np.ones((2, 4)), np.ones((2, 4)))
     with pytest.raises(InputError, match="NaN"):
@@ -148,7 +155,8 @@ def test_bad_inputs_raise_input_error():
 def test_defaults_converge_on_high_contrast_sets():
     """Tight clusters (within-cluster cosine ~0.9) in unequal proportions, half of them unshared:
     plain Sinkhorn at 200 iterations stays above the 1e-3 search slack here; the defaults
-    (300 iterations, momentum 1.7) must reach it and POT's cost."""
+    (momentum 1.7, early stop under a cap of 300) must reach it and POT's cost, each pair
+    stopping on its own."""
     rng = np.random.default_rng(7)
     centres = unit(rng.normal(size=(8, 64)))
     z1 = clustered_set(rng, 256, 64, centres[:4], noise=0.3)
@@ -160,6 +168,8 @@ def test_defaults_converge_on_high_contrast_sets():
     plain = dist.transport_one_to_many(z1, w1, z2, w2, config=plain_cfg)
     assert float(np.max(plain.marginal_error)) > 1e-3  # the case is hard
     assert float(np.max(r.marginal_error)) <= 1e-3 and bool(np.all(r.converged))
+    runs = np.asarray(r.iterations)
+    assert runs.min() < runs.max() <= 300
     for c in range(4):
         ref = pot_cost(z1, z2[c], 0.02)
         assert abs(float(r.cost[c]) - ref) <= 1e-3 * abs(ref)
@@ -171,7 +181,7 @@ def test_kernel_backend_equals_ott_backend(sets):
     w1[:3] = 0
     ours = d_ot(z1, z2, w1, config=TIGHT)
     # ott from its zero start with momentum 1.7 stalls near 5e-5 here; plain is its reference.
-    ott_cfg = dist.SinkhornConfig(iterations=3000, momentum=1.0, backend="ott")
+    ott_cfg = dist.SinkhornConfig(iterations=3000, momentum=1.0, backend="ott", tolerance=0.0)
     ref = d_ot(z1, z2, w1, config=ott_cfg)
     np.testing.assert_allclose(float(ours.cost), float(ref.cost), rtol=1e-5)
     assert bool(ours.converged) and bool(ref.converged)
@@ -186,3 +196,37 @@ def test_pairs_at_once_does_not_change_results(sets):
     three = dist.transport_one_to_many(sets[1], w1, z2, w2,
                                        config=dataclasses.replace(TIGHT, pairs_at_once=3))
     np.testing.assert_allclose(np.asarray(three.cost), np.asarray(one.cost), rtol=1e-5)
+    # A vmapped chunk iterates until its slowest pair stops; the others keep their own stop.
+    np.testing.assert_array_equal(np.asarray(three.iterations), np.asarray(one.iterations))
+
+
+def test_early_stop_gives_the_fixed_iteration_answers():
+    """Default early stop vs the same solver run to its cap: the costs (hence distances and
+    rankings) agree within the stopping tolerance, with fewer iterations."""
+    rng = np.random.default_rng(9)
+    centres = unit(rng.normal(size=(8, 64)))
+    z1 = clustered_set(rng, 64, 64, centres[:4], noise=0.3)
+    z2 = np.stack([clustered_set(rng, 64, 64, centres[rng.choice(8, 4, replace=False)], 0.3)
+                   for _ in range(3)] + [unit(rng.normal(size=(64, 64)))])
+    w1, w2 = np.ones(64, np.float32), np.ones((4, 64), np.float32)
+    early_cfg = dist.SinkhornConfig()
+    fixed_cfg = dataclasses.replace(early_cfg, tolerance=0.0)
+    early = dist.transport_one_to_many(z1, w1, z2, w2, config=early_cfg)
+    fixed = dist.transport_one_to_many(z1, w1, z2, w2, config=fixed_cfg)
+    assert np.all(np.asarray(fixed.iterations) == fixed_cfg.iterations)
+    assert np.all(np.asarray(early.iterations) < fixed_cfg.iterations)
+    assert np.all(np.asarray(early.marginal_error) <= early_cfg.tolerance)
+    np.testing.assert_allclose(np.asarray(early.cost), np.asarray(fixed.cost),
+                               rtol=0, atol=early_cfg.tolerance)
+    assert np.all(np.asarray(early.converged))
+
+
+def test_ott_backend_stops_on_the_tolerance(sets):
+    z1, z2 = jnp.asarray(sets[0]), jnp.asarray(sets[3])
+    cfg = dist.SinkhornConfig(iterations=3000, momentum=1.0, backend="ott", tolerance=1e-5)
+    r = d_ot(z1, z2, config=cfg)
+    fixed = d_ot(z1, z2, config=dataclasses.replace(cfg, tolerance=0.0))
+    assert int(fixed.iterations) == 3000
+    assert 0 < int(r.iterations) < 3000 and int(r.iterations) % cfg.check_every == 0
+    assert bool(r.converged)
+    assert abs(float(r.cost) - float(fixed.cost)) <= cfg.tolerance

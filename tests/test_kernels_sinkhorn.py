@@ -1,4 +1,5 @@
-"""kernels/sinkhorn.py equals ott-jax: iterate by iterate from one start, and at convergence."""
+"""kernels/sinkhorn.py equals ott-jax: iterate by iterate from one start, and at convergence;
+early stopping returns the fixed-count solve of the same length, alone and under vmap."""
 
 import functools
 
@@ -11,6 +12,7 @@ from ott.geometry import geometry
 from ott.problems.linear import linear_problem
 from ott.solvers.linear import acceleration, sinkhorn
 
+from vimex_jax.errors import InputError
 from vimex_jax.kernels.sinkhorn import c_transform_init, sinkhorn_kernel
 
 EPS = 0.02
@@ -51,7 +53,7 @@ def ott_from(c, a, b, iterations, momentum=1.0):
     return out.f, out.g, jnp.sum(out.matrix * c)
 
 
-kernel = jax.jit(sinkhorn_kernel, static_argnums=(3, 4, 5))
+kernel = jax.jit(sinkhorn_kernel, static_argnums=(3, 4, 5, 6, 7))
 
 
 @pytest.mark.parametrize("momentum", [1.0, 1.7])
@@ -104,3 +106,65 @@ def test_non_finite_solve_reports_infinite_error(problem):
     bad[5, 5] = np.nan
     out = kernel(bad, a, b, EPS, 20, 1.0)
     assert float(out.marginal_error) == np.inf
+
+
+def assert_same_solve(x, y):
+    np.testing.assert_array_equal(np.asarray(x.iterations), np.asarray(y.iterations))
+    np.testing.assert_allclose(np.asarray(x.cost), np.asarray(y.cost), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(x.marginal_error), np.asarray(y.marginal_error),
+                               rtol=1e-3, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(x.g), np.asarray(y.g), atol=1e-6)
+
+
+@pytest.mark.parametrize("momentum", [1.0, 1.7])
+def test_early_stop_is_the_fixed_solve_at_the_first_test_point_meeting_the_tolerance(
+        problem, momentum):
+    c, a, b = problem
+    tol, every, cap = 1e-4, 5, 2000
+    out = kernel(c, a, b, EPS, cap, momentum, tol, every)
+    n = int(out.iterations)
+    assert n < cap and (cap - n) % every == 0
+    assert float(out.marginal_error) <= tol
+    assert_same_solve(out, kernel(c, a, b, EPS, n, momentum, 0.0, every))
+    # The test point before did not meet the tolerance, so the stop was the first possible.
+    assert float(kernel(c, a, b, EPS, n - every, momentum, 0.0, every).marginal_error) > tol
+
+
+def test_check_every_one_finds_the_fewest_iterations(problem):
+    c, a, b = problem
+    tol = 1e-4
+    n = int(kernel(c, a, b, EPS, 2000, 1.7, tol, 1).iterations)
+    assert float(kernel(c, a, b, EPS, n, 1.7, 0.0, 1).marginal_error) <= tol
+    assert float(kernel(c, a, b, EPS, n - 1, 1.7, 0.0, 1).marginal_error) > tol
+
+
+@pytest.mark.parametrize("cap", [23, 40])
+def test_unreachable_tolerance_runs_exactly_the_cap(problem, cap):
+    """The cap (here also one that is not a multiple of check_every) is always a test point."""
+    c, a, b = problem
+    out = kernel(c, a, b, EPS, cap, 1.7, 1e-12, 5)
+    assert int(out.iterations) == cap
+    assert_same_solve(out, kernel(c, a, b, EPS, cap, 1.7, 0.0, 5))
+
+
+def test_vmapped_early_stop_leaves_stopped_pairs_unchanged(problem):
+    """A batch runs until its slowest pair stops; the others must keep their own results."""
+    c, a, b = problem
+    flat = np.zeros_like(c)  # plain Sinkhorn solves a constant cost in one iteration
+    cs, aa, bb = np.stack([c, flat, c[::-1]]), np.stack([a, a, a[::-1]]), np.stack([b, b, b])
+    solve = functools.partial(sinkhorn_kernel, epsilon=EPS, iterations=400, momentum=1.0,
+                              tolerance=1e-4, check_every=5)
+    batched = jax.jit(jax.vmap(solve))(cs, aa, bb)
+    alone = [jax.jit(solve)(cs[i], aa[i], bb[i]) for i in range(3)]
+    runs = np.asarray(batched.iterations)
+    assert runs[1] == 5 < runs[0]  # the flat pair stopped at the first test, then waited
+    for i in range(3):
+        assert_same_solve(jax.tree.map(lambda x: x[i], batched), alone[i])
+
+
+def test_bad_loop_arguments_raise_input_error(problem):
+    c, a, b = problem
+    with pytest.raises(InputError, match="check_every"):
+        sinkhorn_kernel(c, a, b, EPS, 10, 1.0, 1e-3, 0)
+    with pytest.raises(InputError, match="tolerance"):
+        sinkhorn_kernel(c, a, b, EPS, 10, 1.0, -1.0, 5)

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 from ott.geometry import geometry
 from ott.problems.linear import linear_problem
 from ott.solvers.linear import acceleration, sinkhorn
@@ -39,37 +39,45 @@ class SinkhornConfig:
     epsilon:    absolute entropic regularisation. Costs are cosines in [-1, 1], so an absolute
                 value has the same meaning for every pair; ott's default *relative* epsilon
                 (a fraction of the mean cost) would be ill-defined here because the mean cosine
-                can be ~0 or negative. 0.02 is 1 % of the cost range: the plan is close to the
-                unregularised one (entropy bias on <P,C> below ~1e-2 on DINOv2-like sets).
-    iterations: fixed number of Sinkhorn iterations (no data-dependent trip count, so ``vmap``
-                and ``lax.map`` over candidates compile to one loop).
+                can be ~0 or negative. 0.02 is 1 % of the cost range, so the plan is close to
+                the unregularised one.
+    iterations: the most Sinkhorn iterations a solve runs (static, so shapes and compiled loops
+                never depend on the data). With ``tolerance`` 0 every solve runs exactly this
+                many.
+    tolerance:  a solve stops as soon as its marginal error (L1, rows + columns; the masses
+                sum to 1, so absolute and relative are the same) is <= this, tested every
+                ``check_every`` iterations. 0 turns early stopping off. The default, a tenth of
+                the search slack (``SearchConfig.slack`` 1e-3), keeps the transport cost
+                within ~1e-5 of the fully converged one on unit-descriptor sets, far below the
+                slack, while easy pairs stop after a few tens of iterations.
+    check_every: iterations between two tests of the tolerance. A test costs about half an
+                iteration; a solve overshoots the first iteration that meets the tolerance by
+                fewer than ``check_every``. Tests fall on iterations ``iterations - j *
+                check_every``, so a stopped solve equals a fixed-count solve of that length.
+    threshold:  marginal error at or below which a solve is reported ``converged`` (the search
+                slack by default). Must be >= ``tolerance``: a solve the tolerance stops is
+                then always reported converged.
     momentum:   over-relaxation of the dual updates (ott ``acceleration.Momentum``); 1.0 is
-                plain Sinkhorn-Knopp as in the paper and POT.
-    threshold:  marginal error (L1, rows + columns) below which a solve is reported
-                ``converged``. It does not stop the loop.
+                plain Sinkhorn-Knopp as in the paper and POT. 1.7 needs several times fewer
+                iterations than plain Sinkhorn on clustered sets; 1.8 and above diverge on
+                low-contrast sets.
     backend:    "kernel" (default): kernels/sinkhorn.py, kernel-mode scaling in float32 started
-                from the c-transform potentials and re-stabilised on the fly, ~10x faster than
-                ott-jax here and held equal to it by tests/test_kernels_sinkhorn.py; "ott":
-                ott-jax's ``Sinkhorn`` (the reference).
+                from the c-transform potentials and re-stabilised on the fly, held equal to
+                ott-jax by tests/test_kernels_sinkhorn.py; "ott": ott-jax's ``Sinkhorn`` (the
+                reference), which stops on its own error (column marginals only) every
+                ``check_every`` iterations and may run up to ``check_every - 1`` past the cap.
     pairs_at_once: pairs solved together by the batched entry points (``lax.map`` with this
-                batch size; 1 = one pair after the other). 1 is fastest on CPUs (1.7x over
-                vmapping 16 pairs at 961x961: one 3.7 MB kernel stays in cache for all its
-                iterations); on a GPU set it to the chunk size to run the chunk as one vmap.
+                batch size; 1 = one pair after the other). 1 suits CPUs (one kernel stays in
+                cache for all its iterations, and each pair stops on its own); on a GPU set it
+                to the chunk size to run the chunk as one vmap, which then iterates until the
+                chunk's slowest pair stops (stopped pairs are left unchanged).
     lse_mode:   ott backend only: log-domain updates (stable for any epsilon); ``False`` is
                 ott's kernel mode, which rebuilds exp(-C/eps) in every matvec and overflows
                 float32 for epsilon below 1/88 ~ 0.0114 on costs in [-1, 1].
 
-    Defaults (300 iterations, momentum 1.7, epsilon 0.02), measured on unit descriptors: on
-    D=768, P=256 and 961, six pairs per case, random sets converge in < 25 iterations (marginal
-    error ~1e-7) and clustered sets (2-32 centres, within-cluster cosine 0.3-0.96, Dirichlet
-    proportions, centres partly unshared) reach marginal error <= 1.1e-5 at 150 iterations and
-    <= 8.2e-6 at 200. The harder D=64 case of tests/test_distance.py needs more (1.9e-3 at 200,
-    1.2e-6 at 300), hence 300. For comparison on the D=768 sets at 200 iterations: plain
-    Sinkhorn (momentum 1.0) left up to 4e-2, momentum 1.5 up to 1.7e-2. Momentum 1.8 and 1.9
-    diverge on low-contrast sets (error ~2 at 150 iterations), so 1.7 is the largest safe value
-    found. A solve that still misses the slack is reported (``converged`` False, and the search's
-    ``Decision.exact``), never silently accepted. Cost: ~0.3 ms per iteration per 961x961 pair
-    and ~0.02 ms per 256x256 pair on the 2-core CPU, besides the cost-matrix matmul.
+    A solve that still misses ``threshold`` at the cap is reported (``converged`` False, and
+    the search's ``Decision.exact``), never silently accepted. benchmarks/ot.md has the
+    iteration counts and timings behind these defaults.
     """
 
     epsilon: float = 0.02
@@ -79,6 +87,8 @@ class SinkhornConfig:
     momentum: float = 1.7
     backend: str = "kernel"
     pairs_at_once: int = 1
+    tolerance: float = 1e-4
+    check_every: int = 5
 
     def __post_init__(self):
         if not self.epsilon > 0:
@@ -92,15 +102,23 @@ class SinkhornConfig:
                 f"SinkhornConfig.backend must be 'kernel' or 'ott', got {self.backend!r}")
         if self.pairs_at_once < 1:
             raise InputError(f"SinkhornConfig.pairs_at_once must be >= 1, got {self.pairs_at_once}")
+        if self.check_every < 1:
+            raise InputError(f"SinkhornConfig.check_every must be >= 1, got {self.check_every}")
+        if not 0.0 <= self.tolerance <= self.threshold:
+            raise InputError(
+                f"SinkhornConfig.tolerance must be in [0, threshold={self.threshold}], got "
+                f"{self.tolerance} (a solve stopped above the threshold would be reported "
+                "unconverged)")
 
     def solver(self) -> sinkhorn.Sinkhorn:
-        """The ott-jax solver for this config (error checked once, after the last iteration)."""
+        """The ott-jax solver for this config (stops on ``tolerance`` like the kernel backend)."""
+        stops = self.tolerance > 0
         return sinkhorn.Sinkhorn(
             lse_mode=self.lse_mode,
-            threshold=self.threshold,
-            min_iterations=self.iterations,
+            threshold=self.tolerance if stops else self.threshold,
+            min_iterations=0 if stops else self.iterations,
             max_iterations=self.iterations,
-            inner_iterations=self.iterations,
+            inner_iterations=self.check_every if stops else self.iterations,
             momentum=None
             if self.momentum == 1.0
             else acceleration.Momentum(start=0, value=self.momentum),
@@ -114,11 +132,14 @@ class OTResult(NamedTuple):
     converged:       final marginal error below ``config.threshold`` and the cost finite.
     marginal_error:  |P1 - a|_1 + |P^T1 - b|_1 of the returned plan; +inf when the solve
                      produced a non-finite value, so a maximum over solves never hides it.
+    iterations:      Sinkhorn iterations run (int32; below ``config.iterations`` when the
+                     tolerance stopped the solve).
     """
 
     cost: Float[Array, ""]
     converged: Bool[Array, ""]
     marginal_error: Float[Array, ""]
+    iterations: Int[Array, ""]
 
 
 class DistanceResult(NamedTuple):
@@ -129,6 +150,7 @@ class DistanceResult(NamedTuple):
     d_ot: Float[Array, ""]
     converged: Bool[Array, ""]
     marginal_error: Float[Array, ""]
+    iterations: Int[Array, ""]
 
 
 def _weights(w: Array | None, n: int, dtype) -> Array:
@@ -165,15 +187,17 @@ def d_ot(
     a = _weights(w1, z1.shape[0], c.dtype)
     b = _weights(w2, z2.shape[0], c.dtype)
     if config.backend == "kernel":
-        out = sinkhorn_kernel(c, a, b, config.epsilon, config.iterations, config.momentum)
-        cost, err = out.cost, out.marginal_error
+        out = sinkhorn_kernel(c, a, b, config.epsilon, config.iterations, config.momentum,
+                              config.tolerance, config.check_every)
+        cost, err, runs = out.cost, out.marginal_error, out.iterations
     else:
         geom = geometry.Geometry(cost_matrix=c, epsilon=config.epsilon)
-        p = config.solver()(linear_problem.LinearProblem(geom, a=a, b=b)).matrix
+        out = config.solver()(linear_problem.LinearProblem(geom, a=a, b=b))
+        p, runs = out.matrix, jnp.asarray(out.n_iters, jnp.int32)
         cost = jnp.sum(p * c)
         err = jnp.sum(jnp.abs(p.sum(1) - a)) + jnp.sum(jnp.abs(p.sum(0) - b))
         err = jnp.where(jnp.isfinite(err) & jnp.isfinite(cost), err, jnp.inf)
-    return OTResult(cost, err <= config.threshold, err)
+    return OTResult(cost, err <= config.threshold, err, runs)
 
 
 def distance(
@@ -188,7 +212,8 @@ def distance(
     """Vimex distance ``d = max(0, g1·g2) · d_ot`` between two images (section 3)."""
     ac = d_ac(g1, g2)
     ot = d_ot(z1, z2, w1, w2, config)
-    return DistanceResult(-ac * ot.cost, ac, ot.cost, ot.converged, ot.marginal_error)
+    return DistanceResult(-ac * ot.cost, ac, ot.cost, ot.converged, ot.marginal_error,
+                          ot.iterations)
 
 
 def transport_bound(
