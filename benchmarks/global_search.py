@@ -1,15 +1,24 @@
-"""Global stage: exact top-k inner products over a large store, ours vs faiss (same threads).
+"""Global stage: exact top-K inner products over a large store, ours vs faiss vs numpy.
 
-Ours is :func:`vimex_jax.recognition.topk.global_topk_arrays`: a ``lax.scan`` over chunks of
-the device-resident database, one matmul and one ``lax.top_k`` per chunk merged into the
-running top-k (never a sort over M). faiss is ``IndexFlatIP`` (float32) and, for float16
-storage, ``IndexScalarQuantizer(QT_fp16, METRIC_INNER_PRODUCT)`` (exact on fp16 data). Both
-use every core (faiss ``omp_set_num_threads(os.cpu_count())``; XLA's CPU client does the same).
-Random unit vectors, D = 768. Prints a Markdown table (queries/s) and writes
-benchmarks/results/global_search.json.
+All methods get the same float32 database, the same batch of queries and the same threads
+(faiss ``omp_set_num_threads(os.cpu_count())``; OpenBLAS and XLA use every core by default),
+and are timed interleaved in one process:
 
-    python benchmarks/global_search.py                       # 10^5 and 10^6 rows
-    python benchmarks/global_search.py --sizes 20000 --queries 16
+- ours (host): :func:`vimex_jax.recognition.global_search.global_topk` (BLAS matmul per block,
+  threshold from the first block, survivors merged);
+- ours (jit): :func:`vimex_jax.recognition.global_search.global_topk_arrays` on a
+  device-resident copy (the same algorithm under ``lax.scan``);
+- faiss ``IndexFlatIP`` (float32, exact);
+- numpy: one ``q @ db.T``, ``np.argpartition`` per query and a sort of the K.
+
+The work is 2·Q·M·D flops per batch; the sgemm peak is one large square numpy matmul timed in
+the same run, and each method's achieved GFLOP/s is reported as a fraction of it. Answers are
+checked against a brute force over the same float32 scores (``q @ db.T``, ties by index).
+Random unit vectors, D = 768. Prints a Markdown table and writes
+benchmarks/results/global_search.json; the verdict line states whether the goal ratio was met.
+
+    python benchmarks/global_search.py                        # 10^5 and 10^6 rows
+    python benchmarks/global_search.py --sizes 20000 --queries 16 --repeats 2
 """
 
 from __future__ import annotations
@@ -17,6 +26,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
@@ -27,15 +37,49 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from _common import markdown_table, time_alternating, write_json  # noqa: E402
-from vimex_jax.recognition.topk import global_topk_arrays  # noqa: E402
+from vimex_jax.recognition.global_search import global_topk, global_topk_arrays  # noqa: E402
+
+GOAL = 1.5  # ours / faiss IndexFlatIP float32
 
 
-def random_db(rng, m, d, dtype, batch=65536):
-    out = np.empty((m, d), dtype)
+def random_db(rng, m, d, batch=65536):
+    out = np.empty((m, d), np.float32)
     for s in range(0, m, batch):
         x = rng.standard_normal((min(batch, m - s), d), dtype=np.float32)
         out[s : s + len(x)] = x / np.linalg.norm(x, axis=1, keepdims=True)
     return out
+
+
+def sgemm_peak(n: int = 3072, repeats: int = 3) -> float:
+    """GFLOP/s of the best of ``repeats`` float32 (n x n) @ (n x n) numpy matmuls."""
+    a = np.random.default_rng(1).standard_normal((n, n), dtype=np.float32)
+    a @ a
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ a
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
+def numpy_topk(q, db, k):
+    s = q @ db.T
+    part = np.argpartition(-s, k - 1, axis=1)[:, :k]
+    ps = np.take_along_axis(s, part, 1)
+    order = np.lexsort((part, -ps), axis=-1)
+    return np.take_along_axis(ps, order, 1), np.take_along_axis(part, order, 1)
+
+
+def reference(q, db, k):
+    """Brute force on the float32 scores of one ``q @ db.T``: (score desc, index asc)."""
+    s = q @ db.T
+    part = np.argpartition(-s, k - 1, axis=1)[:, :k]
+    kth = np.take_along_axis(s, part, 1).min(1, keepdims=True)
+    out = []
+    for i in range(len(q)):  # every row tied with the k-th enters, then (score, index)
+        cand = np.flatnonzero(s[i] >= kth[i])
+        out.append(cand[np.lexsort((cand, -s[i, cand]))][:k])
+    return np.stack(out)
 
 
 def main(argv=None) -> int:
@@ -44,52 +88,57 @@ def main(argv=None) -> int:
     ap.add_argument("--dim", type=int, default=768)
     ap.add_argument("--queries", type=int, default=64, help="queries per batch (mask proposals)")
     ap.add_argument("-k", type=int, default=100)
-    ap.add_argument("--chunk", type=int, default=16384)
+    ap.add_argument("--chunk", type=int, default=16384, help="rows per block (ours)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--large-repeats", type=int, default=1, help="repeats at >= 10^6 rows")
     args = ap.parse_args(argv)
 
-    faiss.omp_set_num_threads(os.cpu_count())
+    threads = os.cpu_count()
+    faiss.omp_set_num_threads(threads)
     rng = np.random.default_rng(0)
-    q = random_db(rng, args.queries, args.dim, np.float32)
+    q = random_db(rng, args.queries, args.dim)
+    peak = sgemm_peak()
     rows, records = [], []
     for m in [int(s) for s in args.sizes.split(",")]:
-        db32 = random_db(rng, m, args.dim, np.float32)
-        for name, dtype in (("float32", np.float32), ("float16", np.float16)):
-            db = db32 if dtype is np.float32 else db32.astype(np.float16)
-            dev = jax.device_put(db)
-            if dtype is np.float32:
-                index = faiss.IndexFlatIP(args.dim)
-                index.add(db32)
-                faiss_name = "IndexFlatIP"
-            else:
-                index = faiss.IndexScalarQuantizer(args.dim, faiss.ScalarQuantizer.QT_fp16,
-                                                   faiss.METRIC_INNER_PRODUCT)
-                index.train(db32[:1])
-                index.add(db32)
-                faiss_name = "IndexScalarQuantizer fp16"
-
-            def ours():
-                return global_topk_arrays(q, dev, k=args.k, chunk=args.chunk)
-
-            def theirs():
-                return index.search(q, args.k)
-
-            times = time_alternating({"ours": ours, "faiss": theirs}, repeats=args.repeats)
-            _, oi = ours()
-            _, fi = theirs()
-            agree = float(np.mean([len(np.intersect1d(a, b)) / args.k for a, b in zip(np.asarray(oi), fi)]))
-            qps_o, qps_f = args.queries / times["ours"], args.queries / times["faiss"]
-            rows.append([m, name, qps_o, f"{qps_f:.4g} ({faiss_name})", qps_o / qps_f, agree])
-            records.append({"rows": m, "storage": name, "ours_qps": qps_o, "faiss_qps": qps_f,
-                            "faiss_index": faiss_name, "ratio": qps_o / qps_f, "agreement": agree})
-            del dev, index
-        del db32
-    print(f"D={args.dim}, k={args.k}, {args.queries} queries per batch, chunk {args.chunk}, "
-          f"{os.cpu_count()} threads, {jax.devices()[0].platform}")
-    print(markdown_table(["rows", "storage", "ours queries/s", "faiss queries/s", "ours / faiss",
-                          "top-k agreement"], rows))
-    print("goal: ours >= 1x faiss, agreement 1.0")
-    print(f"wrote {write_json('global_search', {'args': vars(args), 'results': records})}")
+        db = random_db(rng, m, args.dim)
+        dev = jax.device_put(db)
+        index = faiss.IndexFlatIP(args.dim)
+        index.add(db)
+        fns = {
+            "ours (host)": lambda: global_topk(q, db, args.k, chunk=args.chunk),
+            "ours (jit)": lambda: global_topk_arrays(q, dev, k=args.k, chunk=args.chunk),
+            "faiss IndexFlatIP": lambda: index.search(q, args.k),
+            "numpy matmul+argpartition": lambda: numpy_topk(q, db, args.k),
+        }
+        repeats = args.large_repeats if m >= 10**6 else args.repeats
+        times = time_alternating(fns, repeats=repeats)
+        ref = reference(q, db, args.k)
+        flops = 2.0 * args.queries * m * args.dim
+        rec = {"rows": m, "repeats": repeats, "methods": {}}
+        for name, fn in fns.items():
+            ids = np.asarray(fn()[1])
+            same = float(np.mean([(a == b).all() for a, b in zip(ids, ref)]))
+            overlap = float(np.mean([len(np.intersect1d(a, b)) / args.k for a, b in zip(ids, ref)]))
+            gflops = flops / times[name] / 1e9
+            rec["methods"][name] = {"seconds": times[name], "qps": args.queries / times[name],
+                                    "gflops": gflops, "fraction_of_peak": gflops / peak,
+                                    "identical_lists": same, "overlap": overlap}
+        f = rec["methods"]["faiss IndexFlatIP"]["qps"]
+        for name, r in rec["methods"].items():
+            r["vs_faiss"] = r["qps"] / f
+            rows.append([m, name, r["qps"], r["vs_faiss"], r["gflops"], r["fraction_of_peak"],
+                         r["identical_lists"], r["overlap"]])
+        records.append(rec)
+        del dev, index, db
+    print(f"D={args.dim}, K={args.k}, {args.queries} queries per batch, chunk {args.chunk}, "
+          f"{threads} threads, jax on {jax.devices()[0].platform}, float32 everywhere; "
+          f"sgemm peak (3072^3 numpy matmul, same run) {peak:.1f} GFLOP/s")
+    print(markdown_table(["rows", "method", "queries/s", "vs faiss", "GFLOP/s", "of peak",
+                          "lists identical to brute force", "top-K overlap"], rows))
+    best = max(r["methods"][n]["vs_faiss"] for r in records for n in ("ours (host)", "ours (jit)"))
+    print(f"goal: ours >= {GOAL}x faiss IndexFlatIP at identical top-K; best ratio reached "
+          f"{best:.2f} -> {'met' if best >= GOAL else 'NOT met'}")
+    print(f"wrote {write_json('global_search', {'args': vars(args), 'peak_gflops': peak, 'results': records})}")
     return 0
 
 

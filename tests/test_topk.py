@@ -185,17 +185,59 @@ def test_fewer_candidates_than_k_pads(random_sets):
     assert dec.label
 
 
-def test_global_topk_equals_full_sort():
+def lexsort_topk(q, db, k):
+    """Brute force: every score, then (score descending, index ascending); -inf/-1 past M."""
+    full = q.astype(np.float64) @ db.astype(np.float64).T
+    order = np.lexsort((np.broadcast_to(np.arange(len(db)), full.shape), -full), axis=-1)[:, :k]
+    pad = k - order.shape[1]
+    idx = np.pad(order, ((0, 0), (0, pad)), constant_values=-1)
+    s = np.pad(np.take_along_axis(full, order, 1), ((0, 0), (0, pad)), constant_values=-np.inf)
+    return s, idx
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float16])
+def test_global_topk_equals_brute_force_with_ties(dtype):
     rng = np.random.default_rng(3)
-    db = unit(rng.normal(size=(1000, 24)))
-    q = unit(rng.normal(size=(5, 24)))
-    for dtype in (np.float32, np.float16):
-        dbt = db.astype(dtype)
-        s, i = topk.global_topk_arrays(q, dbt, k=7, chunk=128)
-        full = q @ dbt.astype(np.float32).T
-        ref = np.argsort(-full, axis=1, kind="stable")[:, :7]
-        np.testing.assert_array_equal(np.asarray(i), ref)
-        np.testing.assert_allclose(np.asarray(s), np.take_along_axis(full, ref, 1), rtol=1e-5)
+    # Multiples of 1/4 with 24 terms: every score is exact in float32 whatever the summation
+    # order, and many scores tie, so the index order of ties is checked exactly.
+    db = (rng.integers(-2, 3, size=(1000, 24)) / 4).astype(dtype)
+    db[500:520] = db[3]  # duplicated rows: exact ties across blocks
+    q = (rng.integers(-2, 3, size=(5, 24)) / 4).astype(np.float32)
+    q[0] = db[3]
+    for k, chunk in [(7, 128), (100, 64), (1000, 256), (1003, 300), (1, 1000)]:
+        ref_s, ref_i = lexsort_topk(q, db, k)
+        for s, i in (topk.global_topk(q, db, k=k, chunk=chunk),
+                     topk.global_topk_arrays(q, db, k=k, chunk=chunk)):
+            np.testing.assert_array_equal(np.asarray(i), ref_i, err_msg=f"k={k} chunk={chunk}")
+            np.testing.assert_array_equal(np.asarray(s), ref_s.astype(np.float32))
+
+
+def test_global_topk_random_scores_and_small_buffer():
+    rng = np.random.default_rng(4)
+    db = unit(rng.normal(size=(3000, 32)))
+    q = unit(rng.normal(size=(9, 32)))
+    ref_s, ref_i = lexsort_topk(q, db, 50)
+    s, i = topk.global_topk(q, ArraySource(db, db[:, None, :]), k=50, chunk=700)
+    np.testing.assert_array_equal(i, ref_i)
+    np.testing.assert_allclose(s, ref_s, atol=1e-6)
+    # A buffer smaller than the candidates of a block forces the full top-k fallback.
+    for buffer in (1, 8, None):
+        sj, ij = topk.global_topk_arrays(q, db, k=50, chunk=200, buffer=buffer)
+        np.testing.assert_array_equal(np.asarray(ij), ref_i)
+
+
+def test_appearance_scores_and_global_topk_inputs():
+    rng = np.random.default_rng(5)
+    db = unit(rng.normal(size=(70, 8)))
+    q = unit(rng.normal(size=(3, 8)))
+    np.testing.assert_allclose(topk.appearance_scores(q, ArraySource(db, db[:, None]), chunk=32),
+                               q @ db.T, atol=1e-6)
+    with pytest.raises(InputError, match="query_glb"):
+        topk.global_topk(q[:, :4], db, k=3)
+    with pytest.raises(InputError, match="k must"):
+        topk.global_topk(q, db, k=0)
+    with pytest.raises(InputError, match="NaN"):
+        topk.global_topk(np.full((1, 8), np.nan), db, k=3)
 
 
 def test_choose_k_curve_matches_direct_evaluation(clustered):

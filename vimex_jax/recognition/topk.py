@@ -1,4 +1,4 @@
-"""Exact any-top-K recognition against a large negative set (paper section 5.1; DESIGN.md).
+"""Exact any-top-K recognition against a large negative set (paper section 5.1).
 
 A crop is positive iff at least one positive exemplar is among its K nearest neighbours in
 D_pos ∪ D_neg under ``d = max(0, g·g') · d_ot``. The search is exact (equal to solving every
@@ -28,10 +28,8 @@ error is below ``slack``. ``Decision.exact`` reports exactly that condition for 
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import NamedTuple, Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -41,6 +39,11 @@ from vimex_jax.recognition.distance import (
     SinkhornConfig,
     bound_one_to_many,
     transport_one_to_many,
+)
+from vimex_jax.recognition.global_search import (  # noqa: F401  (re-exported)
+    appearance_scores,
+    global_topk,
+    global_topk_arrays,
 )
 from vimex_jax.recognition.source import ArraySource, DescriptorSource, source_weights
 
@@ -107,67 +110,6 @@ class Decision(NamedTuple):
     valid: np.ndarray
     num_solves: int
     exact: bool
-
-
-# -- global stage ------------------------------------------------------------------------------
-
-
-@jax.jit
-def _scores(q: Float[Array, "Q D"], db: Float[Array, "n D"]) -> Float[Array, "Q n"]:
-    return jnp.matmul(q.astype(jnp.float32), db.astype(jnp.float32).T)
-
-
-def appearance_scores(
-    query_glb: Float[np.ndarray, "Q D"], source: DescriptorSource, chunk: int = 16384
-) -> Float[np.ndarray, "Q M"]:
-    """``g_q · g_m`` for every query and every image of ``source`` (float32, on the host).
-
-    Chunks are padded to ``chunk`` rows so the matmul compiles once per chunk size.
-    """
-    q = np.asarray(query_glb, np.float32)
-    m = len(source)
-    out = np.empty((q.shape[0], m), np.float32)
-    for start in range(0, m, chunk):
-        rows = np.asarray(source.global_chunk(start, min(start + chunk, m)))
-        n = rows.shape[0]
-        if n < chunk and m > chunk:
-            rows = np.concatenate([rows, np.zeros((chunk - n, rows.shape[1]), rows.dtype)])
-        out[:, start : start + n] = np.asarray(_scores(q, rows))[:, :n]
-    return out
-
-
-@functools.partial(jax.jit, static_argnames=("k", "chunk"))
-def global_topk_arrays(
-    query_glb: Float[Array, "Q D"], db: Float[Array, "M D"], k: int, chunk: int = 16384
-) -> tuple[Float[Array, "Q k"], Int[Array, "Q k"]]:
-    """Exact top-k inner products of queries against a device-resident database.
-
-    The database (float32, float16 or bfloat16) is scanned in chunks of ``chunk`` rows:
-    ``lax.top_k`` per chunk, merged with the running top-k — never one sort over M. Rows past
-    M (padding of the last chunk) score -inf. Returns (scores, indices), best first.
-    """
-    m, d = db.shape
-    nchunks = -(-m // chunk)
-    pad = nchunks * chunk - m
-    dbp = jnp.pad(db, ((0, pad), (0, 0))).reshape(nchunks, chunk, d)
-    q = query_glb.astype(jnp.float32)
-    neg = jnp.finfo(jnp.float32).min
-
-    def step(carry, inp):
-        best_s, best_i = carry
-        c, rows = inp
-        s = jnp.matmul(q, rows.astype(jnp.float32).T)
-        idx = c * chunk + jnp.arange(chunk)
-        s = jnp.where(idx[None, :] < m, s, neg)
-        cs, ci = jax.lax.top_k(s, min(k, chunk))
-        all_s = jnp.concatenate([best_s, cs], axis=1)
-        all_i = jnp.concatenate([best_i, idx[ci]], axis=1)
-        ts, ti = jax.lax.top_k(all_s, k)
-        return (ts, jnp.take_along_axis(all_i, ti, axis=1)), None
-
-    init = (jnp.full((q.shape[0], k), neg), jnp.full((q.shape[0], k), -1, jnp.int32))
-    (s, i), _ = jax.lax.scan(step, init, (jnp.arange(nchunks), dbp))
-    return s, i
 
 
 # -- the search --------------------------------------------------------------------------------
