@@ -3,7 +3,7 @@
 Everyone reads user files through these helpers so a missing, corrupt or wrong-shaped file gives
 the same one-line :class:`~vimex_jax.errors.FileFormatError` or
 :class:`~vimex_jax.errors.InputError` everywhere. Images come back as (H, W, 3) uint8 RGB,
-masks as (H, W) bool and depth as (H, W) float32 metres (DESIGN.md, "Conventions").
+masks as (H, W) bool and depth as (H, W) float32 metres (docs/design.md, "Conventions").
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ graspnetAPI (``GraspGroup.grasp_group_array``, one row of 17 float64 per grasp):
 
     [score, width, height, depth, rotation (9, row-major), translation (3), object_id]
 
-Their gripper frame differs from ours (DESIGN.md): graspnet's approach axis is x and its
+Their gripper frame differs from ours (docs/design.md, "Conventions"): graspnet's approach axis is x and its
 closing axis y (``plot_gripper_pro_max``: fingers at y = ±width/2, fingertips at x = depth,
 palm behind x = 0), while ours approaches along z and closes along x. So the axes map
 ``x_gn = z_ours, y_gn = x_ours, z_gn = y_ours`` — a cyclic permutation, a proper rotation::
@@ -52,7 +52,7 @@ OURS_TO_GRASPNET = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 class GraspRecord(NamedTuple):
     """One grasp as written to / read from the files.
 
-    pose: (4, 4) gripper → camera (DESIGN.md gripper frame), metres; width: opening, metres;
+    pose: (4, 4) gripper → camera (the gripper frame of docs/design.md, "Conventions"), metres; width: opening, metres;
     log_weight: normalised log-weight over the part's particles; part: part name; routine:
     "visible" / "occluded"; object: the task object's name; detection: index of the detection
     in its scene's result.

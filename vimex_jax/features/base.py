@@ -1,7 +1,7 @@
 """The featurizer interface shared by DINOv2 and the classical featurizer.
 
 A featurizer maps square crops to one global descriptor and a grid of spatial descriptors, all
-L2-normalised so inner products are cosines (paper section 3; DESIGN.md "Descriptors").
+L2-normalised so inner products are cosines (paper section 3; docs/design.md, "Descriptors").
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Pinhole cameras and depth images: intrinsics, depth loading, back-projection, normals, boxes.
 
-Conventions (DESIGN.md): metres; OpenCV camera frame (x right, y down, z forward). Projection
+Conventions (docs/design.md): metres; OpenCV camera frame (x right, y down, z forward). Projection
 with K gives OpenCV pixel coordinates ``(u, v)`` in which pixel ``(row i, col j)`` has its centre
 at ``(j, i)``; the crop transforms of ``features.preprocess`` use continuous coordinates with
 centres at ``(j + 0.5, i + 0.5)``, so :func:`pixel_to_grid` adds the half pixel.

@@ -1,5 +1,5 @@
 """Recognition: OT distance, exact any-top-K against a large negative set, negative mining and
-negative-set statistics (paper sections 3, 4 and 5.1; DESIGN.md).
+negative-set statistics (paper sections 3, 4 and 5.1; docs/design.md, "The math").
 
 - ``distance``: ``d_ac``, ``d_ot`` (ott-jax Sinkhorn), ``distance.distance`` (d), lower bounds,
   batched forms. (The function ``distance`` is not re-exported here: it would shadow the module.)

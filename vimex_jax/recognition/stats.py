@@ -1,4 +1,4 @@
-"""Negative-set statistics from running sums, exact in one streaming pass (DESIGN.md).
+"""Negative-set statistics from running sums, exact in one streaming pass (docs/design.md, "Negative-set statistics").
 
 With ``m_a`` the (weighted) mean spatial descriptor of negative image a, a store keeps
 ``M``, ``Σ_a m_a`` and ``Σ_a |m_a|²``. From them, with no sampling:
