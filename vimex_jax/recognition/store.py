@@ -225,8 +225,10 @@ def _append_global_rows(root: str, records: list[dict], row_bytes: int, first_ro
         f.seek(first_row * row_bytes)
         for rec in records:
             src = os.path.join(chunk_dir(root, rec["index"]), "global.npy")
-            arr = np.load(src, mmap_mode="r")
-            data = np.ascontiguousarray(arr).tobytes()
+            try:  # one chunk's rows: read, not memory-mapped (a damaged file is an error, not SIGBUS)
+                data = np.ascontiguousarray(np.load(src, allow_pickle=False)).tobytes()
+            except (OSError, ValueError, EOFError) as err:
+                raise FileFormatError(f"{src}: unreadable staged rows of chunk {rec['index']} ({err})") from None
             if hashlib.sha256(data).hexdigest() != rec["global_sha256"]:
                 raise FileFormatError(f"{src}: checksum mismatch (chunk {rec['index']} is damaged)")
             f.write(data)
