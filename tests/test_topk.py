@@ -100,6 +100,28 @@ def test_equal_to_numpy_brute_force_random_and_k_above_num_positives(random_sets
             assert dec.num_solves < len(pos) + len(neg)
 
 
+@pytest.fixture(scope="module")
+def large_classes():
+    # Three classes in 300 negatives: a query's own class holds ~100 near candidates.
+    rng = np.random.default_rng(6)
+    centres = unit(rng.normal(size=(3, D)))
+    gn, zn = make_images(rng, centres, rng.integers(0, 3, 300), spread=0.3)
+    gp, zp = make_images(rng, centres, np.zeros(4, int), spread=0.3)
+    queries = [make_images(rng, centres, np.array([c]), spread=0.3) for c in (0, 1, 2)]
+    return ArraySource(gp, zp), ArraySource(gn, zn, ids=2000 + np.arange(300)), queries
+
+
+@pytest.mark.parametrize("iterations", [0, 5])
+def test_equal_to_numpy_brute_force_large_classes(large_classes, iterations):
+    pos, neg, queries = large_classes
+    cfg = dataclasses.replace(CFG, bound_iterations=iterations)
+    for qg, qz in queries:
+        for k in (1, 10):
+            dec = topk.classify(qg[0], qz[0], pos, neg, k, cfg)
+            check_equal(dec, numpy_reference(qg[0], qz[0], pos, neg, k, cfg), k)
+            assert dec.num_solves < (len(pos) + len(neg)) / 2
+
+
 def test_ties_broken_positives_first_then_index(clustered):
     pos, neg, _ = clustered
     # Query = positive 0, duplicated as negatives 10, 11, 12: four candidates tie.
@@ -271,3 +293,5 @@ def test_bad_inputs_are_reported(clustered):
         topk.classify(qg[0], qz[0], pos, other, 3, CFG)
     with pytest.raises(InputError, match="rule"):
         topk.SearchConfig(rule="vote")
+    with pytest.raises(InputError, match="bound_iterations"):
+        topk.SearchConfig(bound_iterations=-1)

@@ -7,11 +7,13 @@ candidate) but solves few transports:
 1. Global stage: one matmul of the query's global descriptor against all candidates gives
    ``s = g·g'`` and the free bound ``d >= -max(0, s)``; candidates are visited in decreasing s,
    selected block by block (``np.argpartition`` on the host, never one full sort).
-2. For a block, the spatial descriptors are fetched and the row/column bound
-   ``d >= max(0, s) · max(Σ_i a_i min_j C_ij, Σ_j b_j min_i C_ij)`` is computed (one matmul
-   per candidate, no Sinkhorn).
-3. Candidates whose bound can still beat the current K-th best distance are solved in
-   fixed-size chunks (one jitted, vmapped ott-jax call per chunk, padded by repetition).
+2. For a block, the spatial descriptors are fetched and a dual bound
+   ``d >= max(0, s) · (<a, f> + <b, g>)`` is computed from the row and column minima of C and
+   their c-transforms (one matmul per candidate, no Sinkhorn; :mod:`.bounds`).
+3. Candidates whose bound can still beat the current K-th best distance are tightened, just
+   before they would be solved, by the dual of ``bound_iterations`` cheap Sinkhorn updates;
+   those still live are solved in fixed-size chunks (one jitted call per chunk, padded by
+   repetition), in increasing order of bound.
 4. The search stops as soon as the next block's appearance bound cannot beat the K-th best.
 
 Candidates with ``s <= 0`` have ``d = 0`` exactly and are never solved.
@@ -20,9 +22,9 @@ Ties are broken by a fixed candidate order — positives before negatives, then 
 the K neighbours are a deterministic set, equal to :func:`brute_force`'s.
 
 Slack: a candidate is skipped only when ``bound - slack > threshold``. Sinkhorn's plan violates
-its marginals by ``marginal_error``; since ``|C_ij| <= 1`` its cost can fall below the coupling
-bound by at most that error, so the search equals brute force whenever every solve's marginal
-error is below ``slack``. ``Decision.exact`` reports exactly that condition for the solves done.
+its marginals by ``marginal_error``; the dual bounds are computed for plans within ``slack`` of
+the marginals (:func:`.bounds.dual_value`), so the search equals brute force whenever every
+solve's marginal error is below ``slack``. ``Decision.exact`` reports exactly that condition for the solves done.
 """
 
 from __future__ import annotations
@@ -35,11 +37,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from vimex_jax.errors import InputError, MismatchError
-from vimex_jax.recognition.distance import (
-    SinkhornConfig,
-    bound_one_to_many,
-    transport_one_to_many,
-)
+from vimex_jax.recognition.bounds import bound_one_to_many
+from vimex_jax.recognition.distance import SinkhornConfig, transport_one_to_many
 from vimex_jax.recognition.global_search import (  # noqa: F401  (re-exported)
     appearance_scores,
     global_topk,
@@ -57,6 +56,8 @@ class SearchConfig:
     block:        candidates fetched (spatial descriptors) and bounded per step.
     global_chunk: rows of global descriptors per matmul in the appearance stage.
     slack:        margin for Sinkhorn's marginal error when pruning (see module docstring).
+    bound_iterations: Sinkhorn updates (at ``bound_epsilon``) whose dual tightens the bound
+                  of a candidate that the c-transform bound cannot prune; 0 turns this off.
     shortcut:     stop as soon as the label is known (positive iff fewer than K negatives are
                   nearer than the nearest positive); neighbours are then the nearest among the
                   candidates solved, exact up to and including the nearest positive.
@@ -70,6 +71,8 @@ class SearchConfig:
     block: int = 256
     global_chunk: int = 16384
     slack: float = 1e-3
+    bound_iterations: int = 5
+    bound_epsilon: float = 0.05
     shortcut: bool = False
     rule: str = "any"
 
@@ -78,6 +81,8 @@ class SearchConfig:
             raise InputError("SearchConfig: chunk, block and global_chunk must be >= 1")
         if self.slack < 0:
             raise InputError(f"SearchConfig.slack must be >= 0, got {self.slack}")
+        if self.bound_iterations < 0 or not self.bound_epsilon > 0:
+            raise InputError("SearchConfig: bound_iterations must be >= 0, bound_epsilon > 0")
         if self.rule not in ("any", "majority"):
             raise InputError(f"SearchConfig.rule must be 'any' or 'majority', got {self.rule!r}")
         if self.shortcut and self.rule != "any":
@@ -183,13 +188,17 @@ class ChunkSolver:
             w = np.concatenate([w, np.repeat(w[-1:], pad, 0)])
         return z, w
 
-    def bounds(self, z, w) -> np.ndarray:
-        """Row/column transport bounds for up to a block (padded to ``config.block``)."""
-        n, c = len(z), self.config.block
+    def bounds(self, z, w, iterations: int = 0) -> np.ndarray:
+        """Lower bounds B on d_ot such that ``B - slack`` bounds every plan within ``slack``
+        marginal error (float64). ``iterations`` > 0 adds the Sinkhorn dual (padded to
+        ``config.chunk``); 0 the c-transform bounds only (padded to ``config.block``)."""
+        n, c = len(z), (self.config.chunk if iterations else self.config.block)
         z, w = self._pad(z, w, c)
-        out = [np.asarray(bound_one_to_many(self.qz, self.qw, z[s : s + c], w[s : s + c]))
+        slack = self.config.slack
+        out = [np.asarray(bound_one_to_many(self.qz, self.qw, z[s : s + c], w[s : s + c], slack,
+                                            iterations, self.config.bound_epsilon))
                for s in range(0, len(z), c)]
-        return np.concatenate(out)[:n].astype(np.float64)
+        return np.concatenate(out)[:n].astype(np.float64) + slack
 
     def solve(self, z, w) -> np.ndarray:
         """d_ot for up to ``config.chunk`` candidates (one compiled call)."""
@@ -297,14 +306,22 @@ def _run(pool, s, excluded, allowed, top: _TopK, solver: ChunkSolver, config: Se
             keys, sk = keys[-sk - slack <= threshold()], sk[-sk - slack <= threshold()]
             z, w = pool.spatial(keys)
             bound = sk * solver.bounds(z, w)
-            order = np.lexsort((keys, bound))
-            keys, sk, bound, z, w = keys[order], sk[order], bound[order], z[order], w[order]
+            tight = np.full(len(keys), config.bound_iterations == 0)
             c = 0
             while c < len(keys) and not (stop and stop()):
-                # Bounds are sorted, so the candidates that can still win are a prefix.
+                # Sorted by bound, so the candidates that can still win are a prefix.
+                order = c + np.lexsort((keys[c:], bound[c:]))
+                for x in (keys, sk, bound, z, w, tight):
+                    x[c:] = x[order]
                 live = int(np.searchsorted(bound[c:] - slack, threshold(), side="right"))
                 if live == 0:
                     break
+                head = c + np.flatnonzero(~tight[c : c + min(live, config.chunk)])
+                if len(head):  # tighten before solving, then re-sort
+                    more = sk[head] * solver.bounds(z[head], w[head], config.bound_iterations)
+                    bound[head] = np.maximum(bound[head], more)
+                    tight[head] = True
+                    continue
                 stop_at = c + min(live, config.chunk)
                 cost = solver.solve(z[c:stop_at], w[c:stop_at])
                 top.add(sk[c:stop_at] * cost, keys[c:stop_at])
