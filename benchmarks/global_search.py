@@ -11,8 +11,9 @@ and are timed interleaved in one process:
 - faiss ``IndexFlatIP`` (float32, exact);
 - numpy: one ``q @ db.T``, ``np.argpartition`` per query and a sort of the K.
 
-The work is 2·Q·M·D flops per batch; the sgemm peak is one large square numpy matmul timed in
-the same run, and each method's achieved GFLOP/s is reported as a fraction of it. Answers are
+The work is 2·Q·M·D flops per batch; the sgemm peak is the best large square numpy matmul
+timed in the same run (before the first size and after each), and each method's achieved
+GFLOP/s is reported as a fraction of it. Answers are
 checked against a brute force over the same float32 scores (``q @ db.T``, ties by index).
 Random unit vectors, D = 768. Prints a Markdown table and writes
 benchmarks/results/global_search.json; the verdict line states whether the goal ratio was met.
@@ -121,18 +122,24 @@ def main(argv=None) -> int:
             overlap = float(np.mean([len(np.intersect1d(a, b)) / args.k for a, b in zip(ids, ref)]))
             gflops = flops / times[name] / 1e9
             rec["methods"][name] = {"seconds": times[name], "qps": args.queries / times[name],
-                                    "gflops": gflops, "fraction_of_peak": gflops / peak,
-                                    "identical_lists": same, "overlap": overlap}
+                                    "gflops": gflops, "identical_lists": same, "overlap": overlap}
         f = rec["methods"]["faiss IndexFlatIP"]["qps"]
         for name, r in rec["methods"].items():
             r["vs_faiss"] = r["qps"] / f
-            rows.append([m, name, r["qps"], r["vs_faiss"], r["gflops"], r["fraction_of_peak"],
-                         r["identical_lists"], r["overlap"]])
+            print(f"{m} rows, {name}: {r['qps']:.4g} queries/s, {r['vs_faiss']:.3g}x faiss",
+                  flush=True)
         records.append(rec)
         del dev, index, db
+        peak = max(peak, sgemm_peak())  # the machine is shared: keep the best seen
+    for rec in records:
+        for name, r in rec["methods"].items():
+            r["fraction_of_peak"] = r["gflops"] / peak
+            rows.append([rec["rows"], name, r["qps"], r["vs_faiss"], r["gflops"],
+                         r["fraction_of_peak"], r["identical_lists"], r["overlap"]])
     print(f"D={args.dim}, K={args.k}, {args.queries} queries per batch, chunk {args.chunk}, "
           f"{threads} threads, jax on {jax.devices()[0].platform}, float32 everywhere; "
-          f"sgemm peak (3072^3 numpy matmul, same run) {peak:.1f} GFLOP/s")
+          f"sgemm peak (best 3072^3 numpy matmul, measured before and after each size) "
+          f"{peak:.1f} GFLOP/s")
     print(markdown_table(["rows", "method", "queries/s", "vs faiss", "GFLOP/s", "of peak",
                           "lists identical to brute force", "top-K overlap"], rows))
     best = max(r["methods"][n]["vs_faiss"] for r in records for n in ("ours (host)", "ours (jit)"))
