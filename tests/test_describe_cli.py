@@ -239,13 +239,13 @@ def test_describe_with_memory_from_a_scanned_mesh(folders, tmp_path, capsys):
     np.testing.assert_allclose(mem.descriptors, np.asarray(want.descriptors), atol=1e-6)
     # The scan's samples carry the same view's descriptors (the far half is unseen).
     obj = TaskDescription.load(out).objects["mug"]
-    scan = memory.vertex_descriptors(obj.shape.points, [view])
-    assert 0.2 < obj.shape_seen.mean() < 0.8
-    np.testing.assert_array_equal(obj.shape_seen, np.asarray(scan.visible))
-    np.testing.assert_allclose(obj.shape_descriptors, np.asarray(scan.descriptors), atol=1e-6)
+    scan = memory.vertex_descriptors(obj.scan.points, [view])
+    assert 0.2 < obj.scan.seen.mean() < 0.8
+    np.testing.assert_array_equal(obj.scan.seen, np.asarray(scan.visible))
+    np.testing.assert_allclose(obj.scan.descriptors, np.asarray(scan.descriptors), atol=1e-6)
     rc, stdout, _ = run(capsys, "--show", out)
     assert f"memory: {valid.sum()} record(s) of 1 metadata value(s)" in stdout
-    assert f", {int(obj.shape_seen.sum())} with descriptors" in stdout
+    assert f", {int(obj.scan.seen.sum())} with descriptors" in stdout
 
 
 def test_scribbles_on_a_posed_photo_label_the_scans_parts(tmp_path, capsys):
@@ -269,15 +269,15 @@ def test_scribbles_on_a_posed_photo_label_the_scans_parts(tmp_path, capsys):
     rc, _, err = run(capsys, *args[:2], "--scribbles", tmp_path / "scribbles", *args[2:])
     assert rc == 0, err
     obj = TaskDescription.load(out).objects["ball"]
-    y, z = np.asarray(obj.shape.points)[:, 1], np.asarray(obj.shape.points)[:, 2]
-    top, bottom = obj.shape_part_prob["top"], obj.shape_part_prob["bottom"]
+    y, z = np.asarray(obj.scan.points)[:, 1], np.asarray(obj.scan.points)[:, 2]
+    top, bottom = obj.scan.parts["top"], obj.scan.parts["bottom"]
     # Image rows grow with camera y (world y here): the top strokes lie at y < -1 cm on the seen
     # (z < 0) side, the bottom strokes at y > 1 cm.
     front = z < 0
     assert np.mean(top[front & (y < -0.02)] > 0.8) > 0.95 and np.mean(bottom[front & (y > 0.02)] > 0.8) > 0.95
     assert np.all(top[front & (y > 0.02)] < 0.2) and np.all(bottom[front & (y < -0.02)] < 0.2)
     rc, _, _ = run(capsys, *args[:2], "--scribbles", tmp_path / "scribbles", *args[2:-1])  # without the flag
-    assert rc == 0 and TaskDescription.load(out).objects["ball"].shape_part_prob is None
+    assert rc == 0 and TaskDescription.load(out).objects["ball"].scan.parts is None
     # A part scribbled on no posed photo cannot label the scan: refused by name, the task kept.
     (tmp_path / "scribbles" / "ball" / "side").mkdir()
     (tmp_path / "photos" / "ball" / "other.png").write_bytes((views / "v0.png").read_bytes())

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -11,6 +12,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 from vimex_jax import storage
@@ -18,6 +20,7 @@ from vimex_jax import task as task_mod
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.geometry.register import ShapeModel
 from vimex_jax.memory import Memory, VertexDescriptors
+from vimex_jax.scan import Scan
 from vimex_jax.scribbles import Part
 from vimex_jax.task import NegativeRef, TaskCapacity, TaskDescription
 
@@ -80,18 +83,18 @@ def assert_same(a: TaskDescription, b: TaskDescription):
         if oa.memory is not None:
             for x, y in zip(oa.memory, ob.memory):
                 np.testing.assert_array_equal(x, y)
-        assert (oa.shape is None) == (ob.shape is None)
-        if oa.shape is not None:
-            chex.assert_trees_all_equal(oa.shape, ob.shape)
-        for f in ("shape_descriptors", "shape_seen", "shape_metadata"):
-            assert (getattr(oa, f) is None) == (getattr(ob, f) is None)
-            if getattr(oa, f) is not None:
-                np.testing.assert_array_equal(getattr(oa, f), getattr(ob, f))
-        assert (oa.shape_part_prob is None) == (ob.shape_part_prob is None)
-        if oa.shape_part_prob is not None:
-            assert list(oa.shape_part_prob) == list(ob.shape_part_prob)
-            for part, row in oa.shape_part_prob.items():
-                np.testing.assert_array_equal(row, ob.shape_part_prob[part])
+        assert (oa.scan is None) == (ob.scan is None)
+        if oa.scan is not None:
+            chex.assert_trees_all_equal(oa.scan.model, ob.scan.model)
+            for f in ("descriptors", "seen", "metadata"):
+                assert (getattr(oa.scan, f) is None) == (getattr(ob.scan, f) is None)
+                if getattr(oa.scan, f) is not None:
+                    np.testing.assert_array_equal(getattr(oa.scan, f), getattr(ob.scan, f))
+            assert (oa.scan.parts is None) == (ob.scan.parts is None) and oa.scan.labelled == ob.scan.labelled
+            if oa.scan.parts is not None:
+                assert list(oa.scan.parts) == list(ob.scan.parts)
+                for part, row in oa.scan.parts.items():
+                    np.testing.assert_array_equal(row, ob.scan.parts[part])
     chex.assert_trees_all_equal(a.arrays(), b.arrays())
 
 
@@ -166,12 +169,12 @@ def test_input_checks_name_the_object():
 def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
     t = build()
     a = t.arrays(TaskCapacity(shape=8))
-    assert a.shape.points.shape == (2, 8, 3) and a.shape.areas.shape == (2, 8)
-    np.testing.assert_array_equal(a.shape.valid, [[1, 1, 1, 1, 0, 0, 0, 0], [0] * 8])  # the pan has no scan
-    np.testing.assert_array_equal(a.shape.points[0, :5], t.objects["cup"].shape.points)
+    assert a.scan.points.shape == (2, 8, 3) and a.scan.areas.shape == (2, 8)
+    np.testing.assert_array_equal(a.scan.valid, [[1, 1, 1, 1, 0, 0, 0, 0], [0] * 8])  # the pan has no scan
+    np.testing.assert_array_equal(a.scan.points[0, :5], t.objects["cup"].scan.points)
     with pytest.raises(InputError, match="needs 5 shape but the capacity is 4"):
         t.arrays(TaskCapacity(shape=4))
-    good = t.objects["cup"].shape
+    good = t.objects["cup"].scan.model
     for bad, match in (
         (good._replace(points=good.points[:, :2]), "'cup' shape: points"),
         (good._replace(areas=good.areas[:3]), "'cup' shape: points"),
@@ -184,18 +187,18 @@ def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
     assert "scanned shape: 4 surface point(s), 4 with descriptors" in t.summary()
     # The samples' descriptors: padded with the points, zero where no photo saw the sample.
     cup = t.objects["cup"]
-    np.testing.assert_array_equal(a.shape_seen, [[1, 0, 1, 1, 1, 0, 0, 0], [0] * 8])
-    assert a.shape_descriptors.shape == (2, 8, 8) and not a.shape_descriptors[0, 1].any()
-    np.testing.assert_array_equal(a.shape_descriptors[0, [0, 2, 3, 4]], cup.shape_descriptors[[0, 2, 3, 4]])
-    plain = cup.shape_descriptors + 1.0
+    np.testing.assert_array_equal(a.scan.seen, [[1, 0, 1, 1, 1, 0, 0, 0], [0] * 8])
+    assert a.scan.descriptors.shape == (2, 8, 8) and not a.scan.descriptors[0, 1].any()
+    np.testing.assert_array_equal(a.scan.descriptors[0, [0, 2, 3, 4]], cup.scan.descriptors[[0, 2, 3, 4]])
+    plain = cup.scan.descriptors + 1.0
     t.set_shape("cup", good, plain)  # a plain (S, D) array: every sample seen
-    assert t.objects["cup"].shape_seen.all() and np.array_equal(t.objects["cup"].shape_descriptors, plain)
+    assert t.objects["cup"].scan.seen.all() and np.array_equal(t.objects["cup"].scan.descriptors, plain)
     for bad in (plain[:4], plain[:, :7], np.full_like(plain, np.inf), "not an array"):
         with pytest.raises(InputError, match="'cup' shape descriptors"):
             t.set_shape("cup", good, bad)
-    assert np.array_equal(t.objects["cup"].shape_descriptors, plain)  # a refused call changes nothing
+    assert np.array_equal(t.objects["cup"].scan.descriptors, plain)  # a refused call changes nothing
     t.set_shape("cup", good)  # a new scan without descriptors drops the old ones
-    assert t.objects["cup"].shape_descriptors is None and not t.arrays().shape_seen.any()
+    assert t.objects["cup"].scan.descriptors is None and not t.arrays().scan.seen.any()
     t.set_shape("cup", good, plain)
     # A task saved before scans were kept (no "shape" in its manifest) loads without one, and
     # one saved before their descriptors were kept loads the scan alone.
@@ -207,29 +210,29 @@ def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
     del manifest["objects"][0]["shape"]["descriptors"]
     write_older_manifest(tmp_path / "cup.task", manifest)
     older = TaskDescription.load(tmp_path / "cup.task").objects["cup"]
-    assert older.shape is not None and older.shape_descriptors is None and older.shape_seen is None
+    assert older.scan is not None and older.scan.descriptors is None and older.scan.seen is None
     for o in manifest["objects"]:
         del o["shape"]
     write_older_manifest(tmp_path / "cup.task", manifest)
-    assert TaskDescription.load(tmp_path / "cup.task").objects["cup"].shape is None
+    assert TaskDescription.load(tmp_path / "cup.task").objects["cup"].scan is None
     t.set_shape("cup", None)
-    assert t.objects["cup"].shape is None and t.objects["cup"].shape_descriptors is None
+    assert t.objects["cup"].scan is None
 
 
 def test_a_scans_own_metadata_is_checked_padded_and_saved(tmp_path):
     t = build()
     cup = t.objects["cup"]
     meta = np.array([[0.03], [0.0], [0.05], [0.01], [0.02]], np.float32)  # sample 1 has no distance
-    t.set_shape("cup", cup.shape, cup.shape_descriptors, meta)
+    t.set_shape("cup", cup.scan.model, cup.scan.descriptors, meta)
     a = t.arrays(TaskCapacity(shape=8))
-    assert a.shape_metadata.shape == (2, 8, 1)
-    np.testing.assert_array_equal(a.shape_metadata[0, :5], meta)
-    assert not a.shape_metadata[0, 5:].any() and not a.shape_metadata[1].any()  # padding; the pan has no scan
+    assert a.scan.metadata.shape == (2, 8, 1)
+    np.testing.assert_array_equal(a.scan.metadata[0, :5], meta)
+    assert not a.scan.metadata[0, 5:].any() and not a.scan.metadata[1].any()  # padding; the pan has no scan
     assert "4 with metadata" in t.summary()
     t.save(tmp_path / "cup.task")
     back = TaskDescription.load(tmp_path / "cup.task")
     assert_same(t, back)
-    np.testing.assert_array_equal(back.objects["cup"].shape_metadata, meta)
+    np.testing.assert_array_equal(back.objects["cup"].scan.metadata, meta)
     for bad, match in (
         (meta[:4], r"\(5, R\) expected"),
         (meta[:, 0], r"\(5, R\) expected"),
@@ -238,21 +241,21 @@ def test_a_scans_own_metadata_is_checked_padded_and_saved(tmp_path):
         ("rows", "float array"),
     ):
         with pytest.raises(InputError, match=match):
-            t.set_shape("cup", cup.shape, cup.shape_descriptors, bad)
-    np.testing.assert_array_equal(t.objects["cup"].shape_metadata, meta)  # a refused call changes nothing
+            t.set_shape("cup", cup.scan.model, cup.scan.descriptors, bad)
+    np.testing.assert_array_equal(t.objects["cup"].scan.metadata, meta)  # a refused call changes nothing
     # Rows of another width than the memory's records cannot share the engine's metadata axis.
-    t.set_shape("cup", cup.shape, None, np.zeros((5, 3), np.float32))
+    t.set_shape("cup", cup.scan.model, None, np.zeros((5, 3), np.float32))
     with pytest.raises(InputError, match="scan's metadata has 3 value"):
         t.arrays()
-    t.set_shape("cup", cup.shape)  # a new scan without metadata drops the old rows
-    assert t.objects["cup"].shape_metadata is None and not t.arrays().shape_metadata.any()
+    t.set_shape("cup", cup.scan.model)  # a new scan without metadata drops the old rows
+    assert t.objects["cup"].scan.metadata is None and not t.arrays().scan.metadata.any()
     # A task saved before the scan's metadata was kept loads without it.
     manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
     assert manifest["objects"][0]["shape"]["metadata"] is True
     del manifest["objects"][0]["shape"]["metadata"]
     write_older_manifest(tmp_path / "cup.task", manifest)
     older = TaskDescription.load(tmp_path / "cup.task").objects["cup"]
-    assert older.shape is not None and older.shape_descriptors is not None and older.shape_metadata is None
+    assert older.scan is not None and older.scan.descriptors is not None and older.scan.metadata is None
 
 
 def test_a_scans_part_labels_are_checked_padded_saved_and_follow_the_parts(tmp_path):
@@ -273,32 +276,107 @@ def test_a_scans_part_labels_are_checked_padded_saved_and_follow_the_parts(tmp_p
     ):
         with pytest.raises(InputError, match=match):
             t.set_shape_parts("cup", bad)
-    assert cup.shape_part_prob is None  # refused calls change nothing
+    assert t.objects["cup"].scan.parts is None and not t.objects["cup"].scan.labelled  # refused calls change nothing
     t.set_shape_parts("cup", {"rim": rim, "handle": handle})
+    assert t.objects["cup"].scan.labelled and list(t.objects["cup"].scan.parts) == ["rim", "handle"]
     a = t.arrays(TaskCapacity(shape=8, parts=3))
-    assert a.shape_part_prob.shape == (2, 3, 8) and a.shape_labelled.tolist() == [True, False]
-    np.testing.assert_array_equal(a.shape_part_prob[0, :2, :5], np.stack([handle, rim]))  # the parts' order
-    assert not a.shape_part_prob[0, 2:].any() and not a.shape_part_prob[0, :, 5:].any() and not a.shape_part_prob[1].any()
+    assert a.scan.parts.shape == (2, 3, 8) and a.scan.labelled.tolist() == [True, False]
+    np.testing.assert_array_equal(a.scan.parts[0, :2, :5], np.stack([handle, rim]))  # the parts' order
+    assert not a.scan.parts[0, 2:].any() and not a.scan.parts[0, :, 5:].any() and not a.scan.parts[1].any()
     assert "scan part labels (mean p): rim 0.33, handle 0.34" in t.summary()
     t.save(tmp_path / "cup.task")
     back = TaskDescription.load(tmp_path / "cup.task")
     assert_same(t, back)
     # Renaming and removing a part carry its row along; a part added later needs labels again.
     t.rename_part("cup", "rim", "lip")
-    np.testing.assert_array_equal(t.arrays().shape_part_prob[0, 1], rim)
+    np.testing.assert_array_equal(t.arrays().scan.parts[0, 1], rim)
     t.remove_part("cup", "handle")
-    np.testing.assert_array_equal(t.arrays().shape_part_prob[0, 0], rim)
+    np.testing.assert_array_equal(t.arrays().scan.parts[0, 0], rim)
+    assert list(t.objects["cup"].scan.parts) == ["lip"]
     t.add_part("cup", back.objects["cup"].parts["handle"])
     with pytest.raises(InputError, match="no row for part 'handle'"):
         t.arrays()
-    t.set_shape("cup", cup.shape, cup.shape_descriptors)  # a new scan drops the old labels
-    assert t.objects["cup"].shape_part_prob is None and not t.arrays().shape_labelled.any()
+    t.set_shape("cup", cup.scan.model, cup.scan.descriptors)  # a new scan drops the old labels
+    assert t.objects["cup"].scan.parts is None and not t.arrays().scan.labelled.any()
+    t.set_shape_parts("cup", {"lip": rim, "handle": handle})
+    t.set_shape_parts("cup", None)  # None removes the labels, not the scan
+    assert t.objects["cup"].scan.parts is None and t.objects["cup"].scan.descriptors is not None
     # A task saved before the labels were kept loads without them.
     manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
     assert manifest["objects"][0]["shape"]["part_labels"] == ["rim", "handle"]
     del manifest["objects"][0]["shape"]["part_labels"]
     write_older_manifest(tmp_path / "cup.task", manifest)
-    assert TaskDescription.load(tmp_path / "cup.task").objects["cup"].shape_part_prob is None
+    assert TaskDescription.load(tmp_path / "cup.task").objects["cup"].scan.parts is None
+
+
+def test_the_scan_travels_as_one_pytree_of_fixed_structure():
+    # With a fixed capacity, a scan with or without descriptors, metadata and labels (and an
+    # object without one) gives the engine the same tree: one compiled engine takes them all.
+    t = build()
+    cap = TaskCapacity(objects=3, positives=8, negatives=4, excluded=4, parts=4, memory=8, metadata_dim=1, shape=8)
+    plain = build()
+    plain.set_shape("cup", plain.objects["cup"].scan.model)
+    full = build()
+    full.set_shape("cup", full.objects["cup"].scan.model, full.objects["cup"].scan.descriptors, np.ones((5, 1), np.float32))
+    full.set_shape_parts("cup", {"handle": np.full(5, 0.5, np.float32), "rim": np.full(5, 0.25, np.float32)})
+    unscanned = build()
+    unscanned.set_shape("cup", None)
+
+    def spec(arr):
+        return jax.tree.map(lambda x: (np.shape(x), np.asarray(x).dtype), arr)
+
+    want = spec(t.arrays(cap))
+    for other in (plain, full, unscanned):
+        assert spec(other.arrays(cap)) == want
+    scan = full.arrays(cap).scan
+    assert isinstance(scan, Scan) and scan.parts.shape == (3, 4, 8) and scan.labelled.tolist() == [True, False, False]
+    # .model is the surface alone, the ShapeModel that geometry.register takes, batched here.
+    model = scan.model
+    assert isinstance(model, ShapeModel)
+    for f in ShapeModel._fields:
+        np.testing.assert_array_equal(getattr(model, f), getattr(scan, f))
+    # Under jit the whole scan is one argument; slicing an object out keeps its fields.
+    one = jax.jit(lambda s, o: jax.tree.map(lambda x: x[o], s))(scan, 0)
+    np.testing.assert_array_equal(one.parts[:2, :5], [np.full(5, 0.5), np.full(5, 0.25)])
+    np.testing.assert_array_equal(one.metadata[:5], 1.0)
+    assert bool(one.labelled)
+
+
+def test_a_task_saved_in_the_layout_before_the_scan_pytree_loads_equal(tmp_path):
+    # The scan's arrays and manifest entry on disk are those of format version 1; a task written
+    # in that layout (here: by hand, from the arrays' old names) loads as the same task.
+    t = build()
+    cup = t.objects["cup"]
+    t.set_shape("cup", cup.scan.model, cup.scan.descriptors, np.full((5, 1), 0.02, np.float32))
+    t.set_shape_parts("cup", {"handle": np.full(5, 0.5, np.float32), "rim": np.full(5, 0.25, np.float32)})
+    out = t.save(tmp_path / "cup.task")
+    manifest = json.loads((out / "manifest.json").read_text())
+    scan_keys = {k for k in manifest["arrays"] if k.startswith("objects.0.shape")}
+    assert scan_keys == {"objects.0.shape.points", "objects.0.shape.normals", "objects.0.shape.areas",
+                         "objects.0.shape.valid", "objects.0.shape_descriptors", "objects.0.shape_seen",
+                         "objects.0.shape_metadata", "objects.0.shape_part_prob"}
+    assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True, "metadata": True,
+                                                  "part_labels": ["handle", "rim"]}
+    assert manifest["format_version"] == 1
+    # Rewrite the arrays from the old layout's names alone: the loader reads nothing else.
+    old = {
+        "objects.0.shape.points": np.asarray(cup.scan.points), "objects.0.shape.normals": np.asarray(cup.scan.normals),
+        "objects.0.shape.areas": np.asarray(cup.scan.areas), "objects.0.shape.valid": np.asarray(cup.scan.valid),
+        "objects.0.shape_descriptors": cup.scan.descriptors, "objects.0.shape_seen": cup.scan.seen,
+        "objects.0.shape_metadata": cup.scan.metadata,
+        "objects.0.shape_part_prob": np.stack([cup.scan.parts["handle"], cup.scan.parts["rim"]]),
+    }
+    flat = {k: v for k, v in task_mod.persist.array_tree(t).items() if k not in old} | old
+    shutil.rmtree(out / "arrays")
+    with ocp.StandardCheckpointer() as ckpt:
+        ckpt.save((out / "arrays").resolve(), task_mod.persist._nest({k.replace(".", "/"): np.ascontiguousarray(v)
+                                                                     for k, v in flat.items() if v.size}))
+        ckpt.wait_until_finished()
+    manifest["files"] = {rel: v["sha256"] for rel, v in storage.files_table(out / "arrays", out).items()}
+    storage.write_manifest(out / "manifest.json", {k: v for k, v in manifest.items() if k != storage.SELF_HASH_KEY})
+    back = TaskDescription.load(out)
+    assert_same(t, back)
+    assert back.objects["cup"].scan.labelled and back.objects["pan"].scan is None
 
 
 def test_capacity_fixes_shapes_and_the_engine_does_not_retrace():
