@@ -21,6 +21,7 @@ Goals (warm, 2 CPU cores): <= 0.3 s per scene classical, <= 1.5 s ViT-S/14.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -119,12 +120,14 @@ def bench_one(name: str, args) -> list[dict]:
     # metadata softmax streams over every padded record.
     records = max([int(np.asarray(o.memory.valid).sum()) for o in task.objects.values() if o.memory is not None],
                   default=1)
-    config = eng_mod.EngineConfig.for_featurizer(
-        featurizer, image_size=(h, w), max_proposals=args.proposals, max_objects=len(args.objects),
-        max_positives=args.views, max_parts=3, working_set=args.working_set,
-        max_memory=args.max_memory or -(-records // 256) * 256,
-        voxels=VoxelConfig(shape=(args.grid,) * 3), grasp=GraspConfig(num_particles=args.particles),
-        negatives_dtype=args.dtype)
+    base = eng_mod.EngineConfig()
+    capacity = dataclasses.replace(base.capacity, objects=len(args.objects), positives=args.views, parts=3,
+                                   memory=args.max_memory or -(-records // 256) * 256)
+    config = base.replace(
+        image_size=(h, w), max_proposals=args.proposals, capacity=capacity,
+        recognition=dataclasses.replace(base.recognition, working_set=args.working_set, negatives_dtype=args.dtype),
+        fields=dataclasses.replace(base.fields, voxels=VoxelConfig(shape=(args.grid,) * 3)),
+        grasp=GraspConfig(num_particles=args.particles)).with_grid_of(featurizer)
     engine = eng_mod.Engine(task, featurizer, config, negatives=negs)
     build_s = time.perf_counter() - t0
     scene = sim.make_scene(list(args.objects), seed=1, intrinsics=intr)
@@ -134,9 +137,11 @@ def bench_one(name: str, args) -> list[dict]:
 
     # Each stage alone, fed the previous stage's (precomputed) outputs.
     # The proposer gets the half of the scene key the Engine gives it, so the slots match.
-    f_prop = jax.jit(lambda r, d, k: eng_mod.stage_proposals(cfg, r, d, intr_c, jax.random.split(k)[0]))
+    keys = eng_mod.SceneKeys.of(key)
+    f_prop = jax.jit(lambda r, d, k: eng_mod.stage_proposals(cfg, r, d, intr_c, eng_mod.SceneKeys.of(k).proposals))
     points, props = f_prop(rgb, depth, key)
-    f_desc = jax.jit(lambda p, r, pr: eng_mod.stage_describe(cfg, p, r, pr), compiler_options=featurizer.compiler_options)
+    f_desc = jax.jit(lambda p, r, pr: eng_mod.stage_describe(cfg, featurizer, p, r, pr),
+                     compiler_options=featurizer.compiler_options)
     glb, spatial, crop_t, valid = f_desc(params, rgb, props)
     f_rec = jax.jit(lambda a, g, s, v: eng_mod.stage_recognise(cfg, a, g, s, v))
     rec, assigned = f_rec(arrays, glb, spatial, valid)
@@ -148,7 +153,8 @@ def bench_one(name: str, args) -> list[dict]:
     n_det = int(slots.valid.sum())
     f_fields = jax.jit(lambda a, d, m, s, t, sl: eng_mod.stage_fields(cfg, a, d, intr_c, m, s, t, sl))
     fields = f_fields(arrays, depth, props.masks, spatial, crop_t, slots)
-    f_grasps = jax.jit(lambda a, pt, m, f, sl, k: eng_mod.stage_grasps(cfg, a, pt, m, f, sl, k))
+    support = jax.jit(lambda pt, m, k: eng_mod.support_plane(cfg, pt, m, k))(points, props.masks, keys.plane)
+    f_grasps = jax.jit(lambda a, pt, m, f, sl, k: eng_mod.stage_grasps(cfg, a, pt, m, f, sl, support, k))
     t0 = time.perf_counter()
     jax.block_until_ready(engine.infer_output(scene.rgb, scene.depth, intr._asdict(), key=0))
     compile_s = time.perf_counter() - t0
@@ -159,7 +165,7 @@ def bench_one(name: str, args) -> list[dict]:
         "crops+featurize": lambda: f_desc(params, rgb, props),
         "any-top-K": lambda: f_rec(arrays, glb, spatial, valid),
         f"fields ({n_det} detections)": lambda: f_fields(arrays, depth, props.masks, spatial, crop_t, slots),
-        f"grasps ({n_det} detections)": lambda: f_grasps(arrays, points, props.masks, fields, slots, key),
+        f"grasps ({n_det} detections)": lambda: f_grasps(arrays, points, props.masks, fields, slots, keys.particles),
         "fused (Engine)": lambda: engine._infer(arrays, params, rgb, depth, intr_c, key,
                                                 engine._propose(rgb, depth, intr_c, key)),
     }
@@ -169,7 +175,7 @@ def bench_one(name: str, args) -> list[dict]:
         fns[f"fields (all {n_found} proposals)"] = lambda: f_fields(arrays, depth, props.masks, spatial, crop_t,
                                                                     full)
         fns[f"grasps (all {n_found} proposals)"] = lambda: f_grasps(arrays, points, props.masks, fields_full,
-                                                                    full, key)
+                                                                    full, keys.particles)
     times = time_alternating(fns, repeats=args.repeats, warmup=1)
     out = engine.infer(scene.rgb, scene.depth, intr._asdict(), key=0)
     rows = []

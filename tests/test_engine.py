@@ -16,11 +16,11 @@ from vimex_jax import engine as E
 from vimex_jax import sim
 from vimex_jax.errors import InputError, MismatchError, VimexError
 from vimex_jax.features.classical import ClassicalFeaturizer
-from vimex_jax.geometry import voxels
-from vimex_jax.geometry.register import RegisterConfig, inside_model
+from vimex_jax.geometry import camera, voxels
+from vimex_jax.geometry.register import inside_model
 from vimex_jax.geometry.voxels import VoxelConfig
 from vimex_jax.grasp import GraspConfig
-from vimex_jax.fields import PartSet, part_softmax, scan_metadata
+from vimex_jax.fields import FieldConfig, PartSet, part_softmax
 from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories, shape_metadata, shape_model, vertex_descriptors
 from vimex_jax.recognition import stats as nstats
 from vimex_jax.recognition.distance import SinkhornConfig
@@ -28,7 +28,7 @@ from vimex_jax.recognition.source import ArraySource
 from vimex_jax.recognition.topk import SearchConfig, brute_force
 from vimex_jax.scribbles import make_part, part_descriptors
 from vimex_jax.sim.scenes import look_at
-from vimex_jax.task import TaskDescription
+from vimex_jax.task import TaskCapacity, TaskDescription
 
 INTR = sim.default_intrinsics(320, 240, 300.0)
 OBJECTS = ("mug_red", "pan_black")
@@ -85,10 +85,12 @@ def setup():
     f = ClassicalFeaturizer()
     task, negatives = _build_task(f)
     config = E.EngineConfig.for_featurizer(
-        f, image_size=(240, 320), max_proposals=4, max_objects=2, max_positives=3, max_parts=3,
-        max_memory=512, max_shape=1024, shape_completion=RegisterConfig(), scan_metadata_weight=1.0, max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN,
-        voxels=VoxelConfig(shape=(16, 16, 16)), grasp=GraspConfig(num_particles=32, top_k=4),
-        collision_points=64)
+        f, image_size=(240, 320), max_proposals=4,
+        capacity=TaskCapacity(objects=2, positives=3, negatives=8, excluded=64, parts=3, memory=512, metadata_dim=1,
+                              shape=1024),
+        recognition=E.SearchBudget(max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN),
+        fields=FieldConfig(voxels=VoxelConfig(shape=(16, 16, 16)), metadata_scale=100.0),
+        shape=E.ShapeCompletion(), grasp=GraspConfig(num_particles=32, top_k=4), obstacles=E.Obstacles(points=64))
     engine = E.Engine(task, f, config, negatives=negatives)
     return engine, negatives
 
@@ -143,7 +145,7 @@ def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_
     state = mug.field.state
     centres = np.asarray(voxels.voxel_centers(mug.field.grid, state.shape))
     hidden = state == voxels.OCCLUDED
-    scan = jax.tree.map(jnp.asarray, engine.task.objects[SCANNED].shape)
+    scan = jax.tree.map(jnp.asarray, engine.task.objects[SCANNED].scan.model)
     assert hidden.sum() > 20 and np.all(np.asarray(inside_model(scan, jnp.asarray(mug.shape.pose), centres[hidden])))
     behind = np.cumsum(state == voxels.SURFACE, axis=2) > 0  # deeper than a seen voxel in its column
     assert np.any(behind & (state == voxels.NULL) & (np.cumsum(hidden[:, :, ::-1], axis=2)[:, :, ::-1] > 0))
@@ -157,19 +159,6 @@ def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_
 
     moved = np.abs(np.stack(list(mug.part_prob.values()))[:, hidden] - prior(SCANNED)[:, None]).max(0) > 1e-3
     assert moved.mean() > 0.3
-    # The seen surface reads its antipodal distances off the fitted scan (fields.scan_metadata,
-    # weight 1): reading them again at the same fit changes nothing, and most surface voxels had
-    # samples in reach (those change under another fit).
-    meta = jnp.asarray(engine.task.objects[SCANNED].shape_metadata)
-    fit = jax.tree.map(jnp.asarray, mug.shape)
-    field = jax.tree.map(jnp.asarray, mug.field)
-    again = np.asarray(scan_metadata(field, scan, meta, fit, engine.config.scan_part_radius).metadata)
-    np.testing.assert_allclose(again, mug.metadata, atol=1e-6)
-    surface = state == voxels.SURFACE
-    doubled = np.asarray(scan_metadata(field, scan, 2.0 * meta, fit, engine.config.scan_part_radius).metadata)[..., 0]
-    reads = surface & (np.abs(doubled - mug.metadata[..., 0]) > 1e-6)
-    assert surface.sum() > 20 and reads.sum() > 0.5 * surface.sum()
-    np.testing.assert_allclose(doubled[reads], 2.0 * mug.metadata[reads, 0], rtol=1e-5)
     for det in result:
         if det.object != SCANNED:
             assert not det.shape.ok and not bool(det.field.completed)
@@ -193,18 +182,19 @@ def test_near_tie_goes_to_the_object_whose_scan_fits(setup, two_object_scene):
     best = np.full(label.shape, np.inf, np.float32)
     for q in q_of.values():
         label[q] = True
-        best[q, pan], best[q, mug] = -0.50, -0.50 + 0.5 * config.shape_tie_margin
+        best[q, pan], best[q, mug] = -0.50, -0.50 + 0.5 * config.shape.tie_margin
     rec = out.recognition._replace(label=jnp.asarray(label), best_positive=jnp.asarray(best))
     assigned = jnp.asarray(np.where(label.any(1), pan, -1), jnp.int32)
     slots = E.detection_slots(config, assigned)
 
     task = copy.deepcopy(engine.task)
     drill = sim.make_object("drill_blue")
-    task.set_shape("pan_black", shape_model((drill.vertices, drill.triangles), config.max_shape))
+    task.set_shape("pan_black", shape_model((drill.vertices, drill.triangles), config.capacity.shape))
     both, _ = E.build_arrays(task, config, negatives)
     rgb, depth, intr = engine._check_scene(scene.rgb, scene.depth, INTR._asdict())
-    points = E.camera.backproject(depth.astype(jnp.float32), intr)
-    settle = jax.jit(lambda arrays: E.stage_register(config, arrays, depth, intr, points, out.proposals.masks, rec,
+    points = camera.backproject(depth.astype(jnp.float32), intr)
+    support = E.support_plane(config, points, out.proposals.masks, jax.random.PRNGKey(1))
+    settle = jax.jit(lambda arrays: E.stage_register(config, arrays, depth, intr, out.proposals.masks, support, rec,
                                                      slots, jax.random.PRNGKey(0)))
     for arrays, contested in ((both, True), (engine.arrays, False)):
         settled, fits, moved = jax.tree.map(np.asarray, settle(arrays))
@@ -218,13 +208,13 @@ def test_near_tie_goes_to_the_object_whose_scan_fits(setup, two_object_scene):
         else:  # the pan has no scan: its near win stands, and nothing is fitted to its views
             assert settled.object[slot[mug]] == pan and not moved.any() and not fits.ok.any()
     # Only a runner-up within the margin is contested; margin 0 never contests.
-    far = rec._replace(best_positive=rec.best_positive.at[q_of[mug], mug].add(config.shape_tie_margin))
-    assert np.asarray(E._runner_up(config, far, assigned))[q_of[mug]] == -1
-    assert np.asarray(E._runner_up(config, rec, assigned))[q_of[mug]] == mug
-    exact = dataclasses.replace(config, shape_tie_margin=0.0)
-    assert np.all(np.asarray(E._runner_up(exact, rec, assigned)) == -1)
+    far = rec._replace(best_positive=rec.best_positive.at[q_of[mug], mug].add(config.shape.tie_margin))
+    assert np.asarray(E.stages._runner_up(config, far, assigned))[q_of[mug]] == -1
+    assert np.asarray(E.stages._runner_up(config, rec, assigned))[q_of[mug]] == mug
+    exact = config.replace(shape=dataclasses.replace(config.shape, tie_margin=0.0))
+    assert np.all(np.asarray(E.stages._runner_up(exact, rec, assigned)) == -1)
     settled, fits, moved = jax.tree.map(np.asarray, jax.jit(lambda arrays: E.stage_register(
-        exact, arrays, depth, intr, points, out.proposals.masks, rec, slots, jax.random.PRNGKey(0)))(both))
+        exact, arrays, depth, intr, out.proposals.masks, support, rec, slots, jax.random.PRNGKey(0)))(both))
     assert np.array_equal(settled.object, np.asarray(slots.object)) and not moved.any() and not fits.ok.any()
 
 
@@ -232,7 +222,7 @@ def _labelled_scan_arrays(engine, negatives):
     """The engine's arrays with the scanned mug's samples labelled (upper half its first part,
     lower half its second, 0.8 each)."""
     task = copy.deepcopy(engine.task)
-    scan = task.objects[SCANNED].shape
+    scan = task.objects[SCANNED].scan.model
     parts = list(task.objects[SCANNED].parts)
     upper = (np.asarray(scan.points)[:, 2] > np.median(np.asarray(scan.points)[:, 2])).astype(np.float32)
     labels = {p: (0.8 * upper if j == 0 else 0.8 * (1.0 - upper)) for j, p in enumerate(parts)}
@@ -259,8 +249,8 @@ def test_the_scans_labels_ride_only_a_fit_that_barely_stretches_it(setup):
     names = engine.task.object_names()
     mug, pan = names.index(SCANNED), names.index("pan_black")
     arrays, _, _, _ = _labelled_scan_arrays(engine, negatives)
-    config = dataclasses.replace(engine.config, scan_label_stretch=0.05)
-    fit = E._no_fit()
+    config = engine.config.replace(shape=dataclasses.replace(engine.config.shape, label_stretch=0.05))
+    fit = E.no_fit()
 
     def parts_of(o, scale):
         return np.asarray(E.scan_sample_parts_of(config, arrays, o, fit._replace(scale=jnp.asarray(scale))))
@@ -272,19 +262,10 @@ def test_the_scans_labels_ride_only_a_fit_that_barely_stretches_it(setup):
     np.testing.assert_array_equal(parts_of(mug, [1.0, 1.0, 0.93]), read)  # stretched 7 %: another instance
     np.testing.assert_array_equal(parts_of(mug, [1.2, 1.0, 1.0]), read)
     np.testing.assert_array_equal(parts_of(pan, [1.0, 1.0, 1.0]), np.asarray(arrays.shape_parts_read[pan]))
-    rigid_only = dataclasses.replace(config, scan_label_stretch=0.0)
+    rigid_only = config.replace(shape=dataclasses.replace(config.shape, label_stretch=0.0))
     assert np.array_equal(np.asarray(E.scan_sample_parts_of(rigid_only, arrays, mug, fit)), labels)
     assert np.array_equal(np.asarray(E.scan_sample_parts_of(rigid_only, arrays, mug, fit._replace(
         scale=jnp.asarray([1.01, 1.0, 1.0])))), read)
-
-
-def test_the_scans_hollows_are_measured_only_for_an_engine_that_fits_scans(setup):
-    engine, negatives = setup
-    mug = engine.task.object_names().index(SCANNED)
-    fitted = np.asarray(engine.arrays.shape_cavity[mug])
-    assert 0.1 < np.isfinite(fitted).mean() < 0.6  # the inner wall faces the far wall; the outside is open
-    one_view, _ = E.build_arrays(engine.task, dataclasses.replace(engine.config, shape_completion=None), negatives)
-    assert np.all(np.isinf(np.asarray(one_view.shape_cavity)))
 
 
 @pytest.mark.parametrize("objects", [OBJECTS, ("drill_blue", "mug_red")])
@@ -317,9 +298,9 @@ def test_recognition_equals_exhaustive_search(setup, two_object_scene, objects):
     cfg = engine.config
     valid = out.proposals.valid
     assert np.all(rec.solves[~valid] == 0) and np.all(rec.solves[valid] >= 1)
-    assert rec.solves.max() <= cfg.positive_solves + cfg.negative_solves
+    assert rec.solves.max() <= cfg.recognition.positive_solves + cfg.recognition.negative_solves
     # The decision shortcut leaves part of the solve budget unused.
-    assert rec.solves.sum() < (cfg.positive_solves + cfg.negative_solves) * rec.solves[valid].size
+    assert rec.solves.sum() < (cfg.recognition.positive_solves + cfg.recognition.negative_solves) * rec.solves[valid].size
 
 
 def test_ten_scenes_one_compilation(setup):
@@ -356,7 +337,7 @@ def test_user_jit_and_vmap_equal_engine(setup, two_object_scene):
     @jax.jit
     def robot_step(x, rgbs, depths, ks):
         def one(rgb, depth, k):
-            return E.infer_arrays(cfg, arrays, params, rgb, depth, intr, k)
+            return E.infer_arrays(cfg, engine.featurizer, arrays, params, rgb, depth, intr, k)
 
         return jnp.sin(x) * 2.0, jax.vmap(one)(rgbs, depths, ks)
 
@@ -439,9 +420,11 @@ def test_config_checks():
     with pytest.raises(InputError, match="max_detections"):
         E.EngineConfig(max_proposals=4, max_detections=5)
     with pytest.raises(InputError, match="working_set"):
-        E.EngineConfig(working_set=0)
-    with pytest.raises(InputError, match="scan_label_stretch"):
-        E.EngineConfig(scan_label_stretch=-0.1)
+        E.SearchBudget(working_set=0)
+    with pytest.raises(InputError, match="label_stretch"):
+        E.ShapeCompletion(label_stretch=-0.1)
+    with pytest.raises(InputError, match="capacity.parts"):
+        E.EngineConfig(capacity=TaskCapacity(parts=None))
 
 
 @pytest.mark.slow

@@ -47,6 +47,10 @@ def files(tmp_path_factory):
     task.add_positive("cup", unit(rng.normal(size=(1, 384))), unit(rng.normal(size=(1, p, 384))), ["a.png"])
     task.save(d / "dinov2.task")
     (d / "masks.json").write_text("[{\"segmentation\": 5}]")
+    (d / "frames").mkdir()
+    for name in ("f0.png", "f1.png"):  # a folder of two frames: rgb and depth in one place
+        cv2.imwrite(str(d / "frames" / name), np.full((H, W), 700, np.uint16))
+    (d / "empty").mkdir()
     return d
 
 
@@ -68,10 +72,13 @@ def run(capsys, d, **over):
     ({"--intrinsics": "nope.json"}, "does not exist"),
     ({"--task": "no.task"}, "no such task description"),
     ({"--masks": "masks.json"}, "entry 0 has no 'segmentation'"),
-    ({"--task": "dinov2.task", "--backbone": "classical"}, "the task was built with featurizer 'dinov2_vits14'"),
+    ({"--task": "dinov2.task", "--featurizer": "classical"}, "the task was built with featurizer 'dinov2_vits14'"),
     ({"--task": "dinov2.task"}, "no converted weights for dinov2_vits14"),
     ({"--depth-scale": "-1"}, "--depth-scale must be a positive number"),
     ({"--scale-range": "2"}, "--scale-range: RegisterConfig scale_range must lie in [0, 1], got 2.0"),
+    ({"--rgb": "frames"}, "--rgb gives 2 frame(s) but --depth gives 1"),
+    ({"--rgb": "frames", "--depth": "frames", "--masks": "masks.json"}, "--masks is for a single frame, but 2 frames"),
+    ({"--rgb": "frames", "--depth": "empty"}, "empty: no files (.png, .tif, .tiff, .npy) in this folder"),
 ])
 def test_user_mistakes_end_with_one_line(capsys, files, over, message):
     over = {k: (files / v if k in ("--rgb", "--depth", "--intrinsics", "--task", "--masks") else v)
@@ -114,15 +121,22 @@ def test_infer_on_a_generated_scene_written_to_png(tmp_path, capsys):
     assert 0.05 < np.mean(handle > 0.5) < 0.3  # the handle is a small share of the mug's surface
     demo.save_store(tmp_path / "negs.store", described)
     described.task.save(tmp_path / "mug.task")
-    scene = make_scene(["mug_red"], seed=4, intrinsics=config.intrinsics)
-    cv2.imwrite(str(tmp_path / "scene.png"), cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR))
-    cv2.imwrite(str(tmp_path / "scene_depth.png"), np.round(scene.depth * 1000).astype(np.uint16))
+    # A sequence of two frames, as folders: one engine, outputs per frame.
+    (tmp_path / "rgb").mkdir()
+    (tmp_path / "depth").mkdir()
+    for stem, seed in (("scene", 4), ("later", 5)):
+        scene = make_scene(["mug_red"], seed=seed, intrinsics=config.intrinsics)
+        cv2.imwrite(str(tmp_path / "rgb" / f"{stem}.png"), cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(tmp_path / "depth" / f"{stem}.png"), np.round(scene.depth * 1000).astype(np.uint16))
     (tmp_path / "cam.json").write_text(json.dumps(scene.intrinsics._asdict()))
-    rc = main(["infer", "--task", str(tmp_path / "mug.task"), "--rgb", str(tmp_path / "scene.png"),
-               "--depth", str(tmp_path / "scene_depth.png"), "--intrinsics", str(tmp_path / "cam.json"),
+    rc = main(["infer", "--task", str(tmp_path / "mug.task"), "--rgb", str(tmp_path / "rgb"),
+               "--depth", str(tmp_path / "depth"), "--intrinsics", str(tmp_path / "cam.json"),
                "--out", str(tmp_path / "out"), "--particles", "128", "--max-proposals", "4"])
     text = capsys.readouterr().out
     assert rc == 0
+    # Sorted by name: "later" first; each frame's time printed, each frame's files written.
+    assert "frame 1/2 later.png: " in text and "frame 2/2 scene.png: " in text
+    assert (tmp_path / "out" / "later_grasps.json").is_file()
     assert "detection 0: mug" in text and "scan fitted" in text  # the demo task keeps the mug's scan
     grasps = outputs.read_grasps_json(tmp_path / "out" / "scene_grasps.json")
     assert grasps and {g.part for g in grasps} <= {"body", "handle"}

@@ -59,11 +59,8 @@ class DemoConfig:
                     (``memory.scribble_parts`` of the strokes back-projected with the views'
                     depth; ``TaskDescription.set_shape_parts``), which the engine then reads
                     instead of the samples' descriptors where a fit barely stretches the scan
-                    (``EngineConfig.scan_label_stretch``: the annotated instance itself). On
-                    the grasp benchmark (``GraspConfig.contact_part_weight`` 3) this lifts seed
-                    0 from 92.2 % to 94.3 % (the red drill's handle, grasped off its part at
-                    every key without them) and lowers seed 1 from 95.8 % to 94.8 %
-                    (``benchmarks/grasp_sim.md``).
+                    (``ShapeCompletion.label_stretch``: the annotated instance itself;
+                    ``benchmarks/grasp_sim.md`` has its measurements).
     """
 
     instances: tuple[str, ...] = ("mug_red", "drill_red")
@@ -340,46 +337,38 @@ def _c_mean(stats) -> float:
     return c_mean(stats)
 
 
-#: The depth proposer tuned for the sim's table tops. The default ``min_height`` (12 mm) drops a
-#: pan's inner floor, which lies a few mm above the table, and its colour-edge cuts split the
-#: two-coloured drills into pieces; sim objects stand at least 2 cm apart, so depth alone
-#: separates them.
 #: Metadata columns of the demo's memory records: ``memory.antipodal_metadata`` with its default
 #: edges (each distance interval on each of two sides, a probability and a mean each).
 MEMORY_METADATA_DIM = 1 + 4 * len(ANTIPODAL_EDGES)
 
-SIM_PROPOSER_SETTINGS = dict(min_height=0.003, colour_edge=2.0, depth_jump=0.05, merge_distance=0.01)
-
-
-#: How far the demo's shape completion may stretch a scan (``RegisterConfig.scale_range``).
-DEMO_SCALE_RANGE = 0.2
-
 
 def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: int | None = None,
                   max_memory: int = 512, **overrides):
-    """The :class:`~vimex_jax.engine.EngineConfig` the demo and the grasp benchmark run (with
-    shape completion on: the demo's task keeps each annotated instance's mesh; the fit may
-    stretch it by up to ``DEMO_SCALE_RANGE`` along its axes, so the second instance of a
-    category, of other proportions, is fitted too).
+    """The :class:`~vimex_jax.engine.EngineConfig` the demo and the grasp benchmark run:
+    :meth:`~vimex_jax.engine.EngineConfig.sim_benchmark` (shape completion on: the demo's task
+    keeps each annotated instance's mesh) sized for the demo's task and scenes.
 
-    ``max_parts`` defaults to the most parts :func:`build_task` annotates on one instance."""
+    ``max_parts`` defaults to the most parts :func:`build_task` annotates on one instance;
+    ``overrides`` replace top-level fields of the config (``grasp=...``, ``shape=None``, ...)."""
+    import dataclasses
+
     from vimex_jax.engine import EngineConfig
-    from vimex_jax.geometry.register import RegisterConfig
     from vimex_jax.geometry.voxels import VoxelConfig
     from vimex_jax.grasp import GraspConfig
-    from vimex_jax.proposals import DepthProposerConfig
+    from vimex_jax.task import TaskCapacity
 
     if max_parts is None:
         max_parts = max((len(benchmark_parts(n)) for n in config.instances), default=1)
-    kw = dict(image_size=config.image_size, max_proposals=config.max_proposals, max_objects=num_objects,
-              proposer=DepthProposerConfig(max_proposals=config.max_proposals, **SIM_PROPOSER_SETTINGS),
-              max_positives=positives_per_object(config), max_user_negatives=1, max_excluded=1, max_parts=max_parts,
-              max_memory=max_memory, metadata_dim=MEMORY_METADATA_DIM, max_k=max(config.k, 4),
-              voxels=VoxelConfig(shape=config.voxels),
-              grasp=GraspConfig(num_particles=config.particles, top_k=min(16, config.particles)),
-              shape_completion=RegisterConfig(scale_range=DEMO_SCALE_RANGE))
+    base = EngineConfig.sim_benchmark()
+    capacity = TaskCapacity(objects=num_objects, positives=positives_per_object(config), negatives=1, excluded=1,
+                            parts=max_parts, memory=max_memory, metadata_dim=MEMORY_METADATA_DIM,
+                            shape=base.capacity.shape)
+    kw = dict(image_size=config.image_size, max_proposals=config.max_proposals, capacity=capacity,
+              recognition=dataclasses.replace(base.recognition, max_k=max(config.k, 4)),
+              fields=dataclasses.replace(base.fields, voxels=VoxelConfig(shape=config.voxels)),
+              grasp=GraspConfig(num_particles=config.particles, top_k=min(16, config.particles)))
     kw.update(overrides)
-    return EngineConfig.for_featurizer(featurizer, **kw)
+    return base.replace(**kw).with_grid_of(featurizer)
 
 
 # -- grading ---------------------------------------------------------------------------------------

@@ -386,9 +386,8 @@ def shape_model(mesh: Any, count: int = 8192, seed: int = 0):
     ``count`` points spread over the mesh by area with their faces' outward normals, for
     registering the scan to a scene (``geometry.register``), completing the hidden side and
     finding the grasp's finger contacts on it (``grasp.contacts``). The contacts want them
-    dense: a pad's first touch on a 1 cm handle falls between samples 5 mm apart, and on the
-    grasp benchmark 8192 rather than 2048 samples lift the annotated instances' success from
-    71 % to 88 % (seed 0, key 0)."""
+    dense: a pad's first touch on a 1 cm handle falls between samples 5 mm apart
+    (``docs/presets.md`` has the measurement behind the default count)."""
     legacy = _legacy_mesh(mesh)
     s = sample_surface(legacy, count, seed)
     area = float(legacy.get_surface_area())

@@ -54,12 +54,32 @@ def add_featurizer_options(p: argparse.ArgumentParser, default: str | None = "cl
         p.add_argument("--image-size", type=int, default=224, help="crop side in pixels (default: %(default)s)")
 
 
+class _Deprecated(argparse.Action):
+    """An old spelling of an option: stores into the new option's ``dest`` and says so on stderr."""
+
+    def __init__(self, option_strings, dest, new: str, **kwargs):
+        self.new = new
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"vimex: {option_string} is deprecated; use {self.new}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
+def add_deprecated_alias(p: argparse.ArgumentParser, old: str, new: str, dest: str) -> None:
+    """Accept ``old`` as a deprecated spelling of ``new`` (same ``dest``), hidden from --help."""
+    p.add_argument(old, dest=dest, action=_Deprecated, new=new, metavar="NAME", help=argparse.SUPPRESS)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vimex",
         description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="compile everything anew instead of reusing the on-disk XLA cache "
+                             "(also: VIMEX_COMPILE_CACHE=off; default folder ~/.cache/vimex_jax/xla)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMANDS:
         modname = f"{__name__}.{name}_cmd"
@@ -77,6 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0 if args.command is None else 2
+    if not args.no_compile_cache:
+        from vimex_jax import compile_cache
+
+        compile_cache.enable()
     try:
         return int(args.func(args) or 0)
     except VimexError as err:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 
+from vimex_jax.cli import add_deprecated_alias
+
 HELP = "run the paper's evaluation protocols: COCO recognition, PartImageNet part localization"
 
 COCO_EPILOG = """\
@@ -20,7 +22,7 @@ OUT/accuracy_vs_n.png.
 examples:
   vimex eval coco --annotations instances_train2017.json --images train2017/ --out eval_coco
   vimex eval coco --annotations ann.json --images imgs/ --limit 2000 --draws 20 --n 1,5,10 --out quick
-  vimex eval coco --annotations ann.json --images imgs/ --backbone dinov2_vitb14 --weights ~/w/vitb14 \\
+  vimex eval coco --annotations ann.json --images imgs/ --featurizer dinov2_vitb14 --weights ~/w/vitb14 \\
       --store coco_b14.store --cross-validate --out eval_cv
 """
 
@@ -50,11 +52,9 @@ def _ints(text: str) -> tuple[int, ...]:
 
 
 def _featurizer_args(p) -> None:
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--featurizer", default=None, metavar="NAME",
+    p.add_argument("--featurizer", default=None, metavar="NAME",
                    help="featurizer name: 'classical' (weight-free, the default) or a DINOv2 variant")
-    g.add_argument("--backbone", default=None, metavar="VARIANT",
-                   help="DINOv2 variant, e.g. dinov2_vitb14 (same as --featurizer VARIANT)")
+    add_deprecated_alias(p, "--backbone", "--featurizer", dest="featurizer")
     p.add_argument("--weights", metavar="DIR", help="converted DINOv2 weights dir or raw .pth (default: the cache)")
     p.add_argument("--image-size", type=int, default=224, help="crop side in pixels (default: %(default)s)")
     p.add_argument("--batch", type=int, default=8, help="images per featurizer call (default: %(default)s)")
@@ -104,7 +104,7 @@ def register(subparsers) -> None:
 
 
 def _name(args) -> str:
-    return args.backbone or args.featurizer or "classical"
+    return args.featurizer or "classical"
 
 
 def _make(args, stride: int):

@@ -1,4 +1,4 @@
-"""``vimex infer``: run a saved task on one real RGB-D frame and write pictures and grasp files."""
+"""``vimex infer``: run a saved task on RGB-D frames and write pictures and grasp files per frame."""
 
 from __future__ import annotations
 
@@ -6,10 +6,16 @@ import argparse
 import sys
 from pathlib import Path
 
+from vimex_jax.cli import add_deprecated_alias
+
 HELP = "find a task's objects in an RGB-D image and write part fields and 6-DoF grasps"
 
 DESCRIPTION = """\
-Run a task description (from `vimex describe` or `vimex demo`) on one RGB-D frame.
+Run a task description (from `vimex describe` or `vimex demo`) on RGB-D frames: one frame, a
+list of frames (--rgb a.png b.png --depth a_d.png b_d.png) or folders of frames (--rgb DIR
+--depth DIR, paired in sorted file-name order). The engine compiles once for all frames of one
+size (and not again in a later process: compiled programs are cached on disk, see `vimex
+--help`), and each frame's time is printed.
 
 Inputs: --rgb an 8-bit colour image; --depth a 16-bit PNG (units of --depth-scale metres,
 default millimetres), a float TIFF or a .npy in metres (0 or NaN = missing); --intrinsics a
@@ -18,7 +24,7 @@ JSON file: {"fx", "fy", "cx", "cy", "width", "height"}, a ROS CameraInfo ({"K" o
 must be the image's. --masks (optional; default: the built-in depth proposer) is a folder of
 mask images (one object each, non-zero = object) or a JSON file: a list of SAM-style
 {"segmentation": ...} entries (a COCO RLE {"size", "counts"}, polygons, or an H x W 0/1 array)
-or {"annotations": [...]}.
+or {"annotations": [...]}; masks are for a single frame.
 
 Writes into --out (STEM = the --rgb file name's stem): STEM_detections.png (outlines, labels,
 nearest exemplars when --exemplars is given), STEM_<det>_<object>_<part>_field.png (part
@@ -34,13 +40,14 @@ own axes, for an instance of other proportions than the scanned one; --no-shape-
 keeps the one-view fields.
 
 The featurizer is the one the task was built with (DINOv2 tasks need --weights, or converted
-weights in the cache); --backbone picks another one explicitly and is refused when the task
+weights in the cache); --featurizer picks another one explicitly and is refused when the task
 was built with a different featurizer.
 
 examples:
   vimex infer --task cup.task --rgb frame.png --depth frame_depth.png --intrinsics cam.json --out out/
   vimex infer --task vimex_demo/task --rgb s.png --depth s_depth.png --intrinsics cam.json --out out/ --masks sam.json
-  vimex infer --task cup.task --backbone dinov2_vitb14 --weights ~/w/vitb14 --rgb f.png --depth f.png \\
+  vimex infer --task cup.task --rgb frames/rgb/ --depth frames/depth/ --intrinsics cam.json --out out/
+  vimex infer --task cup.task --featurizer dinov2_vitb14 --weights ~/w/vitb14 --rgb f.png --depth f.png \\
               --intrinsics cam.json --depth-scale 0.00025 --out out/
 """
 
@@ -49,12 +56,15 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("infer", help=HELP, description=DESCRIPTION,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, metavar="TASK", help="task description directory")
-    p.add_argument("--rgb", required=True, metavar="IMAGE", help="colour image (.png, .jpg, ...)")
-    p.add_argument("--depth", required=True, metavar="DEPTH", help="depth image (16-bit PNG, float TIFF, or .npy metres)")
+    p.add_argument("--rgb", required=True, nargs="+", metavar="IMAGE",
+                   help="colour images (.png, .jpg, ...) or one folder of them")
+    p.add_argument("--depth", required=True, nargs="+", metavar="DEPTH",
+                   help="depth images (16-bit PNG, float TIFF, or .npy metres), one per --rgb, or one folder")
     p.add_argument("--intrinsics", required=True, metavar="JSON", help="camera intrinsics JSON (see above)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--masks", metavar="DIR_or_JSON", help="object masks instead of the built-in depth proposer")
-    p.add_argument("--backbone", metavar="NAME", help="featurizer: 'classical' or a DINOv2 variant (default: the task's)")
+    p.add_argument("--featurizer", metavar="NAME", help="'classical' or a DINOv2 variant (default: the task's)")
+    add_deprecated_alias(p, "--backbone", "--featurizer", dest="featurizer")
     p.add_argument("--weights", metavar="DIR", help="DINOv2 weights (from `vimex weights convert`, or a .pth)")
     p.add_argument("--depth-scale", type=float, default=None, metavar="M",
                    help="metres per depth unit for integer depth images (default 0.001, millimetres)")
@@ -73,26 +83,31 @@ def register(subparsers) -> None:
 
 def capacity_config(task, featurizer, image_size, **overrides):
     """An :class:`~vimex_jax.engine.EngineConfig` just large enough for ``task`` (every padded
-    task size the task's largest count, at least 1)."""
+    task size the task's largest count, at least 1; the recognition budget's ``max_k`` the
+    largest K)."""
+    import dataclasses
+
     from vimex_jax.engine import EngineConfig
+    from vimex_jax.task import TaskCapacity
 
     objs = list(task.objects.values())
     mems = [o.memory for o in objs if o.memory is not None]
-    scans = [o.shape for o in objs if o.shape is not None]
-    kw = dict(
-        image_size=tuple(image_size),
-        max_objects=max(len(objs), 1),
-        max_positives=max([len(o.image_names) for o in objs] + [1]),
-        max_user_negatives=max([len(o.negative_names) for o in objs] + [1]),
-        max_excluded=max([len(o.excluded) for o in objs] + [1]),
-        max_parts=max([len(o.parts) for o in objs] + [1]),
-        max_memory=max([len(m.valid) for m in mems] + [1]),
+    scans = [o.scan for o in objs if o.scan is not None]
+    capacity = TaskCapacity(
+        objects=max(len(objs), 1),
+        positives=max([len(o.image_names) for o in objs] + [1]),
+        negatives=max([len(o.negative_names) for o in objs] + [1]),
+        excluded=max([len(o.excluded) for o in objs] + [1]),
+        parts=max([len(o.parts) for o in objs] + [1]),
+        memory=max([len(m.valid) for m in mems] + [1]),
         metadata_dim=max([int(m.metadata.shape[1]) for m in mems] + [1]),
-        max_k=max([o.k for o in objs] + [1]),
-        max_shape=max([len(s.valid) for s in scans] + [1]),
+        shape=max([len(s.valid) for s in scans] + [1]),
     )
+    base = EngineConfig()
+    kw = dict(image_size=tuple(image_size), capacity=capacity,
+              recognition=dataclasses.replace(base.recognition, max_k=max([o.k for o in objs] + [1])))
     kw.update(overrides)
-    return EngineConfig.for_featurizer(featurizer, **kw)
+    return base.replace(**kw).with_grid_of(featurizer)
 
 
 def read_masks(source: str, shape: tuple[int, int]) -> list:
@@ -151,24 +166,72 @@ def _featurizer(args, task):
     from vimex_jax.features.registry import make_featurizer
 
     ident = task.featurizer
-    name = args.backbone or ident.get("name", "classical")
+    name = args.featurizer or ident.get("name", "classical")
     return make_featurizer(name, weights=args.weights, stride=int(ident.get("stride", 14)),
                            image_size=int(ident.get("image_size", 224)))
 
 
-def run(args) -> int:
+DEPTH_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
+
+
+def frames(rgb: list[str], depth: list[str]) -> list[tuple[Path, Path]]:
+    """(rgb, depth) file pairs: files given one by one, or one folder each (sorted by name)."""
+    from vimex_jax import io
+    from vimex_jax.errors import InputError
+
+    def files(given: list[str], flag: str, suffixes) -> list[Path]:
+        if len(given) == 1 and Path(given[0]).is_dir():
+            d = Path(given[0])
+            found = sorted(f for f in d.iterdir()
+                           if f.is_file() and not f.name.startswith(".") and f.suffix.lower() in suffixes)
+            if not found:
+                raise InputError(f"{flag} {d}: no files ({', '.join(suffixes)}) in this folder")
+            return found
+        for g in given:
+            if Path(g).is_dir():
+                raise InputError(f"{flag} {g}: is a folder; give one folder alone, or files")
+        return [Path(g) for g in given]
+
+    rgbs = files(rgb, "--rgb", io.IMAGE_SUFFIXES)
+    depths = files(depth, "--depth", DEPTH_SUFFIXES)
+    if len(rgbs) != len(depths):
+        raise InputError(f"--rgb gives {len(rgbs)} frame(s) but --depth gives {len(depths)}; they pair one to one")
+    stems = [r.stem for r in rgbs]
+    if len(set(stems)) != len(stems):
+        raise InputError("--rgb: two frames share a file name stem; their outputs would overwrite each other")
+    return list(zip(rgbs, depths))
+
+
+def _read_frame(args, rgb_path: Path, depth_path: Path, intr):
     import numpy as np
 
     from vimex_jax import io
     from vimex_jax.errors import InputError
+
+    rgb = io.read_rgb(rgb_path)
+    depth = io.read_depth(depth_path, args.depth_scale)
+    if depth.shape != rgb.shape[:2]:
+        raise InputError(f"--depth {depth_path}: is {depth.shape[1]}x{depth.shape[0]} (W x H) but --rgb {rgb_path} "
+                         f"is {rgb.shape[1]}x{rgb.shape[0]}")
+    if not np.isfinite(depth).any():
+        raise InputError(f"--depth {depth_path}: has no valid pixel (all zero or missing)")
+    if (intr.width, intr.height) != (rgb.shape[1], rgb.shape[0]):
+        raise InputError(f"--intrinsics {args.intrinsics}: are for {intr.width}x{intr.height} images but --rgb "
+                         f"{rgb_path} is {rgb.shape[1]}x{rgb.shape[0]}")
+    return rgb, depth
+
+
+def run(args) -> int:
+    import time
+
+    from vimex_jax.errors import InputError
     from vimex_jax.geometry import camera
+    from vimex_jax.geometry.register import RegisterConfig
     from vimex_jax.grasp import GraspConfig
     from vimex_jax.task import TaskDescription
 
     if args.particles < 2 or args.max_proposals < 1 or args.top < 1:
         raise InputError("--particles must be >= 2, --max-proposals and --top >= 1")
-    from vimex_jax.geometry.register import RegisterConfig
-
     try:
         register_config = RegisterConfig(scale_range=args.scale_range)
     except InputError as err:
@@ -178,44 +241,53 @@ def run(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a directory")
-    rgb = io.read_rgb(args.rgb)
-    depth = io.read_depth(args.depth, args.depth_scale)
-    if depth.shape != rgb.shape[:2]:
-        raise InputError(f"--depth {args.depth}: is {depth.shape[1]}x{depth.shape[0]} (W x H) but --rgb {args.rgb} "
-                         f"is {rgb.shape[1]}x{rgb.shape[0]}")
-    if not np.isfinite(depth).any():
-        raise InputError(f"--depth {args.depth}: has no valid pixel (all zero or missing)")
+    pairs = frames(args.rgb, args.depth)
+    if args.masks and len(pairs) > 1:
+        raise InputError(f"--masks is for a single frame, but {len(pairs)} frames were given")
     intr = camera.intrinsics_from(args.intrinsics)
-    if (intr.width, intr.height) != (rgb.shape[1], rgb.shape[0]):
-        raise InputError(f"--intrinsics {args.intrinsics}: are for {intr.width}x{intr.height} images but --rgb "
-                         f"{args.rgb} is {rgb.shape[1]}x{rgb.shape[0]}")
+    rgb, depth = _read_frame(args, *pairs[0], intr)  # checked before the task is loaded
     masks = read_masks(args.masks, rgb.shape[:2]) if args.masks else None
     task = TaskDescription.load(args.task)
     if not task.objects:
         raise InputError(f"--task {args.task}: describes no object")
     featurizer = _featurizer(args, task)
 
-    from vimex_jax import demo
-    from vimex_jax.engine import Engine
+    from vimex_jax.engine import Engine, ShapeCompletion
 
-    scanned = any(o.shape is not None for o in task.objects.values())
+    scanned = any(o.scan is not None for o in task.objects.values())
     completion = register_config if scanned and not args.no_shape_completion else None
     config = capacity_config(task, featurizer, rgb.shape[:2], max_proposals=args.max_proposals,
                              grasp=GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)),
-                             shape_completion=completion)
+                             shape=None if completion is None else ShapeCompletion(register=completion))
     engine = Engine(task, featurizer, config)
-    print(f"running the engine on {args.rgb} (compiles once per image size)", file=sys.stderr)
-    result = engine.infer(rgb, depth, intr, masks=masks, key=args.seed)
     thumbs = _thumbnails(task, args.exemplars) if args.exemplars else None
-    stem = Path(args.rgb).stem
-    paths = demo.write_outputs(out, stem, rgb, depth, intr, result, thumbs, top=args.top, ply=not args.no_ply)
+    print(f"running the engine on {len(pairs)} frame(s) (compiles once per image size)", file=sys.stderr)
+    for i, (rgb_path, depth_path) in enumerate(pairs):
+        if i:
+            rgb, depth = _read_frame(args, rgb_path, depth_path, intr)
+        t0 = time.perf_counter()
+        result = engine.infer(rgb, depth, intr, masks=masks, key=args.seed)
+        seconds = time.perf_counter() - t0
+        print(f"frame {i + 1}/{len(pairs)} {rgb_path.name}: {len(result)} detection(s) in {seconds:.2f} s"
+              + (" (including compilation)" if i == 0 else ""))
+        _report(args, task, engine, completion, out, rgb_path, rgb, depth, intr, result, thumbs)
+    return 0
+
+
+def _report(args, task, engine, completion, out, rgb_path, rgb, depth, intr, result, thumbs) -> None:
+    """Print one frame's detections and best grasps, and write its files."""
+    import numpy as np
+
+    from vimex_jax import demo
+
+    paths = demo.write_outputs(out, rgb_path.stem, rgb, depth, intr, result, thumbs, top=args.top, ply=not args.no_ply)
     if not result:
-        print(f"no object of the task found in {args.rgb}")
+        print(f"no object of the task found in {rgb_path}")
     for i, det in enumerate(result):
         near = ", ".join(f"{n.kind} {n.id} ({n.distance:+.3f})" for n in det.neighbours[:3])
         print(f"detection {i}: {det.object}, {det.rank} of K={det.k} negatives nearer than the nearest positive"
               f"{'' if det.exact else ' (inexact: grow the working set)'}; nearest: {near or 'none'}"
-              + ("" if completion is None or task.objects[det.object].shape is None else
+              + ("" if completion is None or task.objects[det.object].scan is None else
                  f"; scan {'fitted' if det.shape.ok else 'not fitted'}"
                  + (f" (stretched {np.round(det.shape.scale, 2).tolist()})" if det.shape.ok and completion.scale_range else "")
                  + ("; taken from a nearer object, whose scan fitted worse" if det.shape_chosen else "")))
@@ -228,7 +300,6 @@ def run(args) -> int:
             else:
                 print(f"  {part}: no feasible grasp")
     print(f"wrote {', '.join(sorted(p.name for p in paths.values()))} to {out}")
-    return 0
 
 
 def _thumbnails(task, directory: str) -> dict:

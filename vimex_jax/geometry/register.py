@@ -83,11 +83,10 @@ class RegisterConfig:
     inlier_distance:  a scene point within this of the model counts as explained.
     free_space_tolerance: a model point this far in front of the observed depth contradicts it.
     min_inliers, max_violation: the fit is accepted when both hold. A stretched scan of one
-                      instance fitted to another sticks out where the other is smaller (the
-                      red drill's barrel is 2 cm longer than the blue one's): on the grasp
-                      benchmark (key 0) the fits refused at 3 % violation all lay within 2.5°
-                      and 8 mm of the truth, four of five at 4-9 %, so 10 % is allowed; a scan
-                      of another object or a wrong orientation sticks out far more.
+                      instance fitted to another sticks out where the other is smaller (a
+                      longer barrel, a wider rim), so some violation is allowed; a scan of
+                      another object or a wrong orientation sticks out far more
+                      (``docs/presets.md`` says how the default was chosen).
     violation_weight: score = (1 - inliers) + violation_weight · violation.
     inside_points:    completing a field (:func:`inside_model` over its voxels) uses an even
                       subsample of about this many of the model's points (:func:`subsample`);

@@ -125,6 +125,22 @@ def pair_lower_bound(
     return transport_lower_bound(cost_matrix(z1, z2), w1, w2, margin, iterations, epsilon)
 
 
+def could_beat(bound, threshold, slack):
+    """The pruning rule of both searches, on the host (:mod:`~vimex_jax.recognition.topk`) and
+    on the device (:mod:`~vimex_jax.recognition.device`): a candidate whose lower bound on
+    ``d`` is ``bound`` may come out at or below ``threshold`` once solved (``slack`` covers the
+    solver's marginal error). NumPy or JAX arrays."""
+    return bound - slack <= threshold
+
+
+def search_bound(qz: Float[Array, "N1 D"], z: Float[Array, "N2 D"], slack: float) -> Float[Array, ""]:
+    """The bound both searches prune with, for uniform weights: ``B`` with ``B - slack`` below
+    ``d_ot`` of every plan within ``slack`` marginal error (:func:`pair_lower_bound` + slack)."""
+    ones1 = jnp.ones(qz.shape[0], jnp.float32)
+    ones2 = jnp.ones(z.shape[0], jnp.float32)
+    return pair_lower_bound(qz, ones1, z, ones2, slack) + slack
+
+
 @functools.partial(jax.jit, static_argnames=("iterations", "epsilon"))
 def bound_one_to_many(
     z1: Float[Array, "N1 D"],

@@ -37,7 +37,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from vimex_jax.errors import InputError, MismatchError
-from vimex_jax.recognition.bounds import bound_one_to_many
+from vimex_jax.recognition.bounds import bound_one_to_many, could_beat
 from vimex_jax.recognition.distance import SinkhornConfig, transport_one_to_many
 from vimex_jax.recognition.global_search import (  # noqa: F401  (re-exported)
     appearance_scores,
@@ -300,10 +300,11 @@ def _run(pool, s, excluded, allowed, top: _TopK, solver: ChunkSolver, config: Se
         for b in range(0, len(sel), config.block):
             keys = sel[b : b + config.block]
             sk = s[keys].astype(np.float64)
-            if -sk[0] - slack > threshold() or (stop and stop()):
+            if not could_beat(-sk[0], threshold(), slack) or (stop and stop()):
                 finished = True
                 break
-            keys, sk = keys[-sk - slack <= threshold()], sk[-sk - slack <= threshold()]
+            keep = could_beat(-sk, threshold(), slack)
+            keys, sk = keys[keep], sk[keep]
             z, w = pool.spatial(keys)
             bound = sk * solver.bounds(z, w)
             tight = np.full(len(keys), config.bound_iterations == 0)
@@ -313,7 +314,7 @@ def _run(pool, s, excluded, allowed, top: _TopK, solver: ChunkSolver, config: Se
                 order = c + np.lexsort((keys[c:], bound[c:]))
                 for x in (keys, sk, bound, z, w, tight):
                     x[c:] = x[order]
-                live = int(np.searchsorted(bound[c:] - slack, threshold(), side="right"))
+                live = int(np.count_nonzero(could_beat(bound[c:], threshold(), slack)))  # a sorted prefix
                 if live == 0:
                     break
                 head = c + np.flatnonzero(~tight[c : c + min(live, config.chunk)])
