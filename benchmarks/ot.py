@@ -3,7 +3,9 @@
 One query set against ``--pairs`` candidate sets of the same size (256 = 16x16 and 961 = 31x31
 patches), unit descriptors of size ``--dim``: ``random`` (near-zero cosines, easy) and
 ``clustered`` (8 tight centres, within-cluster cosine ~0.9, Dirichlet proportions, half of the
-centres not shared by query and candidate: hard). For every case it reports
+centres not shared by query and candidate) and ``balanced`` (the same with near-equal cluster
+proportions, so the few rows of surplus per cluster must spread over unshared clusters: the
+hard case, up to ~10x the iterations of the others). For every case it reports
 
 - ``fewest``: per pair, the first iteration whose plan meets ``--tol`` (L1 marginal error, rows
   + columns); found by solving once with the tolerance tested after every iteration (a solve
@@ -12,7 +14,8 @@ centres not shared by query and candidate: hard). For every case it reports
   largest ratio ran / fewest over the pairs;
 - time per pair: ours with early stopping; ours with a fixed count equal to each pair's
   ``fewest`` (the oracle the goal is measured against: ours / oracle <= 1.2); ours with the old
-  fixed 300 iterations; POT's ``ot.sinkhorn`` (``--pot-methods``, float64 numpy) with
+  fixed 300 iterations, and the same with the tolerance tested but never met (the price of the
+  tests); POT's ``ot.sinkhorn`` (``--pot-methods``, float64 numpy) with
   ``stopThr`` = ``--tol`` and a generous ``numItermax``, with the iterations it ran and the
   L1 marginal error it reached (POT tests the L2 norm of the column error every 10
   iterations, a looser test than ours at the same number);
@@ -23,8 +26,10 @@ alternating runs (benchmarks/_common.py). Prints Markdown tables and writes
 benchmarks/results/ot.json.
 
     python benchmarks/ot.py                                  # 256 and 961, D=768, 4 pairs
+    python benchmarks/ot.py --kinds balanced --dim 64        # the hard sets
     python benchmarks/ot.py --dim 128 --pairs 2 --sizes 256  # quick
     python benchmarks/ot.py --pot-methods sinkhorn,sinkhorn_log
+    python benchmarks/ot.py --pot-methods "" --kinds random --sizes 961   # ours only
 """
 
 from __future__ import annotations
@@ -61,7 +66,10 @@ def make_sets(rng, kind, n, dim, pairs):
     centres = unit(rng.normal(size=(8, dim)))
 
     def one(sub):
-        lab = rng.choice(len(sub), n, p=rng.dirichlet(np.ones(len(sub))))
+        if kind == "balanced":  # near-equal proportions: small surpluses travel far, slowly
+            lab = rng.integers(0, len(sub), n)
+        else:
+            lab = rng.choice(len(sub), n, p=rng.dirichlet(np.ones(len(sub))))
         return unit(sub[lab] + 0.3 * rng.normal(size=(n, dim)) / np.sqrt(dim))
 
     z2s = np.stack([one(centres[rng.choice(8, 4, replace=False)]) for _ in range(pairs)])
@@ -124,7 +132,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="256,961", help="patches per set, comma-separated")
-    ap.add_argument("--kinds", default="random,clustered", help="random and/or clustered")
+    ap.add_argument("--kinds", default="random,clustered", help="random, clustered, balanced")
     ap.add_argument("--dim", type=int, default=768, help="descriptor size D")
     ap.add_argument("--pairs", type=int, default=4, help="candidate sets per case")
     ap.add_argument("--tol", type=float, default=dist.SinkhornConfig().tolerance,
@@ -150,9 +158,12 @@ def main(argv=None) -> int:
         diff = float(np.max(np.abs(np.asarray(early.cost, np.float64) - np.asarray(base.cost))))
         fns = {"ours, early stop": early_run,
                "ours, fixed at fewest (oracle)": oracle(z1, z2s, cfg, np.minimum(few, cfg.iterations)),
-               f"ours, fixed {args.fixed}": fixed_run}
+               f"ours, fixed {args.fixed}": fixed_run,
+               # Tests every check_every iterations but never stops: the price of the tests.
+               f"ours, fixed {args.fixed} with tests": ours(z1, z2s, dataclasses.replace(
+                   fixed, tolerance=1e-30))}
         pot_info = {}
-        for method in args.pot_methods.split(","):
+        for method in filter(None, args.pot_methods.split(",")):
             run, details = pot_solver(z1, z2s, cfg.epsilon, method, args.tol, args.pot_max_iter)
             info = details()
             pot_info[f"POT {method}"] = info
