@@ -1,13 +1,12 @@
-"""Kernel-mode Sinkhorn-Knopp for one small dense problem, with a fixed trip count.
+"""Kernel-mode Sinkhorn-Knopp for one small dense problem, stopping on its marginal error.
 
-Why it exists (DESIGN.md "One implementation of each algorithm"): ott-jax is the reference, but
-for the recognition workload (dense 256x256 to 961x961 cosine costs, a fixed number of
-iterations, vmapped over candidates) its solvers are the bottleneck. ``lse_mode=True`` spends two
-``exp`` passes over the N x M matrix per iteration, and ``lse_mode=False`` rebuilds
-``exp(-C/eps) ** (eps/eps)`` inside every matvec (``Geometry.apply_kernel``). Measured on the
-2-core CPU at 961x961, 200 iterations, ``lax.map`` over 16 pairs: ott lse 1.0 s/pair, ott kernel
-0.59 s/pair, this function 0.065 s/pair (benchmarks/ot.py has the end-to-end numbers).
-tests/test_kernels_sinkhorn.py holds it equal to ott-jax iterate by iterate and at convergence.
+Why a second Sinkhorn beside ott-jax's (the reference): for the recognition workload (dense
+256x256 to 961x961 cosine costs, vmapped over candidates) ott's solvers are the bottleneck.
+``lse_mode=True`` spends two ``exp`` passes over the N x M matrix per iteration, and
+``lse_mode=False`` rebuilds ``exp(-C/eps) ** (eps/eps)`` inside every matvec
+(``Geometry.apply_kernel``); this function builds the kernel once per stabilisation
+(``benchmarks/ot.md`` has the measurements). tests/test_kernels_sinkhorn.py holds it equal to
+ott-jax iterate by iterate and at convergence.
 
 Stabilisation: the kernel is built around the c-transform potentials ``f0_i = min_j C_ij`` and
 ``g0_j = min_i (C_ij - f0_i)`` (minima over positive weights only):

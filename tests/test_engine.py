@@ -424,7 +424,7 @@ def test_config_checks():
     with pytest.raises(InputError, match="label_stretch"):
         E.ShapeCompletion(label_stretch=-0.1)
     with pytest.raises(InputError, match="capacity.parts"):
-        E.EngineConfig(capacity=TaskCapacity(parts=None))
+        E.EngineConfig(capacity=dataclasses.replace(E.EngineConfig().capacity, parts=None))
 
 
 @pytest.mark.slow

@@ -1,4 +1,4 @@
-"""Nearest-neighbour distance between two images (paper section 3; DESIGN.md "Distance").
+"""Nearest-neighbour distance between two images (paper section 3; docs/design.md, "Distance").
 
 - appearance ``d_ac = -max(0, g1·g2)``,
 - transport ``d_ot = <P, C>`` with ``C_ij = -z1_i·z2_j`` and ``P`` the entropic Sinkhorn coupling
@@ -222,7 +222,7 @@ def transport_bound(
     w1: Float[Array, " N1"] | None = None,
     w2: Float[Array, " N2"] | None = None,
 ) -> Float[Array, ""]:
-    """Lower bound on <P, C> over all couplings P of (w1, w2), no Sinkhorn (DESIGN.md).
+    """Lower bound on <P, C> over all couplings P of (w1, w2), no Sinkhorn (docs/design.md, "Lower bounds and the exact search").
 
     Row i carries mass a_i, so <P,C> >= Σ_i a_i min_j C_ij (minimum over j with b_j > 0);
     likewise over columns; the larger of the two is returned. With uniform weights this is
