@@ -95,7 +95,7 @@ def test_run_affordance_matches_a_hand_normalised_reference(slab):
 def test_grasp_routine_is_an_affordance_instance(slab):
     """infer_grasps with only visible particles equals run_affordance on VISIBLE_GRASP."""
     field = slab._replace(metadata=jnp.where(slab.state[..., None] == voxels.SURFACE, 0.02, 0.0))
-    cfg = GraspConfig(num_particles=64, visible_fraction=1.0, top_k=4, refine_rounds=0)
+    cfg = GraspConfig(num_particles=64, visible_fraction=1.0, top_k=4)
     scene = SceneCollision(jnp.zeros((8, 3)), jnp.zeros(8, bool))
     key = jax.random.key(2)
     mixed = infer_grasps(field, scene.points, scene.valid, 0, key, cfg)

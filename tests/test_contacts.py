@@ -1,16 +1,14 @@
 """Finger contacts on a registered scan (grasp.contacts): the pad model and its log-weight term."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import open3d as o3d
 import pytest
 
-from vimex_jax.errors import InputError
+from vimex_jax.configs import replace_path
 from vimex_jax.geometry import se3
-from vimex_jax.grasp import GraspConfig, GripperConfig
+from vimex_jax.grasp import GraspConfig, GripperConfig, ScanContactConfig
 from vimex_jax.grasp.contacts import pad_contacts, posed_surface, scan_contact_term
 from vimex_jax.memory import shape_model
 from vimex_jax.sim import GraspEvaluator, make_object, make_scene
@@ -53,7 +51,7 @@ def test_pads_meet_the_slab_faces_at_the_closing_angle(slab):
 
 # The cone and the pad as they are, and no charge for the scan inside the gripper: the slab's
 # grasps sit their palm 5 mm into it, which the cone tests do not care about.
-BARE = GraspConfig(scan_cone_margin=0.0, scan_pad_margin=0.0, scan_shift=0.0, scan_collision_weight=0.0)
+BARE = GraspConfig(scan=ScanContactConfig(cone_margin=0.0, pad_margin=0.0, collision_weight=0.0))
 
 
 def test_scan_term_is_zero_inside_the_cone_and_grows_outside(slab):
@@ -64,11 +62,11 @@ def test_scan_term_is_zero_inside_the_cone_and_grows_outside(slab):
     # atan(0.4) = 21.8°: 0° and 15° are inside the cone, 35° and 50° outside, 50° worse.
     np.testing.assert_allclose(term[:2], 0.0, atol=1e-6)
     limit = 1 / np.sqrt(1 + 0.4**2)
-    w = config.scan_contact_weight
+    w = config.scan.contact_weight
     np.testing.assert_allclose(term[2], -w * 2 * (limit - np.cos(np.radians(35))) / config.align_temperature, rtol=0.15)
     assert term[3] < term[2] < 0
     # The weight scales it; an empty surface (a refused registration) weighs nothing.
-    half = np.asarray(scan_contact_term(slab, poses, widths, dataclasses.replace(BARE, scan_contact_weight=0.5)))
+    half = np.asarray(scan_contact_term(slab, poses, widths, replace_path(BARE, "scan.contact_weight", 0.5)))
     np.testing.assert_allclose(half, 0.5 / w * term, rtol=1e-5)
     empty = slab._replace(valid=jnp.zeros_like(slab.valid))
     np.testing.assert_array_equal(np.asarray(scan_contact_term(empty, poses, widths, config)), 0.0)
@@ -81,16 +79,16 @@ def test_the_cone_margin_and_the_pad_margin_make_the_scan_term_stricter(slab):
     widths = jnp.full((1,), 0.07, jnp.float32)
     turned = jnp.asarray(_about_z(20)[None])
     np.testing.assert_allclose(np.asarray(scan_contact_term(slab, turned, widths, BARE)), 0.0, atol=1e-6)
-    kept = np.asarray(scan_contact_term(slab, turned, widths, dataclasses.replace(BARE, scan_cone_margin=np.radians(2.0))))
-    expected = -BARE.scan_contact_weight * 2 * (np.cos(np.arctan(0.4) - np.radians(2.0)) - np.cos(np.radians(20))) / BARE.align_temperature
+    kept = np.asarray(scan_contact_term(slab, turned, widths, replace_path(BARE, "scan.cone_margin", np.radians(2.0))))
+    expected = -BARE.scan.contact_weight * 2 * (np.cos(np.arctan(0.4) - np.radians(2.0)) - np.cos(np.radians(20))) / BARE.align_temperature
     np.testing.assert_allclose(kept, expected, rtol=0.3)
     assert kept[0] < 0
     # The slab's edge at y = -0.04 sits 1 mm beyond the pad's edge at y = -0.01.
     beside = jnp.asarray(_about_z(0, (0.0, 0.051, 0.0))[None])
     bare = np.asarray(scan_contact_term(slab, beside, widths, BARE))
-    wide = np.asarray(scan_contact_term(slab, beside, widths, dataclasses.replace(BARE, scan_pad_margin=0.0015)))
+    wide = np.asarray(scan_contact_term(slab, beside, widths, replace_path(BARE, "scan.pad_margin", 0.0015)))
     limit = 1 / np.sqrt(1 + 0.4**2)
-    np.testing.assert_allclose(bare, -BARE.scan_contact_weight * 2 * (limit + 1) / BARE.align_temperature, rtol=1e-4)
+    np.testing.assert_allclose(bare, -BARE.scan.contact_weight * 2 * (limit + 1) / BARE.align_temperature, rtol=1e-4)
     assert wide[0] > bare[0] + 10
 
 
@@ -160,7 +158,7 @@ def test_a_pad_inside_a_concave_wall_touches_with_its_corners():
     pose[:3, :3] = np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]], np.float32).T
     pose[:3, 3] = (r_in + wall / 2, 0.0, 0.045)
     half = 0.5 * GRIPPER.finger_width
-    for depth, square in ((GraspConfig().scan_contact_depth, False), (0.002, True)):
+    for depth, square in ((GraspConfig().scan.contact_depth, False), (0.002, True)):
         found, cos = _contacts(surface, jnp.asarray(pose[None]), jnp.asarray([0.03]), GRIPPER, depth)
         angle = np.degrees(np.arccos(np.clip(np.asarray(cos[0]), -1, 1)))
         assert np.asarray(found[0]).all() and angle[1] < 3.0  # the outer pad meets the convex side squarely
@@ -189,7 +187,7 @@ def test_scan_contacts_agree_with_the_mesh_referee(name):
     widths = np.full(len(poses), 0.08)
     referee = GraspEvaluator(scene).evaluate(poses, widths, 0, make_object(name).part_names[0])
     found, cos = _contacts(surface, jnp.asarray(poses, jnp.float32), jnp.asarray(widths, jnp.float32), GRIPPER,
-                          GraspConfig().scan_contact_depth)
+                          GraspConfig().scan.contact_depth)
     limit = 1 / np.sqrt(1 + 0.4**2)
     ours = np.asarray(found).all(1) & (np.asarray(cos) >= limit).all(1)
     theirs = np.asarray(referee.antipodal)
@@ -200,9 +198,8 @@ def test_scan_contacts_agree_with_the_mesh_referee(name):
 
 def test_a_scan_through_the_gripper_is_charged():
     """A plate 4 cm thick and 3 cm tall between the fingers: a pad 1 mm into its face pierces
-    it, unless the inset forgives 1.5 mm; one 3 mm in pierces it, and so does the palm lowered
-    onto its edge; a pierced grasp's term is lower by exactly ``scan_collision_weight``, and 0
-    charges nothing."""
+    it, one 3 mm in too, and so does the palm lowered onto its edge; a pierced grasp's term is
+    lower by exactly ``scan.collision_weight``, and 0 charges nothing."""
     from vimex_jax.grasp.contacts import scan_contacts
 
     box = o3d.geometry.TriangleMesh.create_box(0.04, 0.08, 0.03).translate((-0.02, -0.04, -0.015))
@@ -213,17 +210,13 @@ def test_a_scan_through_the_gripper_is_charged():
     # 3 cm higher, its face 2 cm into the plate from below.
     poses = jnp.asarray(np.stack([_about_z(0)] * 3 + [_about_z(0, (0, 0, 0.03))]))
     widths = jnp.asarray([0.06, 0.038, 0.034, 0.06], jnp.float32)
-    charged = dataclasses.replace(BARE, scan_collision_weight=3.0, scan_collision_inset=0.0)
+    charged = replace_path(BARE, "scan.collision_weight", 3.0)
     hit = scan_contacts(plate, poses, widths, charged)
     np.testing.assert_array_equal(np.asarray(hit.pierced), [False, True, True, True])
-    forgiving = scan_contacts(plate, poses, widths, dataclasses.replace(charged, scan_collision_inset=0.0015))
-    np.testing.assert_array_equal(np.asarray(forgiving.pierced), [False, False, True, True])
-    free = scan_contacts(plate, poses, widths, dataclasses.replace(charged, scan_collision_weight=0.0))
+    free = scan_contacts(plate, poses, widths, replace_path(charged, "scan.collision_weight", 0.0))
     np.testing.assert_array_equal(np.asarray(free.pierced), np.asarray(hit.pierced))
     np.testing.assert_allclose(np.asarray(hit.term), np.asarray(free.term) - 3.0 * np.asarray(hit.pierced), atol=1e-5)
-    # A deeper inset lets the 3 mm pads through; a refused fit pierces nothing.
-    deep = scan_contacts(plate, poses, widths, dataclasses.replace(charged, scan_collision_inset=0.004))
-    np.testing.assert_array_equal(np.asarray(deep.pierced), [False, False, False, True])
+    # A refused fit pierces nothing.
     refused = plate._replace(valid=jnp.zeros_like(plate.valid))
     assert not np.asarray(scan_contacts(refused, poses, widths, charged).pierced).any()
 
@@ -283,7 +276,7 @@ def test_the_scan_part_term_reads_the_part_under_each_pad(slab):
     widths = jnp.asarray([0.07, 0.07, 0.1], jnp.float32)
     contacts = scan_contacts(labelled, poses, widths, BARE)
     assert np.asarray(contacts.found).all()
-    w = BARE.contact_part_weight
+    w = BARE.scan.part_weight
     on0 = np.asarray(scan_part_term(labelled, contacts, jnp.int32(0), BARE))
     on1 = np.asarray(scan_part_term(labelled, contacts, jnp.int32(1), BARE))
     np.testing.assert_allclose(on0[:2], [0.0, -w], atol=1e-5)
@@ -292,7 +285,7 @@ def test_the_scan_part_term_reads_the_part_under_each_pad(slab):
     np.testing.assert_allclose([on0[2], on1[2]], [-w / 2, -w / 2], atol=1e-5)
     # The contacts' friction-cone term is scan_contact_term's.
     np.testing.assert_allclose(np.asarray(contacts.term), np.asarray(scan_contact_term(labelled, poses, widths, BARE)))
-    half = np.asarray(scan_part_term(labelled, contacts, jnp.int32(1), dataclasses.replace(BARE, contact_part_weight=w / 2)))
+    half = np.asarray(scan_part_term(labelled, contacts, jnp.int32(1), replace_path(BARE, "scan.part_weight", w / 2)))
     np.testing.assert_allclose(half, 0.5 * on1, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(scan_part_term(slab, contacts, jnp.int32(1), BARE)), 0.0)
     refused = labelled._replace(valid=jnp.zeros_like(slab.valid))
@@ -330,14 +323,12 @@ def test_unseen_scan_samples_take_the_parts_of_the_nearest_seen_sample():
     np.testing.assert_allclose(none, 1.0 / 3.0, rtol=1e-6)
 
 
-def test_a_pad_moved_across_its_width_turns_a_concave_contact_and_not_a_convex_one():
-    """A rim pinch on a cup's wall (the blue mug's: inner radius 27 mm, outer 33 mm, turned in
-    0.5° facets). The pad inside the cup touches the concave wall first with its corners; its
-    contact is the squarest sample within ``depth`` behind them, at the lateral offset where
-    the wall has receded by ``depth``: 18.7° off square for the 2 cm pad, and 26.5° once the
-    pad is moved 3 mm across its width (its far corner 13 mm off the middle). The pad outside
-    lies flat on the convex wall wherever it is moved. Judged with the move (``scan_shift``),
-    the pinch weighs clearly less."""
+def test_a_pad_in_a_concave_wall_touches_with_its_corners_and_on_a_convex_one_lies_flat():
+    """A rim pinch on a cup's wall (inner radius 27 mm, outer 33 mm, turned in 0.5° facets).
+    The pad inside the cup touches the concave wall first with its corners; its contact is the
+    squarest sample within ``depth`` behind them, at the lateral offset where the wall has
+    receded by ``depth``: 18.7° off square for the 2 cm pad. The pad outside lies flat on the
+    convex wall. The scan's term charges the inner pad's angle past a 15° cone."""
     cup = lathe([(0, 0), (0.033, 0), (0.033, 0.115), (0.027, 0.115), (0.027, 0.008), (0, 0.008)], segments=720)
     m = shape_model((cup.vertices, cup.triangles), 30000)
     surface = posed_surface(jnp.asarray(m.points), jnp.asarray(m.normals), jnp.asarray(m.valid), jnp.eye(4),
@@ -351,71 +342,15 @@ def test_a_pad_moved_across_its_width_turns_a_concave_contact_and_not_a_convex_o
         y = np.sqrt(r**2 - (np.sqrt(r**2 - corner**2) + depth) ** 2)
         return np.degrees(np.arcsin(y / r))
 
-    def angles(shift):
-        found, cos = pad_contacts(surface, pose, width, GRIPPER, depth, shift)
-        assert np.asarray(found).all()
-        return np.degrees(np.arccos(np.clip(np.asarray(cos), -1, 1)))
-
-    planned, moved = angles(0.0), angles(0.003)
+    found, cos = pad_contacts(surface, pose, width, GRIPPER, depth)
+    assert np.asarray(found).all()
+    planned = np.degrees(np.arccos(np.clip(np.asarray(cos), -1, 1)))
     np.testing.assert_allclose(planned[0], concave_angle(0.010), atol=1.5)
-    np.testing.assert_allclose(moved[0], concave_angle(0.013), atol=1.5)
-    assert planned[1] < 3.0 and moved[1] < 3.0
-    # The scan's term counts the moved pad's angle, past a 15° cone (μ = 0.27) both are outside.
-    config = dataclasses.replace(BARE, friction=0.27)
+    assert planned[1] < 3.0
+    # Past a 15° cone (μ = 0.27) the inner pad is outside, the outer one inside.
+    config = replace_path(BARE, "scan.friction", 0.27)
     limit = np.cos(np.arctan(0.27))
     term = float(scan_contact_term(surface, pose[None], width[None], config)[0])
-    judged = float(scan_contact_term(surface, pose[None], width[None], dataclasses.replace(config, scan_shift=0.003))[0])
-    w = config.scan_contact_weight
+    w = config.scan.contact_weight
     np.testing.assert_allclose(term, -w * (limit - np.cos(np.radians(planned[0]))) / config.align_temperature, rtol=1e-3)
-    np.testing.assert_allclose(judged, -w * (limit - np.cos(np.radians(moved[0]))) / config.align_temperature, rtol=1e-3)
-    assert judged < term - 1.0
-    # A static number: it fixes how many sweeps are compiled; a negative one is refused.
-    with pytest.raises(InputError, match="scan_shift"):
-        GraspConfig(scan_shift=-0.001)
-
-
-def test_cavity_widths_measure_a_cups_hollow_and_charge_the_pad_inside_it():
-    """On the blue mug's cup (inner radius 27 mm, wall 6 mm) the inner wall looks across the
-    54 mm hollow, the outer wall and the rim into the open. A rim pinch has its inner pad on the
-    inner wall: the term charges that finger as the field's cavity term charges a near contact
-    there (sin θ = finger width / 54 mm, 21.7°), and nothing for the pad outside; stretched by a
-    fit, the widths stretch along each normal. A width of the wrong shape is refused by name."""
-    from test_grasp import box_field, table_points
-
-    from vimex_jax.grasp import infer_grasps
-    from vimex_jax.grasp.contacts import cavity_widths, scan_cavity_term, scan_contacts
-
-    cup = lathe([(0, 0), (0.033, 0), (0.033, 0.115), (0.027, 0.115), (0.027, 0.008), (0, 0.008)], segments=180)
-    m = shape_model((cup.vertices, cup.triangles), 8192)
-    pts, nrm = np.asarray(m.points), np.asarray(m.normals)
-    widths = np.asarray(cavity_widths(jnp.asarray(pts), jnp.asarray(nrm), jnp.asarray(m.valid)))
-    radial = np.linalg.norm(pts[:, :2], axis=1)
-    inner = (np.abs(radial - 0.027) < 1e-3) & (pts[:, 2] > 0.02) & (pts[:, 2] < 0.1) & (np.abs(nrm[:, 2]) < 0.1)
-    outer = (np.abs(radial - 0.033) < 1e-3) & (np.abs(nrm[:, 2]) < 0.1)
-    assert inner.sum() > 500 and outer.sum() > 500
-    np.testing.assert_allclose(np.median(widths[inner]), 0.054, atol=0.0015)
-    assert np.mean(np.isfinite(widths[inner])) > 0.95 and not np.isfinite(widths[outer]).any()
-
-    surface = posed_surface(jnp.asarray(pts), jnp.asarray(nrm), jnp.asarray(m.valid), jnp.eye(4), jnp.bool_(True),
-                            cavity=jnp.asarray(widths))
-    rot = np.array([[-1.0, 0, 0], [0, 1, 0], [0, 0, -1]], np.float32)
-    pose = jnp.asarray(se3.pose(jnp.asarray(rot), jnp.asarray([-0.030, 0.0, 0.115 - 0.015])))[None]
-    config = dataclasses.replace(BARE, scan_cavity_weight=3.0)
-    contacts = scan_contacts(surface, pose, jnp.asarray([0.02]), config)
-    assert np.asarray(contacts.found).all()
-    term = float(scan_cavity_term(surface, contacts.index, contacts.found, config)[0])
-    sin = GRIPPER.finger_width / float(widths[int(contacts.index[0, 0])])  # finger 0 presses the inner wall
-    np.testing.assert_allclose(term, 3.0 * (np.sqrt(1 - sin**2) - 1) / config.align_temperature, rtol=1e-4)
-    assert np.degrees(np.arcsin(sin)) == pytest.approx(21.7, abs=1.0)
-    assert not np.isfinite(widths[int(contacts.index[0, 1])])  # the outer pad: open, no charge
-    # The term adds to the friction-cone term; at weight 0 it is gone.
-    off = scan_contacts(surface, pose, jnp.asarray([0.02]), dataclasses.replace(BARE, scan_cavity_weight=0.0))
-    np.testing.assert_allclose(float(contacts.term[0]) - float(off.term[0]), term, rtol=1e-4)
-    # A fit that stretches the cup by 1.1 across widens the hollow by 1.1.
-    stretched = posed_surface(jnp.asarray(pts), jnp.asarray(nrm), jnp.asarray(m.valid), jnp.eye(4), jnp.bool_(True),
-                              jnp.asarray([1.1, 1.1, 1.0]), cavity=jnp.asarray(widths))
-    np.testing.assert_allclose(np.asarray(stretched.cavity)[inner], 1.1 * widths[inner], rtol=1e-2)
-
-    field, (table, ok) = box_field(), table_points()
-    with pytest.raises(InputError, match="surface cavity"):
-        infer_grasps(field, table, ok, 0, jax.random.key(0), surface=surface._replace(cavity=surface.cavity[:10]))
+    assert term < -1.0

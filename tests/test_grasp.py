@@ -1,7 +1,5 @@
 """Visible and occluded grasp particle filters on a hand-built box-on-a-table field."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,11 +12,20 @@ from vimex_jax.geometry import register
 from vimex_jax.geometry.register import Registration
 from vimex_jax.memory import ANTIPODAL_EDGES, antipodal_metadata, shape_model
 from vimex_jax.geometry import voxels
-from vimex_jax.grasp import GraspConfig, GraspContext, GraspSample, GripperConfig, SceneCollision, infer_grasps
+from vimex_jax.grasp import (
+    GraspConfig,
+    GraspContext,
+    GraspSample,
+    GripperConfig,
+    OccludedGraspConfig,
+    ScanContactConfig,
+    SceneCollision,
+    VisibleGraspConfig,
+    infer_grasps,
+)
 from vimex_jax.grasp.affordance import draw, normalize_log_weights, weigh
 from vimex_jax.grasp.gripper import gripper_points
 from vimex_jax.grasp.occluded import OCCLUDED_GRASP, distance_at, occluded_distance, weigh_occluded
-from vimex_jax.grasp.particles import refine
 from vimex_jax.grasp.visible import VISIBLE_GRASP, frame_pose, part_term, surface_sums, weigh_visible
 
 VOXEL = 0.004
@@ -82,8 +89,7 @@ def table_points(size=1024):
 # One compiled config per size keeps the suite fast: a 2048-particle run for the "best grasp"
 # checks (1024 per routine) and a 64-particle one for the rest.
 CFG_BIG = GraspConfig(num_particles=2048, visible_fraction=0.5, top_k=16)
-# Without refinement, so the mixing checks can rebuild the particles from the draws alone.
-CFG_SMALL = GraspConfig(num_particles=64, top_k=4, refine_rounds=0)
+CFG_SMALL = GraspConfig(num_particles=64, top_k=4)
 _draw = jax.jit(draw, static_argnums=(0, 4))
 _weigh = jax.jit(weigh, static_argnums=0)
 _ONE_VIS = jax.jit(weigh_visible)
@@ -148,7 +154,7 @@ def test_best_visible_grasp_is_antipodal_on_the_handle(field, big_run):
         assert abs(pose[:3, 0] @ np.array([0.0, 0.0, -1.0])) > 0.99  # closing along the normal
         # The fingertip centre is half the antipodal distance behind the contact.
         np.testing.assert_allclose(pose[:3, 3], contact + [0.0, 0.0, DEPTH / 2], atol=0.008)
-        assert np.isclose(out.width[i], DEPTH + cfg.clearance)
+        assert np.isclose(out.width[i], DEPTH + cfg.visible.clearance)
         assert out.part[i] == 0
         assert not np.any(_states(field, _camera_points(pose, float(out.width[i]))) == voxels.SURFACE)
 
@@ -175,133 +181,6 @@ def test_surface_penetration_and_table_collision_are_neg_inf(field, table):
     # The object must fit: an opening narrower than the antipodal distance is inadmissible.
     narrow = good._replace(width=jnp.float32(DEPTH - 0.002))
     assert _ONE_VIS(field, ctx, narrow) == -np.inf
-
-
-def test_refine_moves_particles_towards_the_weight_and_keeps_weights_consistent():
-    """A toy weight (a Gaussian well at ``target``): refining keeps Pr particles, returns each
-    with its own weight, never loses the best one and moves the best towards the well; a set
-    with no admissible particle stays inadmissible."""
-    target = jnp.array([0.01, -0.02, 0.5])
-
-    def reweigh(s):
-        return -jnp.sum((s.pose[:, :3, 3] - target) ** 2, axis=-1) / (2 * 0.005**2)
-
-    n = 64
-    key = jax.random.key(3)
-    origins = target + 0.03 * jax.random.normal(key, (n, 3))
-    pose = jnp.tile(jnp.eye(4), (n, 1, 1)).at[:, :3, 3].set(origins)
-    samples = GraspSample(pose, jnp.full((n,), 0.03), origins)
-    logw = reweigh(samples)
-    cfg = GraspConfig(refine_rounds=4)
-    out, out_w = jax.jit(lambda k, s, w: refine(k, s, w, reweigh, cfg))(jax.random.key(1), samples, logw)
-    assert out_w.shape == (n,) and out.pose.shape == (n, 4, 4)
-    np.testing.assert_allclose(out_w, reweigh(out), rtol=1e-5)
-    assert float(out_w.max()) >= float(logw.max())
-    assert float(jnp.sort(out_w)[n // 2]) > float(jnp.sort(logw)[n // 2])
-    # Rotations stay rotations.
-    rot = np.asarray(out.pose[:, :3, :3])
-    np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rot.shape), atol=1e-5)
-    dead, dead_w = refine(jax.random.key(1), samples, jnp.full((n,), -jnp.inf), lambda s: jnp.full((n,), -jnp.inf), cfg)
-    assert np.all(np.isneginf(np.asarray(dead_w)))
-
-
-def _toy_wells(sharp, broad):
-    """A toy weight with two wells of the fingertip centre: a sharp one (0.5 mm) that is 0 at
-    its bottom and a broad one (2 cm) that is -0.1 at its bottom."""
-
-    def reweigh(s):
-        o = s.pose[:, :3, 3]
-        w_sharp = -jnp.sum((o - sharp) ** 2, axis=-1) / (2 * 0.0005**2)
-        w_broad = -0.1 - jnp.sum((o - broad) ** 2, axis=-1) / (2 * 0.02**2)
-        return jnp.maximum(w_sharp, w_broad)
-
-    return reweigh
-
-
-def _toy_samples(origins):
-    n = origins.shape[0]
-    pose = jnp.tile(jnp.eye(4), (n, 1, 1)).at[:, :3, 3].set(origins)
-    return GraspSample(pose, jnp.full((n,), 0.03), origins)
-
-
-def test_robust_rank_prefers_the_grasp_that_keeps_its_weight_under_small_moves():
-    """A grasp at the bottom of a sharp well outweighs one in a broad well, but loses nearly all
-    of its weight when moved by 2 mm; the robust score ranks it below. The score is the median of
-    the log-weights of the candidate and its moves (recomputed by hand from the same keys), only the
-    ``robust_candidates`` heaviest get one, and an inadmissible candidate stays -inf."""
-    from vimex_jax.grasp.particles import perturb, robust_rank
-
-    sharp, broad = jnp.array([0.0, 0.0, 0.5]), jnp.array([0.1, 0.0, 0.5])
-    reweigh = _toy_wells(sharp, broad)
-    origins = jnp.stack([sharp, broad, broad + 0.05, broad - 0.08, broad + 0.3])
-    samples = _toy_samples(origins)
-    logw = reweigh(samples).at[4].set(-jnp.inf)
-    assert float(logw[0]) > float(logw[1])  # by weight alone the sharp grasp is best
-    cfg = GraspConfig(top_k=2, robust_candidates=3, robust_moves=16)
-    key = jax.random.key(2)
-    score = np.asarray(jax.jit(lambda k, s, w: robust_rank(k, s, w, reweigh, cfg))(key, samples, logw))
-    assert score[1] > score[0], "the broad well's grasp must rank first"
-    assert np.isneginf(score[3]) and np.isneginf(score[4]), "only the 3 heaviest are candidates"
-    # By hand: candidate c (heaviest first) takes keys c * J .. c * J + J - 1.
-    J = cfg.robust_moves
-    keys = jax.random.split(key, 3 * J)
-    for c, i in enumerate(np.argsort(-np.asarray(logw), kind="stable")[:3]):
-        one = jax.tree.map(lambda a: a[i], samples)
-        moved = [perturb(keys[c * J + j], one, cfg.robust_translation_sigma, cfg.robust_rotation_sigma) for j in range(J)]
-        weights = np.concatenate([[float(logw[i])], np.asarray(reweigh(jax.tree.map(lambda *a: jnp.stack(a), *moved)))])
-        want = np.sort(weights)[J // 2]
-        np.testing.assert_allclose(score[i], want, rtol=1e-4, atol=1e-5)
-    # Nothing admissible: nothing ranked.
-    dead = robust_rank(key, samples, jnp.full((5,), -jnp.inf), lambda s: jnp.full((s.pose.shape[0],), -jnp.inf), cfg)
-    assert np.all(np.isneginf(np.asarray(dead)))
-
-
-def test_mix_orders_the_best_by_the_rank_and_keeps_the_importance_weights():
-    from vimex_jax.grasp.particles import mix
-
-    samples = _toy_samples(jnp.zeros((4, 3)))
-    logw = jnp.array([0.0, -1.0, -2.0, -jnp.inf])
-    rank = jnp.array([-3.0, -0.5, -1.0, -jnp.inf])
-    plain = mix({grasp.VISIBLE: (samples, logw)}, jnp.int32(0), 2)
-    ranked = mix({grasp.VISIBLE: (samples, logw)}, jnp.int32(0), 2, {grasp.VISIBLE: rank})
-    np.testing.assert_array_equal(plain.best, [0, 1])
-    np.testing.assert_array_equal(ranked.best, [1, 2])
-    np.testing.assert_allclose(ranked.log_weight, plain.log_weight)
-
-
-def test_robust_ranking_reorders_only_the_best(field, table):
-    """With ``robust_candidates`` the particles and their weights are those of the default run;
-    the best k are admissible particles, ordered by the robust score (not by weight, on this
-    box), and infer_grasps_all_parts ranks each part as infer_grasps does."""
-    from vimex_jax.grasp import infer_grasps_all_parts
-
-    key = jax.random.key(4)
-    cfg = GraspConfig(num_particles=256, visible_fraction=0.5, top_k=8, refine_rounds=0)
-    robust = dataclasses.replace(cfg, robust_candidates=32)
-    plain = infer_grasps(field, *table, 0, key, cfg)
-    ranked = infer_grasps(field, *table, 0, key, robust)
-    np.testing.assert_allclose(ranked.pose, plain.pose)
-    np.testing.assert_allclose(ranked.log_weight, plain.log_weight)
-    best = np.asarray(ranked.best)
-    assert np.all(np.isfinite(np.asarray(ranked.log_weight)[best]))
-    assert not np.array_equal(best, np.asarray(plain.best)), "the moves should reorder some of the best"
-    # Every best particle is among its routine's 32 heaviest.
-    for i in best:
-        r = int(ranked.routine[i])
-        assert i in _best_of(ranked, r, 32)
-    together = infer_grasps_all_parts(field, *table, key, robust)
-    np.testing.assert_array_equal(together.best[0], best)
-
-
-def test_robust_ranking_config_errors_name_the_field(field, table):
-    with pytest.raises(InputError, match="robust_candidates"):
-        GraspConfig(top_k=16, robust_candidates=8)
-    with pytest.raises(InputError, match="robust_candidates"):
-        GraspConfig(robust_candidates=-1)
-    with pytest.raises(InputError, match="robust_moves"):
-        GraspConfig(robust_candidates=32, robust_moves=0)
-    with pytest.raises(InputError, match="robust_translation_sigma"):
-        GraspConfig(robust_translation_sigma=float("nan"))
 
 
 def test_part_term_is_the_normalised_surface_share(field):
@@ -344,9 +223,9 @@ def test_visible_weight_terms_hand_computed(field, table):
     scaled = np.clip((np.log(share) - np.log(0.95)) / (np.log(0.95) - np.log(0.05)), -1, 0)
     expected = (
         np.log(0.95)
-        + cfg.mass_weight * scaled
+        + cfg.part_mass.weight * scaled
         + (np.cos(tilt) - 1) / cfg.align_temperature
-        - np.sum((contact + [0, 0, DEPTH / 2] - (contact + offset)) ** 2) / (2 * cfg.center_sigma**2)
+        - np.sum((contact + [0, 0, DEPTH / 2] - (contact + offset)) ** 2) / (2 * cfg.visible.center_sigma**2)
     )
     assert np.isclose(_ONE_VIS(field, ctx, g), expected, rtol=1e-4)
 
@@ -363,7 +242,7 @@ def test_best_occluded_grasp_lies_in_empty_space(field, table, big_run):
         pts = _camera_points(pose, float(out.width[i]))
         assert np.all(_states(field, pts) == voxels.NULL)
         d_table = np.linalg.norm(pts[:, None] - tp[tv][None], axis=-1).min()
-        assert d_table > cfg.collision_radius
+        assert d_table > cfg.collision.radius
         # The fingers straddle the box: the occluded body lies between the finger inner faces.
         local = (occ_centres - pose[:3, 3]) @ pose[:3, :3]
         assert np.all(np.abs(local[:, 0]) < 0.5 * float(out.width[i]))
@@ -493,7 +372,7 @@ def test_new_scene_of_the_same_shape_does_not_recompile(field, table):
     moved = field._replace(grid=field.grid._replace(origin=field.grid.origin + 0.01))
     infer_grasps(moved, table[0] + 0.01, table[1], 0, jax.random.key(7), CFG_SMALL)
     retuned = GraspConfig(
-        num_particles=64, top_k=4, refine_rounds=0, center_sigma=0.01, refine_rotation_sigma=0.2,
+        num_particles=64, top_k=4, visible=VisibleGraspConfig(center_sigma=0.01), scan=ScanContactConfig(friction=0.3),
         gripper=GripperConfig(max_opening=0.1),
     )
     infer_grasps(field, *table, 0, jax.random.key(8), retuned)
@@ -514,6 +393,15 @@ def test_bad_inputs_raise_input_errors(field, table):
         GraspConfig(num_particles=8, top_k=9)
     with pytest.raises(InputError, match="visible_fraction"):
         GraspConfig(visible_fraction=1.5)
+    # A nested config's bad number is named by its path, and a nested slot must hold its config.
+    with pytest.raises(InputError, match=r"GraspConfig\.scan\.cone_margin must be >= 0, got -0\.1"):
+        GraspConfig(scan=ScanContactConfig(cone_margin=-0.1))
+    with pytest.raises(InputError, match=r"GraspConfig\.occluded\.temperature must be > 0"):
+        GraspConfig(occluded=OccludedGraspConfig(temperature=0.0))
+    with pytest.raises(InputError, match=r"GraspConfig\.align_temperature must be > 0"):
+        GraspConfig(align_temperature=float("nan"))
+    with pytest.raises(InputError, match=r"GraspConfig\.scan must be a ScanContactConfig, got float"):
+        GraspConfig(scan=0.5)
 
 
 def _with_hidden_plate(field):
@@ -743,11 +631,11 @@ def test_a_registered_scan_keeps_both_contacts_in_their_friction_cones(field, ta
     from vimex_jax.grasp.contacts import pad_contacts
 
     wedge = _wedge_scan(40.0)
-    limit = 1 / np.sqrt(1 + CFG_BIG.friction**2)
+    limit = 1 / np.sqrt(1 + CFG_BIG.scan.friction**2)
 
     def best_cos(out):
         b = int(out.best[0])
-        _, cos = pad_contacts(wedge, out.pose[b], out.width[b], CFG_BIG.gripper, CFG_BIG.scan_contact_depth)
+        _, cos = pad_contacts(wedge, out.pose[b], out.width[b], CFG_BIG.gripper, CFG_BIG.scan.contact_depth)
         return np.asarray(cos)
 
     # One view: the best grasp closes through the front face, and its far finger meets the
@@ -764,3 +652,34 @@ def test_a_registered_scan_keeps_both_contacts_in_their_friction_cones(field, ta
     g = _hand_grasp([-0.012, 0.0, FRONT_Z], [0, 0, 1], [1, 0, 0], [0.0, 0.0, DEPTH / 2])
     term = grasp.scan_contact_term(flat, g.pose[None], g.width[None], CFG_BIG)
     np.testing.assert_allclose(np.asarray(term), 0.0, atol=1e-6)
+
+
+def test_the_grasp_modules_import_one_way():
+    """No import circle among ``vimex_jax.grasp.*``: the config and the shared terms sit below
+    the routines, which sit below the package."""
+    import ast
+    import pathlib
+
+    root = pathlib.Path(grasp.__file__).parent
+    graph = {}
+    for path in root.glob("*.py"):
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("vimex_jax.grasp"):
+                deps.add(node.module.split(".")[2] if node.module.count(".") >= 2 else "__init__")
+        graph[path.stem] = deps - {path.stem}
+    assert {"config", "terms", "contacts", "visible", "occluded", "particles"} <= set(graph)
+    done, stack = set(), []
+
+    def visit(name):
+        assert name not in stack, f"import circle: {' -> '.join(stack + [name])}"
+        if name not in done:
+            stack.append(name)
+            for dep in graph.get(name, ()):
+                visit(dep)
+            stack.pop()
+            done.add(name)
+
+    for name in graph:
+        visit(name)
+    assert graph["config"] <= {"gripper"} and graph["terms"] <= {"config"}

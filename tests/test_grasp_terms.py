@@ -29,6 +29,8 @@ from test_grasp import (  # noqa: F401  (field and table are the box fixtures, s
     table_points,
 )
 from vimex_jax import engine, fields
+from vimex_jax.engine.stages import support_plane
+from vimex_jax.configs import replace_path
 from vimex_jax.errors import InputError
 from vimex_jax.geometry import camera, voxels
 from vimex_jax.grasp import (
@@ -37,12 +39,13 @@ from vimex_jax.grasp import (
     GraspConfig,
     GraspContext,
     GraspSample,
+    OccludedGraspConfig,
     SceneCollision,
     infer_grasps,
 )
 from vimex_jax.grasp.affordance import draw, weigh
 from vimex_jax.grasp.occluded import contact_cosines, occupancy_normals, weigh_occluded
-from vimex_jax.grasp.visible import far_tilt, frame_pose, weigh_visible
+from vimex_jax.grasp.visible import frame_pose, weigh_visible
 
 # The box of test_grasp.box_field in voxel indices (4 mm voxels, centres -0.062 + 0.004 i in x
 # and y, 0.462 + 0.004 k in z): x 11..20, y 9..22, z 10 (the seen front layer) ..17.
@@ -151,7 +154,7 @@ def test_occluded_weight_carries_the_contact_cosines_and_needs_something_to_hold
     differs between closing angles only by Σ(cos - 1) / align_temperature; a closing line that
     misses the box (moved 3.5 cm in -y, all gripper points still in empty voxels) holds nothing
     and is -inf."""
-    cfg = GraspConfig(occ_distance_cap=0.0)
+    cfg = GraspConfig(occluded=OccludedGraspConfig(distance_cap=0.0))
     ctx = _context(EMPTY_SCENE, cfg)
     normals = occupancy_normals(field)
     square = float(_occ(field, ctx, _straddle(0.0)))
@@ -191,66 +194,6 @@ def _with_r(field, r_of_centre, normals=None):
     return out
 
 
-# Surface voxels at least two voxels from the front face's edge: their smoothed R and both
-# central-difference neighbours see only surface voxels.
-INTERIOR = (slice(BOX_LO[0] + 2, BOX_HI[0] - 1), slice(BOX_LO[1] + 2, BOX_HI[1] - 1), BOX_LO[2])
-
-
-def test_far_tilt_is_the_tangential_slope_of_r(field):
-    surface = np.asarray(field.state) == voxels.SURFACE
-    flat = np.asarray(far_tilt(_with_r(field, lambda c: np.full(len(c), 0.03))))
-    np.testing.assert_allclose(flat, 0.0, atol=1e-4)
-    s = 0.5
-    sloped = np.asarray(far_tilt(_with_r(field, lambda c: 0.02 + s * c[:, 0])))
-    assert sloped[INTERIOR].size == 60
-    np.testing.assert_allclose(sloped[INTERIOR], s, rtol=1e-4)
-    # Only surface voxels carry a tilt (the occluded ones have R too, and must be ignored).
-    assert np.all(sloped[~surface] == 0.0)
-    # Along y with the sign flipped: the tilt is the slope's magnitude.
-    along_y = np.asarray(far_tilt(_with_r(field, lambda c: 0.04 - 0.3 * c[:, 1])))
-    np.testing.assert_allclose(along_y[INTERIOR], 0.3, rtol=1e-4)
-    # Stored normals tilted 30° towards x: only the slope's component in the tangent plane
-    # counts, |s x̂ - (s x̂ · n) n| = s cos 30°.
-    a = np.radians(30.0)
-    tilted = np.asarray(far_tilt(_with_r(field, lambda c: 0.02 + s * c[:, 0], (np.sin(a), 0.0, -np.cos(a)))))
-    np.testing.assert_allclose(tilted[INTERIOR], s * np.cos(a), rtol=1e-4)
-
-
-def test_far_tilt_ignores_a_slope_along_the_normal(field):
-    """A two-layer front (z layers 10 and 11 both SURFACE, normals -z) with R rising along z
-    (the normal) has a z gradient but no tangential one; adding an x slope s gives s."""
-    state = np.asarray(field.state).copy()
-    state[:, :, BOX_LO[2] + 1][state[:, :, BOX_LO[2] + 1] == voxels.OCCLUDED] = voxels.SURFACE
-    normals = np.asarray(field.normals).copy()
-    normals[state == voxels.SURFACE] = (0.0, 0.0, -1.0)
-    thick = field._replace(state=jnp.asarray(state, jnp.int8), normals=jnp.asarray(normals))
-    layer_sl = (INTERIOR[0], INTERIOR[1], slice(BOX_LO[2], BOX_LO[2] + 2))
-    along_n = np.asarray(far_tilt(_with_r(thick, lambda c: 0.02 + 0.8 * (c[:, 2] - 0.5))))
-    assert along_n[layer_sl].size == 120
-    np.testing.assert_allclose(along_n[layer_sl], 0.0, atol=1e-4)
-    both = np.asarray(far_tilt(_with_r(thick, lambda c: 0.02 + 0.8 * (c[:, 2] - 0.5) + 0.4 * c[:, 0])))
-    np.testing.assert_allclose(both[layer_sl], 0.4, rtol=1e-4)
-
-
-def test_visible_weight_drops_by_the_far_contact_term(field, table):
-    """R = 3.2 cm + s x on the front face: a grasp at an interior contact loses
-    slope_weight · (1/sqrt(1 + s²) - 1) / align_temperature against slope_weight = 0."""
-    s = 0.5
-    sloped = _with_r(field, lambda c: DEPTH + s * c[:, 0])
-    good = _hand_grasp([-0.0099, 0.001, FRONT_Z], [0, 0, 1], [1, 0, 0], [0.0, 0.0, DEPTH / 2])
-    base_cfg = GraspConfig()
-    off = float(_vis(sloped, _context(table, dataclasses.replace(base_cfg, slope_weight=0.0)), good))
-    assert np.isfinite(off)
-    expected = (1.0 / np.sqrt(1.0 + s * s) - 1.0) / base_cfg.align_temperature  # -2.11
-    for weight in (1.0, 2.5):
-        on = float(_vis(sloped, _context(table, dataclasses.replace(base_cfg, slope_weight=weight)), good))
-        np.testing.assert_allclose(on - off, weight * expected, rtol=1e-4)
-    # On the flat-R box the term is 0: the default weight equals slope_weight = 0's.
-    flat_on = float(_vis(field, _context(table, base_cfg), good))
-    flat_off = float(_vis(field, _context(table, dataclasses.replace(base_cfg, slope_weight=0.0)), good))
-    assert np.isfinite(flat_on) and flat_on == pytest.approx(flat_off, abs=1e-5)
-
-
 # --------------------------------------------------------------------------- support plane
 
 # A table tilted towards the camera, its normal pointing up (-y) and back (-z) so the camera
@@ -278,7 +221,7 @@ def test_support_plane_rejects_grasps_that_dip_below_it(field, table, routine):
     free = float(weigh(field, _context(scene, cfg), grasp_))
     assert np.isfinite(free)
     width = float(grasp_.width)
-    c = cfg.support_clearance
+    c = cfg.collision.support_clearance
     below = float(weigh(field, _context(scene, cfg, _plane_at(grasp_.pose, width, c - 0.0005)), grasp_))
     above = float(weigh(field, _context(scene, cfg, _plane_at(grasp_.pose, width, c + 0.0005)), grasp_))
     lowered = float(weigh(field, _context(scene, cfg, _plane_at(grasp_.pose, width, 0.03)), grasp_))
@@ -314,7 +257,7 @@ def test_infer_grasps_with_a_support_plane(field, table):
     for i in range(len(after)):
         low = _heights(np.asarray(plain.pose[i]), float(plain.width[i]), plane).min()
         if had[i]:
-            assert keep[i] == (low >= CFG_SMALL.support_clearance), (i, low)
+            assert keep[i] == (low >= CFG_SMALL.collision.support_clearance), (i, low)
     shift = after[keep] - before[keep]
     np.testing.assert_allclose(shift, shift[0], atol=1e-4)
     with pytest.raises(InputError, match="support_plane"):
@@ -345,7 +288,7 @@ def test_metadata_scale_is_the_softmax_temperature():
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(InputError, match="metadata_scale"):
             fields.FieldConfig(metadata_scale=bad)
-    assert engine.EngineConfig().field_config.metadata_scale == 100.0
+    assert engine.EngineConfig().fields.metadata_scale == 100.0
 
 
 # --------------------------------------------------------------------------- engine support plane
@@ -379,11 +322,11 @@ def test_support_plane_fit_finds_the_table_outside_the_masks():
     config = engine.EngineConfig(image_size=(H, W))
     points = camera.backproject(jnp.asarray(depth, jnp.float32), PLANE_INTR)
     key = jax.random.key(0)
-    plane = np.asarray(engine._support_plane(config, points, jnp.asarray(masks), key))
+    plane = np.asarray(support_plane(config, points, jnp.asarray(masks), key))
     assert np.degrees(np.arccos(np.clip(plane[:3] @ TABLE_N, -1, 1))) < 1.0, plane
     assert abs(plane[3] - TABLE_D) < 0.002, plane
     # Without the masks the box top is the larger plane: 8 cm nearer the camera.
-    top = np.asarray(engine._support_plane(config, points, jnp.zeros((3, H, W), bool), key))
+    top = np.asarray(support_plane(config, points, jnp.zeros((3, H, W), bool), key))
     assert np.degrees(np.arccos(np.clip(top[:3] @ TABLE_N, -1, 1))) < 1.0, top
     assert abs(top[3] - (TABLE_D - 0.08)) < 0.002, top
 
@@ -395,12 +338,12 @@ def test_support_plane_fit_without_a_plane_is_no_support():
     scattered = rng.uniform(0.3, 2.0, (H, W)).astype(np.float32)
     points = camera.backproject(jnp.asarray(scattered), PLANE_INTR)
     no_masks = jnp.zeros((2, H, W), bool)
-    np.testing.assert_array_equal(engine._support_plane(config, points, no_masks, key), [0.0, 0.0, 0.0, 1.0])
+    np.testing.assert_array_equal(support_plane(config, points, no_masks, key), [0.0, 0.0, 0.0, 1.0])
     # Nothing outside the masks (an object filling the view): no table seen, so no support,
     # not a plane fitted to zero points.
     table = camera.backproject(jnp.asarray(_plane_depth(0.0), jnp.float32), PLANE_INTR)
     everything = jnp.ones((2, H, W), bool)
-    np.testing.assert_array_equal(engine._support_plane(config, table, everything, key), [0.0, 0.0, 0.0, 1.0])
+    np.testing.assert_array_equal(support_plane(config, table, everything, key), [0.0, 0.0, 0.0, 1.0])
 
 
 def test_all_parts_weights_equal_per_part_weights_of_the_same_particles():
@@ -537,7 +480,7 @@ def test_visible_centring_is_the_mixture_likelihood_of_the_modes(field, table):
     deep_plain = float(_vis(field, ctx, grasp_at(DEPTH)))
     deep = float(_vis(mixed, ctx, grasp_at(DEPTH)))
     # log Σ p_k exp(-err_k² / 2σ²): the shallow mode's centre is (DEPTH - SHALLOW) / 2 away.
-    sigma = GraspConfig().center_sigma
+    sigma = GraspConfig().visible.center_sigma
     other = (1 - P_DEEP) * np.exp(-(((DEPTH - SHALLOW) / 2) ** 2) / (2 * sigma**2))
     np.testing.assert_allclose(deep - deep_plain, np.log(P_DEEP + other), atol=1e-3)
     shallow = float(_vis(mixed, ctx, grasp_at(SHALLOW)))
@@ -554,8 +497,8 @@ def test_visible_sampler_draws_each_mode_by_its_probability(field, table):
     cfg = GraspConfig()
     samples = jax.jit(lambda k: draw(VISIBLE_GRASP, mixed, _context(table, cfg), k, 2000))(jax.random.key(3))
     width = np.asarray(samples.width)
-    deep = np.isclose(width, DEPTH + cfg.clearance, atol=1e-5)
-    shallow = np.isclose(width, SHALLOW + cfg.clearance, atol=1e-5)
+    deep = np.isclose(width, DEPTH + cfg.visible.clearance, atol=1e-5)
+    shallow = np.isclose(width, SHALLOW + cfg.visible.clearance, atol=1e-5)
     assert deep.sum() + shallow.sum() == 2000
     assert abs(deep.mean() - P_DEEP) < 0.04  # binomial std ≈ 0.01
     # The fingertip centre sits half the drawn mode behind the contact.
@@ -611,7 +554,7 @@ def test_a_scan_adds_exactly_its_contact_term_to_both_routines():
 def test_a_labelled_scan_adds_the_contacts_part_term_to_every_particle():
     """A scan carrying part probabilities adds scan_part_term to each particle's weight, on top
     of the friction-cone term: a grasp whose pads press on the part keeps its weight, one whose
-    pads press elsewhere loses up to contact_part_weight."""
+    pads press elsewhere loses up to scan.part_weight."""
     from vimex_jax.grasp import infer_grasps_all_parts, scan_contact_term, scan_part_term
     from vimex_jax.grasp.affordance import normalize_log_weights
     from vimex_jax.grasp.contacts import scan_contacts
@@ -638,8 +581,8 @@ def test_a_labelled_scan_adds_the_contacts_part_term_to_every_particle():
     finite = np.isfinite(want)
     np.testing.assert_array_equal(np.isfinite(out.log_weight[0]), finite)
     np.testing.assert_allclose(np.asarray(out.log_weight[0])[finite], want[finite], rtol=1e-4, atol=1e-4)
-    # contact_part_weight 0 is the unlabelled scan's weights.
-    off = infer_grasps_all_parts(field, pts, ok, key, dataclasses.replace(cfg, contact_part_weight=0.0), surface=labelled)
+    # scan.part_weight 0 is the unlabelled scan's weights.
+    off = infer_grasps_all_parts(field, pts, ok, key, replace_path(cfg, "scan.part_weight", 0.0), surface=labelled)
     np.testing.assert_allclose(np.asarray(off.log_weight), np.asarray(bare.log_weight), rtol=1e-5, atol=1e-5)
     # One row of probabilities per part of the field, one column per sample.
     with pytest.raises(InputError, match="part_prob must be"):

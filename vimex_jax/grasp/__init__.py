@@ -19,25 +19,24 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from vimex_jax.errors import InputError
 from vimex_jax.fields import ObjectField
 from vimex_jax.grasp.affordance import Affordance, ParticleSet, check_field, draw, run_affordance, weigh
-from vimex_jax.grasp.contacts import ContactSurface, posed_surface, scan_contact_term, scan_contacts, scan_part_term
+from vimex_jax.grasp.config import (
+    CollisionConfig,
+    GraspConfig,
+    OccludedGraspConfig,
+    PartMassConfig,
+    ScanContactConfig,
+    VisibleGraspConfig,
+)
+from vimex_jax.grasp.contacts import posed_surface, scan_contact_term, scan_contacts, scan_part_term
 from vimex_jax.grasp.gripper import GripperConfig, gripper_mesh, gripper_points
 from vimex_jax.grasp.occluded import OCCLUDED_GRASP, occluded_geometry, occluded_part_score
-from vimex_jax.grasp.particles import (
-    OCCLUDED,
-    VISIBLE,
-    GraspConfig,
-    GraspContext,
-    GraspParticles,
-    GraspSample,
-    SceneCollision,
-    mix,
-    refine,
-    robust_rank,
-)
+from vimex_jax.grasp.particles import OCCLUDED, VISIBLE, GraspParticles, mix
+from vimex_jax.grasp.terms import ContactSurface, GraspContext, GraspSample, SceneCollision
 from vimex_jax.grasp.visible import VISIBLE_GRASP, surface_sums, visible_geometry, visible_part_score
 
 __all__ = [
     "Affordance",
+    "CollisionConfig",
     "ContactSurface",
     "GraspConfig",
     "GraspContext",
@@ -46,10 +45,14 @@ __all__ = [
     "GripperConfig",
     "OCCLUDED",
     "OCCLUDED_GRASP",
+    "OccludedGraspConfig",
+    "PartMassConfig",
     "ParticleSet",
+    "ScanContactConfig",
     "SceneCollision",
     "VISIBLE",
     "VISIBLE_GRASP",
+    "VisibleGraspConfig",
     "gripper_mesh",
     "gripper_points",
     "infer_grasps",
@@ -82,16 +85,15 @@ def infer_grasps(
     key:          a ``jax.random`` key; the same key gives the same particles.
     support_plane: optional (4,) plane ``(n, offset)`` the object stands on (camera on the
                   positive side, e.g. ``proposals.fit_plane``); no gripper point may come
-                  within ``config.support_clearance`` of it or below, also where the object
-                  hides it.
+                  within ``config.collision.support_clearance`` of it or below, also where the
+                  object hides it.
     surface:      optional registered scan of the object (:func:`posed_surface`); every
                   particle's two contacts on it are weighed against the friction cone
                   (:func:`~vimex_jax.grasp.contacts.scan_contact_term`) and, when the scan
                   carries part probabilities, for touching the part
                   (:func:`~vimex_jax.grasp.contacts.scan_part_term`).
 
-    Returns ``config.num_visible`` visible then ``config.num_occluded`` occluded particles, each
-    routine's refined ``config.refine_rounds`` times (:func:`~vimex_jax.grasp.particles.refine`). A
+    Returns ``config.num_visible`` visible then ``config.num_occluded`` occluded particles. A
     field with no surface voxels, ``valid=False`` or no admissible grasp gives all ``-inf``
     log-weights (never NaN). Compiled once per config and array shapes. Raises InputError for
     inconsistent shapes, a part index out of range or metadata without the antipodal channel.
@@ -135,9 +137,6 @@ def _checked_scene(field, scene_points, scene_valid, config, support_plane, surf
                 f"surface part_prob must be (parts, M) = ({n_parts}, {m[0]}): one row per part of the field, "
                 f"got shape {jnp.shape(surface.part_prob)}"
             )
-        if surface.cavity is not None and jnp.shape(surface.cavity) != m:
-            raise InputError(f"surface cavity must be (M,) = ({m[0]},): one width per sample, "
-                             f"got shape {jnp.shape(surface.cavity)}")
     return SceneCollision(points, valid, support_plane, surface)
 
 
@@ -158,9 +157,7 @@ def infer_grasps_all_parts(
     against voxels, scene and support, alignment, contacts) is computed once, and only the
     part terms once per part (:func:`~vimex_jax.grasp.visible.visible_part_score`,
     :func:`~vimex_jax.grasp.occluded.occluded_part_score`). Part n's weights equal what
-    ``weigh`` gives those particles for part n. With ``config.refine_rounds`` the resampling
-    depends on the part, so each part runs :func:`infer_grasps` on its own key instead.
-    Arguments and errors as :func:`infer_grasps`.
+    ``weigh`` gives those particles for part n. Arguments and errors as :func:`infer_grasps`.
     """
     scene = _checked_scene(field, scene_points, scene_valid, config, support_plane, surface)
     return _infer_all_parts(field, scene, key, config)
@@ -194,13 +191,10 @@ def _weigh(aff: Affordance, field: ObjectField, context: GraspContext, samples: 
 def _infer_all_parts(field, scene, key, config):
     n_parts = field.part_prob.shape[0]
     parts = jnp.arange(n_parts, dtype=jnp.int32)
-    if config.refine_rounds:
-        keys = jax.random.split(key, n_parts)
-        return jax.lax.map(lambda a: _infer_grasps(field, scene, a[0], a[1], config), (parts, keys))
     context = GraspContext(scene, jnp.int32(0), config)
     sums = surface_sums(field)
     k_vis, k_occ = jax.random.split(key)
-    sets, ranks = {}, {}
+    sets = {}
     for routine, aff, geometry, score, k, n in (
         (VISIBLE, VISIBLE_GRASP, visible_geometry, visible_part_score, k_vis, config.num_visible),
         (OCCLUDED, OCCLUDED_GRASP, occluded_geometry, occluded_part_score, k_occ, config.num_occluded),
@@ -216,40 +210,19 @@ def _infer_all_parts(field, scene, key, config):
             geo, contacts = _weigh_geometry(geometry_aff, field, context, samples)
             per_part = jax.vmap(part_weights, in_axes=(None, None, None, 0))(samples, geo, contacts, parts)
             sets[routine] = (samples, per_part)
-            if config.robust_candidates:
-                def rank_part(a, w, samples=samples, k=k, geometry_aff=geometry_aff, f=part_weights):
-                    def reweigh(moved):
-                        geo, contacts = _weigh_geometry(geometry_aff, field, context, moved)
-                        return f(moved, geo, contacts, a)
-
-                    # Folded off the draw's key, so the particles do not depend on the ranking.
-                    return robust_rank(jax.random.fold_in(k, 2), samples, w, reweigh, config)
-
-                ranks[routine] = jax.vmap(rank_part)(parts, per_part)
-    return jax.vmap(lambda a: mix({r: (smp, w[a]) for r, (smp, w) in sets.items()}, a, config.top_k,
-                                  {r: w[a] for r, w in ranks.items()} if ranks else None))(parts)
+    return jax.vmap(lambda a: mix({r: (smp, w[a]) for r, (smp, w) in sets.items()}, a, config.top_k))(parts)
 
 
 @jax.jit
 def _infer_grasps(field, scene, part, key, config):
     context = GraspContext(scene, part, config)
     k_vis, k_occ = jax.random.split(key)
-    sets, ranks = {}, {}
+    sets = {}
     for routine, aff, k, n in (
         (VISIBLE, VISIBLE_GRASP, k_vis, config.num_visible),
         (OCCLUDED, OCCLUDED_GRASP, k_occ, config.num_occluded),
     ):
         if n:
-            # The refinement's key is folded off the draw's, so the first draw does not depend
-            # on whether refinement runs.
             samples = draw(aff, field, context, k, n)
-            logw = _weigh(aff, field, context, samples)
-            if config.refine_rounds:
-                samples, logw = refine(
-                    jax.random.fold_in(k, 1), samples, logw, lambda s, aff=aff: _weigh(aff, field, context, s), config
-                )
-            sets[routine] = (samples, logw)
-            if config.robust_candidates:
-                ranks[routine] = robust_rank(jax.random.fold_in(k, 2), samples, logw,
-                                             lambda s, aff=aff: _weigh(aff, field, context, s), config)
-    return mix(sets, part, config.top_k, ranks or None)
+            sets[routine] = (samples, _weigh(aff, field, context, samples))
+    return mix(sets, part, config.top_k)

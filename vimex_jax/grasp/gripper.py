@@ -1,6 +1,6 @@
 r"""A two-finger parallel-jaw gripper as three boxes: geometry, collision points, mesh.
 
-Gripper frame (DESIGN.md conventions), metres. Origin O at the midpoint between the fingertip
+Gripper frame, metres. Origin O at the midpoint between the fingertip
 pads; x = closing direction (from the -x finger towards the +x finger), z = approach direction
 (palm → object), y = z × x. Looking along +y, with z pointing down the page::
 

@@ -17,14 +17,14 @@ an angle α"):
 
 Log-weight (every term ≤ 0 at its best)::
 
-    mass_weight · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
+    part_mass.weight · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
                                                                 x_mid (visible.part_term)
-  + (min(d_occ, cap) - cap) / occ_temperature                   clearance from the occluded body
+  + (min(d_occ, cap) - cap) / temperature                       clearance from the occluded body
   + Σ_fingers (min(cos_f, 1) - 1) / align_temperature           contacts square to the closing
                                                                 axis (contact_cosines)
   -inf unless: x_s is a surface voxel, ŵ · n > 0, width ≤ max_opening, every gripper point lies
-  in a NULL voxel (or outside the grid), no valid scene point is within collision_radius, every
-  gripper point is support_clearance above the support plane (if any), and something lies
+  in a NULL voxel (or outside the grid), no valid scene point is within collision.radius, every
+  gripper point is collision.support_clearance above the support plane (if any), and something lies
   between the fingers on the closing line.
 
 The contact term is ours: section 6 asks the fingers to keep away from the occluded body but
@@ -58,7 +58,7 @@ from vimex_jax.grasp.affordance import (
     state_at,
 )
 from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
-from vimex_jax.grasp.particles import GraspContext, GraspSample, below_support
+from vimex_jax.grasp.terms import GraspContext, GraspSample, below_support
 from vimex_jax.grasp.visible import (
     frame_pose,
     perpendicular,
@@ -177,16 +177,16 @@ def contact_cosines(
 
 def sample_occluded(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
     """One occluded-grasp proposal (section 6). See the module docstring for the distribution."""
-    cfg = context.config
+    cfg, occ = context.config, context.config.occluded
     k_pt, k_axis, k_depth, k_alpha = jax.random.split(key, 4)
     x_s = sample_state_point(k_pt, field, voxels.SURFACE)
     n = stored_normal(field, x_s)
-    w = unit(n + cfg.axis_sigma * jax.random.normal(k_axis, (3,)))
+    w = unit(n + occ.axis_sigma * jax.random.normal(k_axis, (3,)))
     w = jnp.where(jnp.dot(w, n) > 0, w, unit(w - 2.0 * jnp.dot(w, n) * n))
     # A draw exactly in the tangent plane (probability 0) would stay there; fall back to n.
     w = jnp.where(jnp.dot(w, n) > 1e-6, w, n)
     approach = -w
-    depth = jax.random.uniform(k_depth, (), minval=cfg.insert_depth_min, maxval=cfg.insert_depth_max)
+    depth = jax.random.uniform(k_depth, (), minval=occ.insert_depth_min, maxval=occ.insert_depth_max)
     alpha = jax.random.uniform(k_alpha, (), maxval=jnp.pi)
     closing = se3.rotation_about_axis(approach, alpha) @ perpendicular(approach)
     x_mid = x_s + depth * approach
@@ -206,13 +206,13 @@ def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSam
 
 def occluded_part_score(field: ObjectField, sums, part: Int[Array, ""], particle: GraspSample, cfg) -> Float[Array, ""]:
     """The part term of the occluded weight: the part mass around the fingertip centre."""
-    return part_term(field, sums, part, particle.pose[:3, 3], cfg.mass_half_extent, cfg.mass_weight)
+    return part_term(field, sums, part, particle.pose[:3, 3], cfg.part_mass.half_extent, cfg.part_mass.weight)
 
 
 def occluded_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
     """The part-independent terms and constraints of the occluded weight (``context.part`` is
     not read): clearance, contact cosines, and ``-inf`` for a violated constraint."""
-    cfg = context.config
+    cfg, occ = context.config, context.config.occluded
     grip = cfg.gripper
     pose, width, x_s = particle.pose, particle.width, particle.contact
     approach = pose[:3, 2]
@@ -224,10 +224,10 @@ def occluded_geometry(field: ObjectField, context: GraspContext, particle: Grasp
     flat, inside = flat_voxel_index(field, points)
     states = jnp.take(field.state.reshape(-1), flat, mode="clip")
     all_empty = jnp.all(~inside | (states == voxels.NULL))
-    hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision_radius)
+    hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision.radius)
 
     d_occ = _min_distance(field, occluded_distance(field), points, flat)
-    clearance = (jnp.minimum(d_occ, cfg.occ_distance_cap) - cfg.occ_distance_cap) / cfg.occ_temperature
+    clearance = (jnp.minimum(d_occ, occ.distance_cap) - occ.distance_cap) / occ.temperature
 
     cos, holds = contact_cosines(field, occupancy_normals(field), pose, width, _CLOSING_SAMPLES)
     antipodal = jnp.sum(jnp.minimum(cos, 1.0) - 1.0) / cfg.align_temperature
@@ -239,7 +239,7 @@ def occluded_geometry(field: ObjectField, context: GraspContext, particle: Grasp
         & (width <= grip.max_opening)
         & all_empty
         & ~hits_scene
-        & ~below_support(context.scene, points, cfg.support_clearance)
+        & ~below_support(context.scene, points, cfg.collision.support_clearance)
     )
     return jnp.where(ok, clearance + antipodal, NEG_INF)
 

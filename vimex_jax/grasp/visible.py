@@ -13,15 +13,13 @@ angle ``α ~ U[0, 2π)`` about it; opening ``min(R + clearance, max_opening)``.
 Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 0 at its best)::
 
     log p[A(x_c) = A_part]                                     part probability at the contact
-  + mass_weight · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
+  + part_mass.weight · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
                                                                x_c (:func:`part_term`)
   + (|ŵ · n_c| - 1) / align_temperature                         closing axis along the normal
   + log Σ_k p_k exp(-‖x_c - R_k/2 · n_c - x_mid‖² / (2 center_sigma²))
                                                                midpoint half R inside, under
                                                                the modes (one mode: section
                                                                6's Gaussian penalty)
-  + slope_weight · (cos φ - 1) / align_temperature              far side square to the near
-                                                               one, tan φ = |∇R| (far_tilt)
   + cavity_weight · (cos θ - 1) / align_temperature             no flat pad in a concave spot,
                                                                sin θ = finger_width / L
                                                                (cavity_width)
@@ -29,13 +27,12 @@ Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 
   the particle best; width ≤ max_opening and width - R at least a quarter of ``clearance``;
   no gripper point in a SURFACE voxel, no point of the near finger or the palm in an
   OCCLUDED one (no point at all on a completed field); no valid scene point within
-  collision_radius of the gripper; every gripper point support_clearance above the scene's
+  collision.radius of the gripper; every gripper point collision.support_clearance above the scene's
   support plane, if any.
 
-The first four are section 6's. The two after them are ours. The camera does not see the far
-contact, and the referee judges both fingers' friction cones: the slope of the antipodal
-distance along the seen surface says how far the far side tilts, and the empty width in front
-of the contact says whether a flat pad lands in a hollow. The first two terms
+The first four are section 6's. The one after them is ours: the referee judges both fingers'
+friction cones, and the empty width in front of the contact says whether a flat pad lands in a
+hollow. The first two terms
 (:func:`visible_part_score`) depend on the part, the rest (:func:`visible_geometry`) do not,
 so one particle set serves every part of an object.
 
@@ -70,7 +67,6 @@ from vimex_jax.geometry import se3, voxels
 from vimex_jax.grasp.affordance import (
     Affordance,
     antipodal_modes,
-    blur,
     metadata_at,
     normal_at,
     occupied_along,
@@ -79,10 +75,9 @@ from vimex_jax.grasp.affordance import (
     sample_state_point,
     state_at,
     states_at,
-    voxel_index,
 )
 from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
-from vimex_jax.grasp.particles import GraspContext, GraspSample, below_support
+from vimex_jax.grasp.terms import PROB_FLOOR, GraspContext, GraspSample, below_support, log_spread
 
 NEG_INF = -jnp.inf
 # Towards the camera: the normal assumed where none is stored, so the draw stays defined.
@@ -92,8 +87,6 @@ _DEFAULT_NORMAL = jnp.array([0.0, 0.0, -1.0])
 _CAVITY_START = 0.008
 _CAVITY_REACH = 0.2
 _CAVITY_SAMPLES = 40
-# Part probabilities below this count as this, so logs stay finite.
-_PROB_FLOOR = 1e-6
 
 
 # The sampler opens the gripper to R + clearance, less where the gripper's opening ends; a
@@ -162,16 +155,6 @@ def surface_part_share(
     return jnp.where(count > 0.5, total / jnp.maximum(count, 1.0), volume_mean)
 
 
-def log_spread(prob: Array, where: Bool[Array, "..."]) -> tuple[Array, Float[Array, ""], Float[Array, ""]]:
-    """``log p`` (floored at ``_PROB_FLOOR``), and over the ``where`` entries its largest value
-    ``log p_hi`` and its spread ``log p_hi − log p_lo`` (negative when none is selected): the
-    normalisation of the part terms (:func:`part_term`, ``contacts.scan_part_term``)."""
-    log_p = jnp.log(jnp.maximum(prob, _PROB_FLOOR))
-    hi = jnp.max(jnp.where(where, log_p, jnp.log(_PROB_FLOOR)))
-    lo = jnp.min(jnp.where(where, log_p, 0.0))
-    return log_p, hi, hi - lo
-
-
 def part_term(
     field: ObjectField, sums: SurfaceSums, part: Int[Array, ""], center: Float[Array, "3"], half_extent, weight
 ) -> Float[Array, ""]:
@@ -187,48 +170,8 @@ def part_term(
     """
     _, hi, spread = log_spread(field.part_prob[part], field.state == voxels.SURFACE)
     share = surface_part_share(field, sums, part, center, half_extent)
-    scaled = (jnp.log(jnp.maximum(share, _PROB_FLOOR)) - hi) / jnp.maximum(spread, 1e-6)
+    scaled = (jnp.log(jnp.maximum(share, PROB_FLOOR)) - hi) / jnp.maximum(spread, 1e-6)
     return weight * jnp.where(spread > 1e-6, jnp.clip(scaled, -1.0, 0.0), 0.0)
-
-
-def _shift(x: Array, axis: int, k: int) -> Array:
-    """``y[i] = x[i + k]`` along ``axis`` for k = ±1, zero (False) past the edge."""
-    pad = [(0, 0)] * x.ndim
-    pad[axis] = (0, 1) if k > 0 else (1, 0)
-    n = x.shape[axis]
-    start = 1 if k > 0 else 0
-    return jax.lax.slice_in_dim(jnp.pad(x, pad), start, start + n, axis=axis)
-
-
-def far_tilt(field: ObjectField) -> Float[Array, "X Y Z"]:
-    """``tan φ`` per SURFACE voxel: how far the far side at the antipodal distance tilts away
-    from squarely opposite the near contact, 0 elsewhere.
-
-    Moving the near contact by ``δ`` along the surface changes the antipodal distance ``R`` by
-    about ``δ tan φ``, where ``φ`` is the angle between the near surface and the far one the
-    inward normal meets (a box face or any point of a cylinder: ``R`` constant, ``φ = 0``; off
-    the axis of an elliptical handle: ``R`` changes and the far normal tilts). So the slope of
-    ``R`` along the seen surface predicts the far finger's friction-cone angle though the
-    camera never sees the far side. ``R`` is smoothed over the surface voxels first (the
-    memory's distances are blurred by neighbouring records), the gradient taken by central
-    differences between surface neighbours and its component along the normal removed.
-    """
-    has_r = (field.state == voxels.SURFACE) & (field.metadata[..., 0] > 0)
-    w = has_r.astype(jnp.float32)
-    r = field.metadata[..., 0] * w
-    w_s = blur(w)
-    r_s = jnp.where(has_r, blur(r) / jnp.maximum(w_s, 1e-6), 0.0)
-    grads = []
-    for a in range(3):
-        fwd_ok, bwd_ok = _shift(has_r, a, 1), _shift(has_r, a, -1)
-        fwd = jnp.where(fwd_ok, _shift(r_s, a, 1), r_s)
-        bwd = jnp.where(bwd_ok, _shift(r_s, a, -1), r_s)
-        steps = fwd_ok.astype(jnp.float32) + bwd_ok.astype(jnp.float32)
-        grads.append(jnp.where(steps > 0, (fwd - bwd) / (jnp.maximum(steps, 1.0) * field.grid.voxel_size[a]), 0.0))
-    g = jnp.stack(grads, axis=-1)
-    n = field.normals
-    tangential = g - jnp.sum(g * n, axis=-1, keepdims=True) * n
-    return jnp.where(has_r, jnp.linalg.norm(tangential, axis=-1), 0.0)
 
 
 def cavity_width(field: ObjectField, x: Float[Array, "3"], n: Float[Array, "3"]) -> Float[Array, ""]:
@@ -241,7 +184,7 @@ def cavity_width(field: ObjectField, x: Float[Array, "3"], n: Float[Array, "3"])
     ``L`` away, and a cavity of width ``L`` bends about as a cylinder of radius ``L/2``. A flat
     pad of half width ``a`` pressed there touches at its edges, whose normals are off the
     closing axis by ``asin(2a/L)`` (19° for a 2 cm pad in a 6 cm mug): the visible weight
-    charges that like a misaligned closing axis (``GraspConfig.cavity_weight``).
+    charges that like a misaligned closing axis (``GraspConfig.visible.cavity_weight``).
     """
     t = jnp.linspace(_CAVITY_START, _CAVITY_REACH, _CAVITY_SAMPLES)
     line = x[:, None] + n[:, None] * t[None, :]
@@ -251,18 +194,18 @@ def cavity_width(field: ObjectField, x: Float[Array, "3"], n: Float[Array, "3"])
 
 def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
     """One visible-grasp proposal (section 6). See the module docstring for the distribution."""
-    cfg = context.config
+    cfg, vis = context.config, context.config.visible
     k_pt, k_mid, k_tilt, k_alpha, k_mode = jax.random.split(key, 5)
     x_c = sample_state_point(k_pt, field, voxels.SURFACE)
     n = stored_normal(field, x_c)
     prob, mean = antipodal_modes(metadata_at(field, x_c), jnp.isfinite(cavity_width(field, x_c, n)))
     mode = jax.random.categorical(k_mode, jnp.where(prob > 0, jnp.log(jnp.maximum(prob, 1e-30)), -jnp.inf))
     r = mean[mode]
-    x_mid = x_c - 0.5 * r * n + cfg.mid_sigma * jax.random.normal(k_mid, (3,))
-    closing = unit(-n + cfg.tilt_sigma * jax.random.normal(k_tilt, (3,)))
+    x_mid = x_c - 0.5 * r * n + vis.mid_sigma * jax.random.normal(k_mid, (3,))
+    closing = unit(-n + vis.tilt_sigma * jax.random.normal(k_tilt, (3,)))
     alpha = jax.random.uniform(k_alpha, (), maxval=2.0 * jnp.pi)
     approach = se3.rotation_about_axis(closing, alpha) @ perpendicular(closing)
-    width = jnp.clip(r + cfg.clearance, 0.0, cfg.gripper.max_opening)
+    width = jnp.clip(r + vis.clearance, 0.0, cfg.gripper.max_opening)
     return GraspSample(frame_pose(closing, approach, x_mid), width, x_c)
 
 
@@ -284,13 +227,13 @@ def visible_part_score(
     around the contact (:func:`part_term`)."""
     x_c = particle.contact
     log_part = jnp.log(part_prob_at(field, part, x_c))
-    return log_part + part_term(field, sums, part, x_c, cfg.mass_half_extent, cfg.mass_weight)
+    return log_part + part_term(field, sums, part, x_c, cfg.part_mass.half_extent, cfg.part_mass.weight)
 
 
 def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
     """The part-independent terms and constraints of the visible weight (``context.part`` is
-    not read): alignment, centring, far tilt, cavity, and ``-inf`` for a violated constraint."""
-    cfg = context.config
+    not read): alignment, centring, cavity, and ``-inf`` for a violated constraint."""
+    cfg, vis = context.config, context.config.visible
     grip = cfg.gripper
     x_c, pose, width = particle.contact, particle.pose, particle.width
     n = unit(normal_at(field, x_c))
@@ -303,15 +246,12 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
     across = cavity_width(field, x_c, n)
     prob, mean = antipodal_modes(metadata_at(field, x_c), jnp.isfinite(across))
     err = x_c[None, :] - 0.5 * mean[:, None] * n[None, :] - x_mid[None, :]
-    log_lik = jnp.where(prob > 0, jnp.log(jnp.maximum(prob, 1e-30)) - jnp.sum(err * err, axis=-1) / (2.0 * cfg.center_sigma**2), -jnp.inf)
+    log_lik = jnp.where(prob > 0, jnp.log(jnp.maximum(prob, 1e-30)) - jnp.sum(err * err, axis=-1) / (2.0 * vis.center_sigma**2), -jnp.inf)
     center = jax.nn.logsumexp(log_lik)
     r = mean[jnp.argmax(log_lik)]  # the mode this particle was drawn from, most likely
 
-    idx, inside = voxel_index(field, x_c)
-    tilt = jnp.where(inside, far_tilt(field)[idx[0], idx[1], idx[2]], 0.0)
-    far = cfg.slope_weight * (jax.lax.rsqrt(1.0 + tilt * tilt) - 1.0) / cfg.align_temperature
     s_bend = jnp.minimum(grip.finger_width / across, 1.0)
-    bend = cfg.cavity_weight * (jnp.sqrt(1.0 - s_bend * s_bend) - 1.0) / cfg.align_temperature
+    bend = vis.cavity_weight * (jnp.sqrt(1.0 - s_bend * s_bend) - 1.0) / cfg.align_temperature
 
     local = gripper_points_by_axis(grip, width)
     points = transform_by_axis(pose, local)
@@ -323,18 +263,18 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
     # the object's own far side, which the far finger must not enter either.
     near_or_palm = (local[0] <= -0.5 * width + 1e-6) | (local[2] <= grip.tip_extent - grip.finger_length + 1e-6)
     hits_hidden = jnp.any((near_or_palm | field.completed) & (states == voxels.OCCLUDED))
-    hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision_radius)
+    hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision.radius)
     ok = (
         (state_at(field, x_c) == voxels.SURFACE)
         & (r > 0)
         & (width <= grip.max_opening)
-        & (width - r >= _MIN_CLEARANCE_SHARE * cfg.clearance)
+        & (width - r >= _MIN_CLEARANCE_SHARE * vis.clearance)
         & ~hits_surface
         & ~hits_hidden
         & ~hits_scene
-        & ~below_support(context.scene, points, cfg.support_clearance)
+        & ~below_support(context.scene, points, cfg.collision.support_clearance)
     )
-    total = align + center + far + bend
+    total = align + center + bend
     return jnp.where(ok, total, NEG_INF)
 
 
