@@ -23,7 +23,7 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
     python benchmarks/grasp_sim.py                 # 48 cases at 640x480
     python benchmarks/grasp_sim.py --quick         # first instances only, 2 poses
     python benchmarks/grasp_sim.py --out /tmp/g    # pictures elsewhere
-    python benchmarks/grasp_sim.py --grasp mass_weight=6 --classical weight_thickness=2
+    python benchmarks/grasp_sim.py --grasp part_mass.weight=6 --classical weight_thickness=2
                                                    # one config against the defaults
     python benchmarks/grasp_sim.py --voxels 48 --memory 2048   # finer grids, more records
     python benchmarks/grasp_sim.py --ceilings      # what better ranking could reach
@@ -36,8 +36,8 @@ Shape completion (``EngineConfig.shape_completion``, on here as in the demo): th
 annotated instance's mesh, the engine registers it to each detection and, where the fit passes,
 fills in the field's hidden side, so the far finger is tested against the far side it will meet,
 weighs both fingers' contacts on the posed scan against the friction cone (``grasp.contacts``;
-``--grasp scan_contact_weight=0`` turns that term off) and charges a grasp the posed scan passes
-through (``--grasp scan_collision_weight=0`` turns that off). The fit may stretch the scan by up
+``--grasp scan.contact_weight=0`` turns that term off) and charges a grasp the posed scan passes
+through (``--grasp scan.collision_weight=0`` turns that off). The fit may stretch the scan by up
 to 20 % along each of its axes (``RegisterConfig.scale_range``, the demo's
 ``DEMO_SCALE_RANGE``), so a second instance of other proportions can be fitted too;
 ``--register scale_range=0`` keeps it rigid. The "scan fitted" column says where a fit passed;
@@ -146,8 +146,9 @@ def main(argv=None) -> int:
                     help="also judge every particle of the first key and report the success of better "
                          "rankings: known geometry, known part, any particle (module docstring)")
     ap.add_argument("--out", default=os.path.join(RESULTS, "grasp_sim"), help="folder for the per-scene pictures")
-    ap.add_argument("--grasp", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a GraspConfig number, e.g. --grasp mass_weight=4 (repeatable)")
+    ap.add_argument("--grasp", action="append", default=[], metavar="PATH=VALUE",
+                    help="override a GraspConfig number by its dotted path into the nested configs, "
+                         "e.g. --grasp scan.contact_weight=0 or --grasp part_mass.weight=4 (repeatable)")
     ap.add_argument("--register", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a RegisterConfig number of the shape completion, e.g. --register "
                          "scale_range=0 for rigid fits (repeatable)")
@@ -176,6 +177,7 @@ def main(argv=None) -> int:
     from vimex_jax.errors import InputError
     from vimex_jax.features.classical import ClassicalConfig, ClassicalFeaturizer
     from vimex_jax.geometry.register import RegisterConfig
+    from vimex_jax.configs import number_paths, replace_path
     from vimex_jax.grasp import GraspConfig
 
     def overridden(base, options, flag):
@@ -190,7 +192,28 @@ def main(argv=None) -> int:
         except (ValueError, TypeError) as err:
             ap.error(f"{flag} takes FIELD=VALUE with a {type(base).__name__} number field ({err})")
 
-    grasp = overridden(GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)), args.grasp, "--grasp")
+    def grasp_overridden(base, options):
+        """``base`` with ``--grasp PATH=VALUE`` numbers replaced, PATH dotted into the nested
+        configs (``scan.contact_weight``), each value cast to the field's type."""
+        numbers = number_paths(base)
+        for option in options:
+            path, eq, value = option.partition("=")
+            if not eq:
+                ap.error(f"--grasp takes FIELD=VALUE with a GraspConfig number field, got {option!r} "
+                         "(e.g. scan.contact_weight=0)")
+            if path not in numbers:
+                ap.error(f"--grasp names {path!r}, not a GraspConfig number field; one of: {', '.join(numbers)}")
+            try:
+                number = numbers[path](float(value))
+            except ValueError as err:
+                ap.error(f"--grasp takes FIELD=VALUE with a GraspConfig number field ({err})")
+            try:
+                base = replace_path(base, path, number)
+            except InputError as err:  # a value the config refuses
+                ap.error(f"--grasp: {err}")
+        return base
+
+    grasp = grasp_overridden(GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)), args.grasp)
     from vimex_jax.demo import DEMO_SCALE_RANGE
 
     register = overridden(RegisterConfig(scale_range=DEMO_SCALE_RANGE), args.register, "--register")
