@@ -28,22 +28,22 @@ no grasp (no particle with finite weight), then antipodal / collision / off-part
     python benchmarks/grasp_sim.py --voxels 48 --memory 2048   # finer grids, more records
     python benchmarks/grasp_sim.py --ceilings      # what better ranking could reach
     python benchmarks/grasp_sim.py --no-shape-completion   # one-view fields only
-    python benchmarks/grasp_sim.py --register scale_range=0   # rigid scan fits
-    python benchmarks/grasp_sim.py --engine scan_part_weight=0   # no parts read on the scan
+    python benchmarks/grasp_sim.py --engine shape.register.scale_range=0   # rigid scan fits
+    python benchmarks/grasp_sim.py --engine shape.part_weight=0   # no parts read on the scan
     python benchmarks/grasp_sim.py --no-scan-labels   # scan parts from the descriptors alone
 
-Shape completion (``EngineConfig.shape_completion``, on here as in the demo): the task keeps the
+Shape completion (``EngineConfig.shape``, on here as in the demo: ``EngineConfig.sim_benchmark``): the task keeps the
 annotated instance's mesh, the engine registers it to each detection and, where the fit passes,
 fills in the field's hidden side, so the far finger is tested against the far side it will meet,
 weighs both fingers' contacts on the posed scan against the friction cone (``grasp.contacts``;
 ``--grasp scan.contact_weight=0`` turns that term off) and charges a grasp the posed scan passes
 through (``--grasp scan.collision_weight=0`` turns that off). The fit may stretch the scan by up
 to 20 % along each of its axes (``RegisterConfig.scale_range``, the demo's
-``DEMO_SCALE_RANGE``), so a second instance of other proportions can be fitted too;
-``--register scale_range=0`` keeps it rigid. The "scan fitted" column says where a fit passed;
+``EngineConfig.sim_benchmark``), so a second instance of other proportions can be fitted too;
+``--engine shape.register.scale_range=0`` keeps it rigid. The "scan fitted" column says where a fit passed;
 elsewhere the detection keeps the one-view field. The scan's samples carry part labels from the
 scribbles (``DemoConfig.scan_labels``), which the engine reads where a fit barely stretches the
-scan (``EngineConfig.scan_label_stretch``: the annotated instance) and the samples' descriptors
+scan (``ShapeCompletion.label_stretch``: the annotated instance) and the samples' descriptors
 elsewhere.
 
 ``--ceilings`` asks where the misses come from. For the first key it judges every particle with a
@@ -70,44 +70,7 @@ import numpy as np  # noqa: E402
 
 from _common import RESULTS, markdown_table, write_json  # noqa: E402
 
-
-def first_failure(recognised: bool, found: bool, antipodal: bool, collision_free: bool, on_part: bool) -> str:
-    if not recognised:
-        return "recognition"
-    if not found:
-        return "no grasp"
-    if not antipodal:
-        return "not antipodal"
-    if not collision_free:
-        return "collision"
-    if not on_part:
-        return "off part"
-    return ""
-
-
-def judged_widths(referee, widths) -> np.ndarray:
-    """Openings as the referee takes them: within (0, max_opening]."""
-    return np.clip(np.asarray(widths, np.float64), 1e-4, referee.gripper.max_opening)
-
-
-def ceiling_verdicts(referee, det, case) -> dict:
-    """Success of the heaviest particle that the referee finds geometrically sound, of the heaviest
-    on the asked part, and of any particle (``--ceilings``); all False without a detection."""
-    out = dict(known_geometry=False, known_part=False, any_particle=False)
-    g = det.grasps.get(case.part_name) if det is not None else None
-    if g is None:
-        return out
-    finite = np.flatnonzero(np.isfinite(g.log_weight))
-    if len(finite) == 0:
-        return out
-    order = finite[np.argsort(-g.log_weight[finite], kind="stable")]
-    e = referee.evaluate(g.pose[order], judged_widths(referee, g.width[order]),
-                         case.target_object, case.part_name)
-    sound = e.antipodal & e.collision_free
-    out["known_geometry"] = bool(sound.any() and e.success[np.argmax(sound)])
-    out["known_part"] = bool(e.on_part.any() and e.success[np.argmax(e.on_part)])
-    out["any_particle"] = bool(e.success.any())
-    return out
+from vimex_jax.sim.verdicts import ceiling_verdicts, first_failure, judged_widths  # noqa: E402
 
 
 def scene_picture(case, det, intrinsics, top: int = 3):
@@ -149,18 +112,16 @@ def main(argv=None) -> int:
     ap.add_argument("--grasp", action="append", default=[], metavar="PATH=VALUE",
                     help="override a GraspConfig number by its dotted path into the nested configs, "
                          "e.g. --grasp scan.contact_weight=0 or --grasp part_mass.weight=4 (repeatable)")
-    ap.add_argument("--register", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a RegisterConfig number of the shape completion, e.g. --register "
-                         "scale_range=0 for rigid fits (repeatable)")
     ap.add_argument("--classical", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a ClassicalConfig number of the featurizer, e.g. --classical "
                          "weight_thickness=2 (repeatable)")
-    ap.add_argument("--engine", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override an EngineConfig number, e.g. --engine scan_part_weight=0 to leave the "
-                         "part fields to the view alone (repeatable)")
+    ap.add_argument("--engine", action="append", default=[], metavar="PATH=VALUE",
+                    help="override an EngineConfig number by its dotted path, e.g. --engine "
+                         "shape.part_weight=0 to leave the part fields to the view alone, --engine "
+                         "shape.register.scale_range=0 for rigid scan fits (repeatable)")
     ap.add_argument("--no-shape-completion", action="store_true",
                     help="grasp from the one-view fields alone: do not register the annotated "
-                         "instance's scan to the detections (EngineConfig.shape_completion = None)")
+                         "instance's scan to the detections (EngineConfig.shape = None)")
     ap.add_argument("--scan-labels", action=argparse.BooleanOptionalAction, default=True,
                     help="label the scans' samples with their parts from the scribbles (DemoConfig.scan_labels, "
                          "the default); --no-scan-labels reads them from their descriptors everywhere")
@@ -176,7 +137,6 @@ def main(argv=None) -> int:
     # The overrides first, so a mistyped one fails before anything is built.
     from vimex_jax.errors import InputError
     from vimex_jax.features.classical import ClassicalConfig, ClassicalFeaturizer
-    from vimex_jax.geometry.register import RegisterConfig
     from vimex_jax.configs import number_paths, replace_path
     from vimex_jax.grasp import GraspConfig
 
@@ -192,43 +152,33 @@ def main(argv=None) -> int:
         except (ValueError, TypeError) as err:
             ap.error(f"{flag} takes FIELD=VALUE with a {type(base).__name__} number field ({err})")
 
-    def grasp_overridden(base, options):
-        """``base`` with ``--grasp PATH=VALUE`` numbers replaced, PATH dotted into the nested
+    def path_overridden(base, options, flag):
+        """``base`` with ``--flag PATH=VALUE`` numbers replaced, PATH dotted into the nested
         configs (``scan.contact_weight``), each value cast to the field's type."""
+        name = type(base).__name__
         numbers = number_paths(base)
         for option in options:
             path, eq, value = option.partition("=")
             if not eq:
-                ap.error(f"--grasp takes FIELD=VALUE with a GraspConfig number field, got {option!r} "
-                         "(e.g. scan.contact_weight=0)")
+                ap.error(f"{flag} takes PATH=VALUE with a number field of {name}, got {option!r}")
             if path not in numbers:
-                ap.error(f"--grasp names {path!r}, not a GraspConfig number field; one of: {', '.join(numbers)}")
+                ap.error(f"{flag} names {path!r}, not a number field of {name}; one of: {', '.join(numbers)}")
             try:
                 number = numbers[path](float(value))
             except ValueError as err:
-                ap.error(f"--grasp takes FIELD=VALUE with a GraspConfig number field ({err})")
+                ap.error(f"{flag} takes PATH=VALUE with a number field of {name} ({err})")
             try:
                 base = replace_path(base, path, number)
             except InputError as err:  # a value the config refuses
-                ap.error(f"--grasp: {err}")
+                ap.error(f"{flag}: {err}")
         return base
 
-    grasp = grasp_overridden(GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)), args.grasp)
-    from vimex_jax.demo import DEMO_SCALE_RANGE
-
-    register = overridden(RegisterConfig(scale_range=DEMO_SCALE_RANGE), args.register, "--register")
+    grasp = path_overridden(GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)), args.grasp,
+                            "--grasp")
     from vimex_jax.engine import EngineConfig
 
-    numbers = {f.name: type(f.default) for f in dataclasses.fields(EngineConfig) if type(f.default) in (int, float)}
-    try:
-        engine_overrides = {k: numbers[k](float(v)) for k, v in (o.split("=", 1) for o in args.engine)}
-        EngineConfig(**engine_overrides)  # a value the config refuses fails here
-    except InputError as err:
-        ap.error(f"--engine: {err}")
-    except KeyError as err:
-        ap.error(f"--engine names {err}, not an EngineConfig number field ({', '.join(sorted(numbers))})")
-    except ValueError as err:
-        ap.error(f"--engine takes FIELD=VALUE with a number ({err})")
+    base = EngineConfig.sim_benchmark(shape=None) if args.no_shape_completion else EngineConfig.sim_benchmark()
+    path_overridden(base, args.engine, "--engine")  # a mistyped path fails here, before anything is built
     try:  # without overrides, the default classical featurizer
         featurizer = ClassicalFeaturizer(overridden(ClassicalConfig(), args.classical, "--classical"))
     except InputError as err:
@@ -251,9 +201,9 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     described = demo.build_task(featurizer, config, max_memory=args.memory)
     t_describe = time.perf_counter() - t0
-    completion = {"shape_completion": None if args.no_shape_completion else register}
-    engine_config = demo.engine_config(featurizer, config, len(instances), max_memory=args.memory, grasp=grasp,
-                                       **completion, **engine_overrides)
+    completion = {"shape": None} if args.no_shape_completion else {}
+    engine_config = path_overridden(demo.engine_config(featurizer, config, len(instances), max_memory=args.memory,
+                                                       grasp=grasp, **completion), args.engine, "--engine")
     engine = Engine(described.task, featurizer, engine_config)
 
     os.makedirs(args.out, exist_ok=True)
@@ -367,7 +317,7 @@ def main(argv=None) -> int:
         f.write("# Affordance benchmark (synthetic, classical featurizer)\n\n" + summary + "\n\n"
                 + (ceiling_table + "\n\n" if ceiling_table else "") + table + "\n")
     path = write_json(args.name, {
-        "config": {"grasp_overrides": args.grasp, "register_overrides": args.register, "engine_overrides": args.engine, "classical_overrides": args.classical, "category_positives": config.category_positives, "scan_labels": args.scan_labels, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings, "shape_completion": not args.no_shape_completion,
+        "config": {"grasp_overrides": args.grasp, "engine_overrides": args.engine, "classical_overrides": args.classical, "category_positives": config.category_positives, "scan_labels": args.scan_labels, "poses": poses, "second_instance": second, "particles": args.particles, "voxels": args.voxels, "memory": args.memory, "seed": args.seed, "keys": args.keys, "ceilings": args.ceilings, "shape_completion": not args.no_shape_completion,
                    "image_size": list(config.image_size), "views": config.views, "featurizer": featurizer.identity()},
         "rates": {"first_instance": first_rate, "second_instance": second_rate if n2 else None, "all": all_rate},
         "mean_rates_over_keys": {"first_instance": mean_rates[0], "second_instance": mean_rates[1] if n2 else None,

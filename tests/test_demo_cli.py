@@ -131,9 +131,13 @@ def test_bench_lists_and_refuses_unknown_names(capsys, tmp_path, monkeypatch):
 @pytest.mark.parametrize("flag, option, message", [
     ("--classical", "no_such=1", "--classical names a field ClassicalConfig does not have"),
     ("--classical", "weight_lab=heavy", "--classical takes FIELD=VALUE with a ClassicalConfig number field"),
-    ("--grasp", "mass_weight", "--grasp takes FIELD=VALUE with a GraspConfig number field"),
-    ("--grasp", "mass_weight=-1", "--grasp: GraspConfig.mass_weight must be >= 0, got -1.0"),
+    ("--grasp", "part_mass.weight", "--grasp takes PATH=VALUE with a number field of GraspConfig"),
+    ("--grasp", "part_mass.weight=-1", "--grasp: GraspConfig.part_mass.weight must be >= 0, got -1.0"),
+    ("--grasp", "mass_weight=1", "--grasp names 'mass_weight', not a number field of GraspConfig"),
     ("--classical", "clip=3", "--classical: classical featurizer: clip must be in (0, 1], got 3.0"),
+    ("--engine", "shape.no_such=1", "--engine names 'shape.no_such', not a number field of EngineConfig"),
+    ("--engine", "shape.part_weight=-1", "--engine: ShapeCompletion.part_weight must be >= 0, got -1.0"),
+    ("--engine", "shape.part_weight=x", "--engine takes PATH=VALUE with a number field of EngineConfig"),
 ])
 def test_grasp_benchmark_names_a_bad_override(flag, option, message):
     """The overrides are read before anything is built, so a mistyped one fails in seconds."""
@@ -149,12 +153,9 @@ def test_grasp_benchmark_ceilings_take_the_heaviest_particle_of_each_kind():
     """``--ceilings``: with the referee's verdicts per particle, known geometry is the success of
     the heaviest antipodal and collision-free particle, known part that of the heaviest on-part
     one, any particle whether one succeeds; -inf particles are never judged."""
-    import importlib.util
     from types import SimpleNamespace
 
-    spec = importlib.util.spec_from_file_location("grasp_sim", GRASP_SIM)
-    grasp_sim = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(grasp_sim)
+    from vimex_jax.sim import verdicts
 
     # Particle i carries i in its pose; the verdicts are per particle, whatever the order asked.
     antipodal = np.array([1, 1, 0, 1, 1], bool)
@@ -175,15 +176,15 @@ def test_grasp_benchmark_ceilings_take_the_heaviest_particle_of_each_kind():
     case = SimpleNamespace(part_name="handle", target_object=0)
     grasps = SimpleNamespace(pose=poses, width=np.full(5, 0.03), log_weight=log_weight)
     det = SimpleNamespace(grasps={"handle": grasps})
-    got = grasp_sim.ceiling_verdicts(referee, det, case)
+    got = verdicts.ceiling_verdicts(referee, det, case)
     assert asked == [[2, 0, 1, 3]]
     # Heaviest sound particle: 1 (off part, fails); heaviest on part: 2 (not antipodal, fails);
     # 3 succeeds.
     assert got == dict(known_geometry=False, known_part=False, any_particle=True)
     on_part[1] = True  # now the heaviest sound particle succeeds
-    assert grasp_sim.ceiling_verdicts(referee, det, case)["known_geometry"] is True
+    assert verdicts.ceiling_verdicts(referee, det, case)["known_geometry"] is True
     antipodal[2] = free[2] = True  # and the heaviest on-part one
-    assert grasp_sim.ceiling_verdicts(referee, det, case)["known_part"] is True
-    assert grasp_sim.ceiling_verdicts(referee, None, case) == dict(known_geometry=False, known_part=False, any_particle=False)
+    assert verdicts.ceiling_verdicts(referee, det, case)["known_part"] is True
+    assert verdicts.ceiling_verdicts(referee, None, case) == dict(known_geometry=False, known_part=False, any_particle=False)
     grasps.log_weight = np.full(5, -np.inf)
-    assert grasp_sim.ceiling_verdicts(referee, det, case) == dict(known_geometry=False, known_part=False, any_particle=False)
+    assert verdicts.ceiling_verdicts(referee, det, case) == dict(known_geometry=False, known_part=False, any_particle=False)
