@@ -229,8 +229,9 @@ class TaskDescription:
     def set_shape(self, name: str, shape: ShapeModel | None, descriptors=None, metadata=None) -> None:
         """The object's scanned surface (``memory.shape_model``): points (S, 3) and outward unit
         normals (S, 3) in the scan's frame, metres, the area each point stands for (S,) m², and
-        valid (S,). The engine registers it to each
-        detection to fill in the hidden side (``geometry.register``); None removes it.
+        valid (S,), kept as the object's :attr:`~vimex_jax.task.ObjectDescription.scan` (a
+        :class:`~vimex_jax.scan.Scan`). The engine registers it to each detection to fill in
+        the hidden side (``geometry.register``); None removes the scan and all it carries.
 
         ``descriptors`` (optional) are the samples' spatial descriptors from the scan's posed
         photos: a :class:`~vimex_jax.memory.VertexDescriptors` (``memory.vertex_descriptors(
@@ -240,9 +241,9 @@ class TaskDescription:
         than the exemplars, take the parts the photos showed there.
 
         ``metadata`` (optional, (S, R)) are the samples' own metadata rows measured on the scan
-        (``memory.shape_metadata``, laid out as the memory's records; a zero row: none). With
-        them the engine reads the antipodal distances on the fitted scan
-        (``fields.scan_metadata``) instead of the descriptor matches' expectation."""
+        (``memory.shape_metadata``, laid out as the memory's records; a zero row: none). They
+        travel with the scan into :attr:`TaskArrays.scan <vimex_jax.task.TaskArrays>`, where
+        ``fields.scan_metadata`` reads the antipodal distances on a fitted scan."""
         obj = self._object(name)
         if shape is None:
             obj.scan = None
@@ -279,7 +280,8 @@ class TaskDescription:
         engine then reads the scan's parts from them instead of from the samples'
         descriptors (``fields.scan_sample_parts``). None removes them; a new
         :meth:`set_shape` drops them, renaming or removing a part carries its row along, and
-        a part added later needs labels again (:meth:`arrays` names it)."""
+        a part added later needs labels again (:meth:`arrays` names it). They are kept as the
+        scan's ``parts`` ``{part name: (S,)}``, ``labelled`` True."""
         obj = self._object(name)
         if part_prob is None:
             if obj.scan is not None:
