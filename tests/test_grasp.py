@@ -7,10 +7,10 @@ import pytest
 
 import vimex_jax.grasp as grasp
 from vimex_jax.errors import InputError
-from vimex_jax.fields import ObjectField, complete_field, scan_metadata, scan_parts
+from vimex_jax.fields import ObjectField, complete_field, scan_parts
 from vimex_jax.geometry import register
 from vimex_jax.geometry.register import Registration
-from vimex_jax.memory import ANTIPODAL_EDGES, antipodal_metadata, shape_model
+from vimex_jax.memory import shape_model
 from vimex_jax.geometry import voxels
 from vimex_jax.grasp import (
     GraspConfig,
@@ -537,66 +537,6 @@ def _scan_rows_reference(field, points, rows, counted, radius):
                 near_total += _shifted(total, (dx, dy, dz))
                 near += _shifted(count, (dx, dy, dz))
     return near_total / np.maximum(near, 1e-12)[..., None], near
-
-
-def _box_extent_rows(normals, depth):
-    """The box's antipodal distance along each sample's normal: its extent on that axis."""
-    extent = np.array([0.04, 0.056, depth])
-    return (np.abs(normals) @ extent)[:, None].astype(np.float32)
-
-
-def test_a_fitted_scan_gives_the_seen_surface_its_own_antipodal_distances(field):
-    """The field's memory says 1 cm through the box's front face; the box's scan measures its
-    depth, 3.2 cm, and its sides' extents. Samples at y > 2 cm carry no distance (zero rows)."""
-    front = np.asarray(field.state) == voxels.SURFACE
-    one = make_field(field.state, field.normals, field.part_prob, np.where(front, 0.01, 0.0)[..., None])
-    scan = _box_scan()
-    pts, nrm = np.asarray(scan.points), np.asarray(scan.normals)
-    rows = np.where((pts[:, 1] > 0.02)[:, None], 0.0, _box_extent_rows(nrm, DEPTH))
-    out = np.asarray(scan_metadata(one, scan, jnp.asarray(rows), _FIT, radius=0.005).metadata)
-    mean, near = _scan_rows_reference(one, pts, rows, rows[:, 0] > 0, 0.005)
-    reads = front & (near > 0.5)
-    assert reads.sum() > 50 and (front & ~reads).sum() > 5  # the band at y > 2 cm reads nothing
-    np.testing.assert_allclose(out[reads], mean[reads], atol=1e-6)
-    np.testing.assert_array_equal(out[~reads], np.asarray(one.metadata)[~reads])  # off the surface, out of reach
-    c = np.asarray(voxels.voxel_centers(field.grid, front.shape))
-    middle = front & (np.abs(c[..., 0]) < 0.012) & (np.abs(c[..., 1]) < 0.012)
-    np.testing.assert_allclose(out[middle, 0], DEPTH, atol=1e-6)
-    # A failed fit and weight 0 keep the field's metadata; weight ½ is the mean of the two.
-    refused = scan_metadata(one, scan, jnp.asarray(rows), _FIT._replace(ok=jnp.bool_(False)))
-    np.testing.assert_array_equal(refused.metadata, one.metadata)
-    np.testing.assert_array_equal(scan_metadata(one, scan, jnp.asarray(rows), _FIT, weight=0.0).metadata, one.metadata)
-    half = np.asarray(scan_metadata(one, scan, jnp.asarray(rows), _FIT, weight=0.5).metadata)
-    np.testing.assert_allclose(half[middle, 0], 0.5 * (0.01 + DEPTH), atol=1e-6)
-
-
-def test_a_stretched_fit_moves_the_scans_samples_and_keeps_their_distances(field):
-    """A scan of half the box's depth (1.6 cm through its front, measured on itself) fitted
-    stretched x2 in depth: its samples land on the box's faces, and the front reads the scanned
-    half box's 1.6 cm (rows are the scanned instance's, not stretched); mode rows
-    (memory.antipodal_metadata) are read as they are."""
-    import open3d as o3d
-
-    front = np.asarray(field.state) == voxels.SURFACE
-    one = make_field(field.state, field.normals, field.part_prob, np.zeros((*front.shape, 1)))
-    half = o3d.geometry.TriangleMesh.create_box(0.04, 0.056, DEPTH / 2).translate((-0.02, -0.028, -DEPTH / 4))
-    scan = jax.tree.map(jnp.asarray, shape_model(half, 3000))
-    rows = _box_extent_rows(np.asarray(scan.normals), DEPTH / 2)
-    fit = _FIT._replace(pose=jnp.eye(4).at[2, 3].set(0.500 + DEPTH / 2), scale=jnp.array([1.0, 1.0, 2.0]))
-    stretched = np.asarray(scan_metadata(one, scan, jnp.asarray(rows), fit).metadata)
-    placed, _ = register.place(scan, fit.pose, fit.scale)
-    mean, near = _scan_rows_reference(one, np.asarray(placed), rows, rows[:, 0] > 0, 0.005)
-    reads = front & (near > 0.5)
-    assert reads.sum() == front.sum()  # the stretched scan covers the whole front face
-    np.testing.assert_allclose(stretched[reads], mean[reads], atol=1e-6)
-    c = np.asarray(voxels.voxel_centers(field.grid, front.shape))
-    middle = front & (np.abs(c[..., 0]) < 0.012) & (np.abs(c[..., 1]) < 0.012)
-    np.testing.assert_allclose(stretched[middle, 0], DEPTH / 2, atol=1e-6)
-    modes = antipodal_metadata(rows[:, 0], ANTIPODAL_EDGES)
-    one_modes = one._replace(metadata=jnp.zeros((*front.shape, modes.shape[1])))
-    got = np.asarray(scan_metadata(one_modes, scan, jnp.asarray(modes), fit).metadata)[middle]
-    front_row = modes[np.argmax(np.abs(np.asarray(scan.normals)[:, 2]))]
-    np.testing.assert_allclose(got, np.broadcast_to(front_row, got.shape), atol=1e-6)
 
 
 def test_completed_field_keeps_the_far_finger_out_of_the_hidden_side(field, table):

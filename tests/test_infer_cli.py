@@ -116,8 +116,8 @@ def test_infer_on_a_generated_scene_written_to_png(tmp_path, capsys):
                              scan_labels=True)
     described = demo.build_task(make_featurizer("classical"), config)
     mug = described.task.objects["mug"]
-    assert list(mug.shape_part_prob) == list(mug.parts)  # the scribbles labelled the scan
-    handle = np.asarray(mug.shape_part_prob["handle"])
+    assert list(mug.scan.parts) == list(mug.parts)  # the scribbles labelled the scan
+    handle = np.asarray(mug.scan.parts["handle"])
     assert 0.05 < np.mean(handle > 0.5) < 0.3  # the handle is a small share of the mug's surface
     demo.save_store(tmp_path / "negs.store", described)
     described.task.save(tmp_path / "mug.task")

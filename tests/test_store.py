@@ -273,7 +273,7 @@ def _planned_store(root, n=3):
     (lambda g, z: g.__setitem__((1, 2), np.nan), "image 1 has global NaN"),
     (lambda g, z: z.__setitem__((2, 3, 0), np.nan), "image 2 has spatial NaN"),
     (lambda g, z: g.__setitem__(0, g[0] * 9.0), "image 0 has global a descriptor of norm 9"),
-    (lambda g, z: z.__setitem__((1, 0), 0.0), "image 1 has spatial a descriptor of norm 0"),
+    (lambda g, z: z.__setitem__((1, 0), 0.5 * z[1, 0]), "image 1 has spatial a descriptor of norm 0.(5|4999)"),
 ])
 def test_write_chunk_refuses_nan_and_non_unit_descriptors(tmp_path, damage, message):
     root = str(tmp_path / "s")
@@ -284,6 +284,17 @@ def test_write_chunk_refuses_nan_and_non_unit_descriptors(tmp_path, damage, mess
     with pytest.raises(InputError, match=message):
         store.write_chunk(root, 0, 0, g, z, np.arange(3), ["a", "b", "c"], stats.NegativeStats.empty(D), "float16")
     assert not os.path.exists(store.chunk_dir(root, 0))  # nothing written
+
+
+def test_write_chunk_takes_zero_descriptors(tmp_path):
+    """A featurizer's empty patch normalises to the zero vector: stored as it is, not refused."""
+    root = str(tmp_path / "s")
+    _planned_store(root)
+    rng = np.random.default_rng(3)
+    g, z = unit(rng.normal(size=(3, D))), unit(rng.normal(size=(3, P, D)))
+    z[1, 0] = 0.0
+    store.write_chunk(root, 0, 0, g, z, np.arange(3), ["a", "b", "c"], stats.NegativeStats.empty(D), "float16")
+    assert os.path.exists(store.chunk_dir(root, 0))
 
 
 def test_write_chunk_refuses_sizes_that_disagree(tmp_path):

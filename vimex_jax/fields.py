@@ -375,52 +375,11 @@ def scan_parts(
     )
 
 
-def scan_metadata(
-    field: ObjectField,
-    model: ShapeModel,
-    sample_meta: Float[Array, "S R"],
-    registration: Registration,
-    radius: float = 0.005,
-    weight: float = 1.0,
-) -> ObjectField:
-    """The field's metadata on its SURFACE voxels mixed with the registered scan's own.
-
-    ``sample_meta`` are the scan samples' metadata rows measured on the scan itself
-    (``memory.shape_metadata``, the memory's layout; a zero row, a sample with no antipodal
-    distance, is skipped). Section 5.3's field is the expectation of the records whose
-    descriptors match the view's; where the scan registers, the place on the scanned object
-    under each surface voxel is known instead, and its metadata can be read there. Each
-    SURFACE voxel reads the mean row of the posed samples within ``radius`` (a cube) of its
-    centre, and becomes ``(1 − weight) · field + weight · scan``: a mixture of two
-    expectations, still one. Voxels with no sample in reach, every voxel of a failed
-    registration (``ok`` False), and ``weight`` 0 keep the field's metadata.
-
-    The rows are read as the scanned instance measured them, not stretched with the fit: the
-    fit's three scales are fitted to the seen surface as a whole and say little about a part's
-    own thickness. On the grasp benchmark the blue drill's fit shrinks the red drill's scan
-    to 0.83 across (the blue barrel is thinner) while its handle is 4 mm thicker; stretched
-    distances close the gripper onto it (key 0: 83.3 % and 93.8 % for seeds 0 and 1 against
-    87.5 % and 95.8 % unstretched).
-
-    This matters where the descriptors match records of another geometry: an instance
-    coloured otherwise than the scanned one matches the scan's floor and handle records
-    (8–10 mm through) on its wall, and its body's expected antipodal distance is then a
-    centimetre instead of its diameter: its best grasps pinch the rim.
-    """
-    placed, _ = register.place(model, registration.pose, registration.scale)
-    near_rows, near = _near_sums(field, placed, sample_meta, model.valid & (sample_meta[:, 0] > 0), radius)
-    meta = field.metadata.reshape(field.state.size, -1)
-    scan = near_rows / jnp.maximum(near, 1e-12)[:, None]
-    use = registration.ok & field.valid & (near > 0.5) & (field.state.reshape(-1) == voxels.SURFACE)
-    mixed = jnp.where(use[:, None], (1.0 - weight) * meta + weight * scan, meta)
-    return field._replace(metadata=mixed.reshape(field.metadata.shape))
-
-
 def _near_sums(field: ObjectField, placed: Float[Array, "S 3"], rows: Float[Array, "S C"], counted: Bool[Array, "S"],
                radius: float) -> tuple[Float[Array, "V C"], Float[Array, "V"]]:
     """Per voxel of ``field`` (flattened, V): the sums of ``rows`` over the ``counted`` samples
     at ``placed`` whose voxels lie within ``radius`` (a cube) of its centre, and how many those
-    are; the readings of :func:`scan_parts` and :func:`scan_metadata`. Samples are binned to
+    are; the reading of :func:`scan_parts`. Samples are binned to
     their voxels and the cube summed on summed-area tables."""
     shape = field.state.shape
     grid = field.grid

@@ -409,8 +409,9 @@ def shape_metadata(
     each sample's antipodal distance along its inward normal. A sample whose ray escapes the
     mesh gets a zero row (no distance), as an invalid record carries none.
 
-    The engine reads them where a detection's scan registers (``fields.scan_metadata``): there
-    the metadata comes from the fitted scan's own geometry, not from descriptor matches.
+    They travel with the task's scan (:class:`~vimex_jax.scan.Scan`) for users and tools that
+    read the scanned instance's own antipodal distances; the engine's fields take theirs from
+    the memory's records (section 5.3).
     """
     import open3d as o3d
 

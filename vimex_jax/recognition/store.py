@@ -51,6 +51,7 @@ from vimex_jax.recognition.store_reader import NegativeStore  # noqa: F401  (re-
 
 # |‖x‖ - 1| above this is refused: float16 rounding of a unit vector stays well below 1e-2.
 UNIT_TOLERANCE = 1e-2
+ZERO_NORM = 1e-6  # below this a descriptor counts as the zero vector
 _CHECK_ROWS = 64  # rows per block when validating (bounds the float32 temporaries)
 
 
@@ -61,18 +62,21 @@ def _npy_bytes(arr: np.ndarray) -> bytes:
 
 
 def _first_bad_row(x: np.ndarray) -> tuple[int, str] | None:
-    """(row, what is wrong) of the first row of ``x`` (n, ..., D) with a non-finite or non-unit vector."""
+    """(row, what is wrong) of the first row of ``x`` (n, ..., D) with a non-finite vector, or one
+    neither unit nor zero."""
     for lo in range(0, len(x), _CHECK_ROWS):
         block = np.asarray(x[lo : lo + _CHECK_ROWS], np.float32)
         finite = np.isfinite(block).reshape(len(block), -1).all(axis=1)
         if not finite.all():
             return lo + int(np.argmin(finite)), "NaN or inf values"
         norm = np.sqrt(np.square(block).sum(axis=-1)).reshape(len(block), -1)
-        off = np.abs(norm - 1.0).max(axis=1)
+        # A zero vector is what L2 normalisation makes of an empty patch (no colour, no
+        # gradient): it carries no similarity either way, so it is allowed beside unit vectors.
+        off = np.where(norm < ZERO_NORM, 0.0, np.abs(norm - 1.0)).max(axis=1)
         if (off > UNIT_TOLERANCE).any():
             r = int(np.argmax(off > UNIT_TOLERANCE))
             worst = norm[r][np.argmax(np.abs(norm[r] - 1.0))]
-            return lo + r, f"a descriptor of norm {worst:.4g} (descriptors must be unit vectors: L2-normalise them)"
+            return lo + r, f"a descriptor of norm {worst:.4g} (descriptors must be unit vectors, or zero: L2-normalise them)"
     return None
 
 

@@ -242,8 +242,8 @@ class TaskDescription:
 
         ``metadata`` (optional, (S, R)) are the samples' own metadata rows measured on the scan
         (``memory.shape_metadata``, laid out as the memory's records; a zero row: none). They
-        travel with the scan into :attr:`TaskArrays.scan <vimex_jax.task.TaskArrays>`, where
-        ``fields.scan_metadata`` reads the antipodal distances on a fitted scan."""
+        travel with the scan into :attr:`TaskArrays.scan <vimex_jax.task.TaskArrays>` for tools
+        that read the scanned instance's own antipodal distances."""
         obj = self._object(name)
         if shape is None:
             obj.scan = None
