@@ -40,6 +40,7 @@ def demo_run(tmp_path_factory):
     return rc, out, results, stdout.getvalue()
 
 
+@pytest.mark.slow
 def test_demo_writes_everything_and_reports(demo_run):
     rc, out, results, text = demo_run
     assert rc == 0
@@ -58,6 +59,7 @@ def test_demo_writes_everything_and_reports(demo_run):
     assert [d["scan_fitted"] for d in summary["scenes"][0]["detections"]] == [bool(d.shape.ok) for d in results[0]]
 
 
+@pytest.mark.slow
 def test_demo_pictures_are_images_of_the_scene(demo_run):
     _, out, results, _ = demo_run
     det = cv2.imread(str(out / "scene0_detections.png"))
@@ -70,6 +72,7 @@ def test_demo_pictures_are_images_of_the_scene(demo_run):
             assert img is not None and img.shape == (240, 320, 3)
 
 
+@pytest.mark.slow
 def test_demo_grasp_files_match_the_returned_grasps(demo_run):
     _, out, results, _ = demo_run
     want = outputs.records_from_result(results[0], top=5)
@@ -95,6 +98,7 @@ def test_demo_grasp_files_match_the_returned_grasps(demo_run):
     assert len(mesh.triangles) == 36 * len(got)
 
 
+@pytest.mark.slow
 def test_demo_saved_task_loads_with_its_store(demo_run):
     from vimex_jax.recognition.store import NegativeStore
     from vimex_jax.task import TaskDescription

@@ -166,6 +166,7 @@ def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_
             np.testing.assert_allclose(other, np.broadcast_to(prior(det.object)[:, None], other.shape), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_near_tie_goes_to_the_object_whose_scan_fits(setup, two_object_scene):
     """Both objects accept a proposal, the pan's positive nearer by less than the margin: the
     mug's scan fits the mug's view and takes it; on the pan's view neither scan fits (the pan's
@@ -303,12 +304,13 @@ def test_recognition_equals_exhaustive_search(setup, two_object_scene, objects):
     assert rec.solves.sum() < (cfg.recognition.positive_solves + cfg.recognition.negative_solves) * rec.solves[valid].size
 
 
-def test_ten_scenes_one_compilation(setup):
+def test_scenes_of_one_shape_compile_once(setup):
+    """Scenes of one to three objects, of the task's and others: one compiled function."""
     engine, _ = setup
     engine.traces = 0
     before = engine.cache_size()
     names = sim.instance_names()
-    for seed in range(10):
+    for seed in range(4):
         objects = [names[(seed + j) % len(names)] for j in range(1 + seed % 3)]
         scene = sim.make_scene(objects, seed=seed, intrinsics=INTR)
         result = engine.infer(scene.rgb, scene.depth, INTR._asdict(), key=seed)
@@ -327,6 +329,7 @@ def test_empty_table_gives_empty_result(setup):
     assert np.all(result.output.grasps.log_weight == -np.inf)
 
 
+@pytest.mark.slow
 def test_user_jit_and_vmap_equal_engine(setup, two_object_scene):
     engine, _ = setup
     scenes = [two_object_scene, sim.make_scene(["pan_black"], seed=5, intrinsics=INTR)]

@@ -426,6 +426,7 @@ def _box_scan():
 _FIT = Registration(jnp.eye(4), jnp.float32(1.0), jnp.float32(0.0), jnp.bool_(True), jnp.ones(3))
 
 
+@pytest.mark.slow
 def test_complete_field_empties_hidden_voxels_outside_the_scan(field):
     plated, c, plate = _with_hidden_plate(field)
     done = complete_field(plated, _box_scan(), _FIT)
@@ -442,6 +443,7 @@ def test_complete_field_empties_hidden_voxels_outside_the_scan(field):
     np.testing.assert_array_equal(refused.state, plated.state)
 
 
+@pytest.mark.slow
 def test_a_stretched_fit_completes_the_field_as_the_object_itself_would(field):
     """A scan of half the box's depth, centred on its own origin, registered stretched ×2 in
     depth: the field is completed as with the box's own scan."""

@@ -136,6 +136,7 @@ def test_register_recovers_the_pose_of_the_scanned_object(drill_view):
     np.testing.assert_array_equal(fit.scale, 1.0)  # rigid by default
 
 
+@pytest.mark.slow
 def test_a_scale_range_fits_a_scan_of_other_proportions(drill_view):
     """The scan is the drill shrunk by 12 % along its length and grown by 8 % in height: a
     rigid fit explains few of the seen points and lands centimetres off, a stretched one
@@ -159,6 +160,7 @@ def _table_plane(scene):
     return jnp.asarray(world_from_camera[2], jnp.float32)
 
 
+@pytest.mark.slow
 def test_the_support_plane_holds_a_stretched_fit_on_the_table():
     """The red mug's scan fitted to the blue mug, 21 % taller: seen from above, its rim and inner
     wall alone let a stretched fit settle short of the table; with the table given, the fit

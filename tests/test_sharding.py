@@ -94,6 +94,7 @@ DEVICES_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_four_host_devices_equal_one(images, tmp_path):
     script = tmp_path / "devices.py"
     script.write_text(DEVICES_SCRIPT)
