@@ -14,6 +14,11 @@ synthetic set of random unit descriptors (global on the device, a working set's 
 Fields and grasps are timed on the scene's detection slots (the fused path skips empty slots);
 ``--full-slots`` adds their cost with every proposal the proposer found taken as a detection.
 
+The demo's configuration (shape completion on: each object's scan registered to its detection,
+the hidden side filled in, the grasps' contacts weighed on the scan) runs beside the one-view
+engine in the same run, with the registration and the scan-contact grasps as their own stages;
+``--batch N`` times ``Engine.infer_batch`` of N scenes against N single calls.
+
 Writes a Markdown table to stdout and benchmarks/results/engine.json.
 Goals (warm, 2 CPU cores): <= 0.3 s per scene classical, <= 1.5 s ViT-S/14.
 """
@@ -73,10 +78,11 @@ def make_featurizer(name: str):
     return DinoV2Featurizer(cfg, dinov2.init_params(cfg, jax.random.key(0)))
 
 
-def build_task(featurizer, intr, objects, views_per_object):
-    """Positives, one scribbled part per object part and a memory from the mesh (as vimex demo)."""
+def build_task(featurizer, intr, objects, views_per_object, scans: bool = False):
+    """Positives, one scribbled part per object part and a memory from the mesh (as vimex demo);
+    with ``scans`` also each object's scanned surface with its samples' descriptors."""
     from vimex_jax import sim
-    from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories
+    from vimex_jax.memory import PosedView, memory_from_mesh, pool_memories, shape_model, vertex_descriptors
     from vimex_jax.scribbles import make_part, part_descriptors
     from vimex_jax.task import TaskDescription
 
@@ -101,6 +107,9 @@ def build_task(featurizer, intr, objects, views_per_object):
                          v.objects[0].object_to_camera, v.depth) for i, v in enumerate(views)]
         task.set_memory(name, pool_memories([memory_from_mesh((obj.vertices, obj.triangles), pvs,
                                                               featurizer.patch_size, featurizer.stride)]))
+        if scans:
+            scan = shape_model((obj.vertices, obj.triangles))
+            task.set_shape(name, scan, vertex_descriptors(scan.points, pvs, featurizer.patch_size, featurizer.stride))
     return task
 
 
@@ -114,7 +123,7 @@ def bench_one(name: str, args) -> list[dict]:
     intr = sim.default_intrinsics(w, h, 600.0 * w / 640)
     featurizer = make_featurizer(name)
     t0 = time.perf_counter()
-    task = build_task(featurizer, intr, args.objects, args.views)
+    task = build_task(featurizer, intr, args.objects, args.views, scans=args.completion)
     negs = SyntheticNegatives(args.negatives, featurizer.grid[0] * featurizer.grid[1], featurizer.dim)
     # Pad the memory to what the task holds (rounded up), as a user sizing the engine would: the
     # metadata softmax streams over every padded record.
@@ -191,6 +200,79 @@ def bench_one(name: str, args) -> list[dict]:
                  "stablehlo_lines": hlo_lines})
     print(f"{name}: {len(out)} detection(s): {[d.object for d in out]}; recognition-to-grasps function: "
           f"{hlo_lines} StableHLO lines", file=sys.stderr)
+    if args.completion:
+        rows += bench_completion(name, args, engine, negs, scene, intr)
+    if args.batch:
+        rows += bench_batch(name, args, engine, intr)
+    return rows
+
+
+def bench_completion(name, args, one_view, negs, scene, intr) -> list[dict]:
+    """The demo's configuration (shape completion on, ``EngineConfig.sim_benchmark().shape``)
+    beside the one-view engine, in one run: the fused call of each, and the registration and
+    the grasps with the scan's contacts as their own stages."""
+    from vimex_jax import engine as eng_mod
+
+    config = one_view.config.replace(shape=eng_mod.EngineConfig.sim_benchmark().shape)
+    t0 = time.perf_counter()
+    engine = eng_mod.Engine(one_view.task, one_view.featurizer, config, negatives=negs)
+    jax.block_until_ready(engine.infer_output(scene.rgb, scene.depth, intr._asdict(), key=0))
+    compile_s = time.perf_counter() - t0
+    rgb, depth, intr_c = engine._check_scene(scene.rgb, scene.depth, intr._asdict())
+    key = jax.random.key(0)
+    keys = eng_mod.SceneKeys.of(key)
+    cfg, arrays, params = engine.config, engine.arrays, engine.featurizer.params
+    props = engine._propose(rgb, depth, intr_c, key)
+    out = engine._infer(arrays, params, rgb, depth, intr_c, key, props)
+    points = jax.jit(lambda d: eng_mod.stage_proposals(cfg, rgb, d, intr_c, keys.proposals)[0])(depth)
+    support = jax.jit(lambda pt, m, k: eng_mod.support_plane(cfg, pt, m, k))(points, props.masks, keys.plane)
+    slots = eng_mod.detection_slots(cfg, out.assigned)
+    f_register = jax.jit(lambda a: eng_mod.stage_register(cfg, a, depth, intr_c, props.masks, support, out.recognition,
+                                                          slots, keys.fits))
+    f_grasps = jax.jit(lambda a, f, sl, sh: eng_mod.stage_grasps(cfg, a, points, props.masks, f, sl, support,
+                                                                 keys.particles, sh))
+    fitted_slots = eng_mod.Slots(out.slot_proposal, out.slot_object, out.slot_valid)
+    n_det = int(out.slot_valid.sum())
+    fns = {
+        "fused, one-view fields": lambda: one_view._infer(one_view.arrays, params, rgb, depth, intr_c, key,
+                                                          one_view._propose(rgb, depth, intr_c, key)),
+        "fused, shape completion": lambda: engine._infer(arrays, params, rgb, depth, intr_c, key,
+                                                         engine._propose(rgb, depth, intr_c, key)),
+        f"registration ({n_det} detections)": lambda: f_register(arrays),
+        f"grasps with scan contacts ({n_det} detections)": lambda: f_grasps(arrays, out.fields, fitted_slots,
+                                                                            out.shapes),
+    }
+    times = time_alternating(fns, repeats=args.repeats, warmup=1)
+    rows = [{"featurizer": name, "stage": stage, "seconds": sec,
+             "scenes_per_s": 1.0 / sec if stage.startswith("fused") else None} for stage, sec in times.items()]
+    ratio = times["fused, shape completion"] / times["fused, one-view fields"]
+    rows.append({"featurizer": name, "stage": "shape completion / one view (derived)", "seconds": ratio,
+                 "scenes_per_s": None})
+    rows.append({"featurizer": name, "stage": "first call, shape completion (compile)", "seconds": compile_s,
+                 "scenes_per_s": None})
+    print(f"{name}: shape completion {times['fused, shape completion']:.3f} s per scene, {ratio:.1f}x the one-view "
+          f"engine; scans fitted in {int(np.asarray(out.shapes.ok).sum())} of {n_det} detections", file=sys.stderr)
+    return rows
+
+
+def bench_batch(name, args, engine, intr) -> list[dict]:
+    """Scenes/s of ``Engine.infer_batch`` over ``args.batch`` scenes of one shape (one vmapped
+    call) against as many single ``infer`` calls."""
+    from vimex_jax import sim
+
+    scenes = [sim.make_scene(list(args.objects), seed=10 + i, intrinsics=intr) for i in range(args.batch)]
+    rgbs, depths = [s.rgb for s in scenes], [s.depth for s in scenes]
+    fns = {
+        f"{args.batch} single infer calls": lambda: [engine.infer_output(r, d, intr._asdict(), key=i)
+                                                     for i, (r, d) in enumerate(zip(rgbs, depths))],
+        f"infer_batch of {args.batch}": lambda: engine.infer_batch(rgbs, depths, intr._asdict(), key=0),
+    }
+    times = time_alternating(fns, repeats=args.repeats, warmup=1)
+    rows = [{"featurizer": name, "stage": stage, "seconds": sec, "scenes_per_s": args.batch / sec}
+            for stage, sec in times.items()]
+    single, batch = (times[k] for k in fns)
+    rows.append({"featurizer": name, "stage": "infer_batch / single calls, scenes/s (derived)",
+                 "seconds": single / batch, "scenes_per_s": None})
     return rows
 
 
@@ -211,6 +293,10 @@ def main(argv=None) -> int:
                     help="memory records per object on the device (default: the task's, rounded up to 256)")
     ap.add_argument("--full-slots", action="store_true",
                     help="also time fields and grasps with every found proposal taken as a detection")
+    ap.add_argument("--no-completion", dest="completion", action="store_false",
+                    help="skip the shape-completion engine (the demo's configuration) beside the one-view one")
+    ap.add_argument("--batch", type=int, default=8, help="scenes per infer_batch call timed against single calls "
+                    "(0: skip; default %(default)s)")
     ap.add_argument("--quick", action="store_true", help="320x240, 256 particles, 16^3 grid, classical only")
     args = ap.parse_args(argv)
     if args.quick:
