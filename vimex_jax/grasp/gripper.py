@@ -27,6 +27,7 @@ array shapes), the dimensions are traced (changing them does not recompile).
 from __future__ import annotations
 
 import dataclasses
+import json
 from typing import NamedTuple
 
 import jax
@@ -46,6 +47,8 @@ _DIMENSIONS = (
     "palm_height",
     "palm_depth",
 )
+#: Traced leaves: the dimensions and the grip force (changing them does not recompile).
+_LEAVES = _DIMENSIONS + ("grip_force",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +64,8 @@ class GripperConfig:
     palm_width:       palm extent along x; ``None`` = ``max_opening + 2 * finger_thickness``.
     palm_height:      palm extent along y.
     palm_depth:       palm extent along z.
+    grip_force:       newtons each finger presses with when it closes (what a physics referee
+                      closes with; the engine's geometry does not read it).
     finger_samples:   static (nx, ny, nz) lattice per finger; points on its faces are kept.
     palm_samples:     static (nx, ny, nz) lattice of the palm.
 
@@ -76,6 +81,7 @@ class GripperConfig:
     palm_width: float | None = None
     palm_height: float = 0.02
     palm_depth: float = 0.02
+    grip_force: float = 30.0
     finger_samples: tuple[int, int, int] = (3, 5, 12)
     palm_samples: tuple[int, int, int] = (21, 5, 5)
 
@@ -87,11 +93,34 @@ class GripperConfig:
             # Traced or placeholder leaves appear when JAX rebuilds the config; only check numbers.
             if isinstance(value, (int, float)) and not value >= 0:
                 raise InputError(f"GripperConfig.{name} must be >= 0 metres, got {value}")
+        if isinstance(self.grip_force, (int, float)) and not self.grip_force > 0:
+            raise InputError(f"GripperConfig.grip_force must be > 0 newtons, got {self.grip_force}")
         for name in ("finger_samples", "palm_samples"):
             counts = getattr(self, name)
             if len(counts) != 3 or any(int(n) != n or n < 2 for n in counts):
                 raise InputError(f"GripperConfig.{name} must be three integers >= 2, got {counts}")
             object.__setattr__(self, name, tuple(int(n) for n in counts))
+
+    @classmethod
+    def robotiq_2f85(cls) -> GripperConfig:
+        """Robotiq 2F-85: 85 mm stroke, 20-235 N grip force (datasheet); pads 22 mm wide.
+
+        The finger and body sizes are the datasheet's outline reduced to boxes; the grip force is
+        a moderate setting inside the rated range.
+        """
+        return cls(max_opening=0.085, finger_length=0.055, finger_width=0.022, finger_thickness=0.012,
+                   tip_extent=0.015, palm_width=0.13, palm_height=0.075, palm_depth=0.06, grip_force=100.0,
+                   palm_samples=(27, 8, 5))
+
+    @classmethod
+    def franka_hand(cls) -> GripperConfig:
+        """Franka Hand: 80 mm stroke, 70 N continuous grip force (datasheet); 18 mm fingertips.
+
+        The hand's body is the datasheet's 204 mm × 63 mm outline as one box.
+        """
+        return cls(max_opening=0.08, finger_length=0.054, finger_width=0.018, finger_thickness=0.014,
+                   tip_extent=0.012, palm_width=0.204, palm_height=0.063, palm_depth=0.06, grip_force=70.0,
+                   palm_samples=(41, 8, 5))
 
     @property
     def num_points(self) -> int:
@@ -100,7 +129,7 @@ class GripperConfig:
 
 
 jax.tree_util.register_dataclass(
-    GripperConfig, data_fields=list(_DIMENSIONS), meta_fields=["finger_samples", "palm_samples"]
+    GripperConfig, data_fields=list(_LEAVES), meta_fields=["finger_samples", "palm_samples"]
 )
 
 
@@ -263,3 +292,38 @@ def to_open3d(mesh: GripperMesh):
     )
     out.compute_vertex_normals()
     return out
+
+
+#: The named grippers: the engine's default and the published ones.
+GRIPPERS = {
+    "default": GripperConfig,
+    "robotiq_2f85": GripperConfig.robotiq_2f85,
+    "franka_hand": GripperConfig.franka_hand,
+}
+
+
+def load_gripper(spec: str) -> GripperConfig:
+    """A gripper by preset name (``GRIPPERS``) or from a JSON file of ``GripperConfig`` fields.
+
+    Raises InputError for an unknown name, an unreadable file, or fields the config refuses.
+    """
+    if spec in GRIPPERS:
+        return GRIPPERS[spec]()
+    if not spec.endswith(".json"):
+        raise InputError(f"unknown gripper {spec!r}: give one of {sorted(GRIPPERS)} or a .json file of GripperConfig fields")
+    try:
+        with open(spec) as f:
+            fields = json.load(f)
+    except (OSError, json.JSONDecodeError) as err:
+        raise InputError(f"cannot read the gripper file {spec}: {err}") from None
+    known = {f.name for f in dataclasses.fields(GripperConfig)}
+    if not isinstance(fields, dict) or set(fields) - known:
+        extra = sorted(set(fields) - known) if isinstance(fields, dict) else "not an object"
+        raise InputError(f"gripper file {spec}: fields must be GripperConfig's {sorted(known)}, got {extra}")
+    for name in ("finger_samples", "palm_samples"):
+        if name in fields:
+            fields[name] = tuple(fields[name])
+    try:
+        return GripperConfig(**fields)
+    except TypeError as err:
+        raise InputError(f"gripper file {spec}: {err}") from None
