@@ -58,6 +58,10 @@ class SimObject:
     triangle_components: (T,) int32 index of the closed component the triangle belongs to.
     part_names:          names of the parts, e.g. ``("body", "handle")``.
     styles:              one :class:`PartStyle` per part.
+    pieces:              the convex :class:`~vimex_jax.sim.pieces.Piece` s the object is made of,
+                         one per component in order, in the same frame; empty for objects built
+                         from non-convex meshes (a physics referee needs pieces).
+    density:             kg/m³ of the pieces (0 when there are none).
     """
 
     category: str
@@ -68,6 +72,8 @@ class SimObject:
     triangle_components: Int[np.ndarray, " T"]
     part_names: tuple[str, ...]
     styles: tuple[PartStyle, ...]
+    pieces: tuple = ()
+    density: float = 0.0
 
     @property
     def num_components(self) -> int:

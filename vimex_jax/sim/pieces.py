@@ -147,29 +147,20 @@ def mesh_volume(mesh: Mesh) -> tuple[float, Float[np.ndarray, "3"]]:
     return float(volume), centroid
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class PieceObject:
-    """A :class:`SimObject` together with the convex pieces it was built from.
+def mass(obj: SimObject) -> float:
+    """kg of an object made of pieces; overlapping pieces count twice, as a physics engine's geoms do."""
+    if not obj.pieces:
+        raise InputError(f"object {obj.name!r} is not made of convex pieces, so it has no mass")
+    return obj.density * sum(mesh_volume(piece_mesh(p))[0] for p in obj.pieces)
 
-    object:  the labelled triangle mesh (each piece one closed component, in piece order).
-    pieces:  the pieces, in the same object frame as ``object`` (resting on z = 0).
-    density: kg/m³, the mass of each piece is its volume times this.
-    """
 
-    object: SimObject
-    pieces: tuple[Piece, ...]
-    density: float
-
-    @property
-    def mass(self) -> float:
-        """kg; overlapping pieces count twice, as a physics engine's geoms do."""
-        return self.density * sum(mesh_volume(piece_mesh(p))[0] for p in self.pieces)
-
-    @property
-    def center_of_mass(self) -> Float[np.ndarray, "3"]:
-        stats = [mesh_volume(piece_mesh(p)) for p in self.pieces]
-        weights = np.array([v for v, _ in stats])
-        return (weights[:, None] * np.stack([c for _, c in stats])).sum(0) / weights.sum()
+def center_of_mass(obj: SimObject) -> Float[np.ndarray, "3"]:
+    """Object-frame centre of mass (m) of an object made of pieces of one density."""
+    if not obj.pieces:
+        raise InputError(f"object {obj.name!r} is not made of convex pieces, so it has no centre of mass")
+    stats = [mesh_volume(piece_mesh(p)) for p in obj.pieces]
+    weights = np.array([v for v, _ in stats])
+    return (weights[:, None] * np.stack([c for _, c in stats])).sum(0) / weights.sum()
 
 
 def from_pieces(
@@ -179,8 +170,8 @@ def from_pieces(
     styles: tuple[PartStyle, ...],
     pieces: Sequence[Piece],
     density: float,
-) -> PieceObject:
-    """Assemble pieces into a labelled object resting on z = 0 (pieces lifted with it)."""
+) -> SimObject:
+    """Assemble pieces into a labelled object resting on z = 0, its pieces lifted with it."""
     if not pieces:
         raise InputError(f"object {name!r} needs at least one piece")
     if len(styles) != len(part_names):
@@ -193,4 +184,4 @@ def from_pieces(
     meshes = [piece_mesh(p) for p in pieces]
     lift = translation(z=-min(float(m.vertices[:, 2].min()) for m in meshes))
     obj = assemble(category, name, tuple(part_names), tuple(styles), [(p.part, m) for p, m in zip(pieces, meshes)])
-    return PieceObject(obj, tuple(p.moved(lift) for p in pieces), float(density))
+    return dataclasses.replace(obj, pieces=tuple(p.moved(lift) for p in pieces), density=float(density))
