@@ -1,5 +1,7 @@
 """Visible and occluded grasp particle filters on a hand-built box-on-a-table field."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -154,7 +156,7 @@ def test_best_visible_grasp_is_antipodal_on_the_handle(field, big_run):
         assert abs(pose[:3, 0] @ np.array([0.0, 0.0, -1.0])) > 0.99  # closing along the normal
         # The fingertip centre is half the antipodal distance behind the contact.
         np.testing.assert_allclose(pose[:3, 3], contact + [0.0, 0.0, DEPTH / 2], atol=0.008)
-        assert np.isclose(out.width[i], DEPTH + cfg.visible.clearance)
+        assert np.isclose(out.width[i], DEPTH + cfg.clearance)
         assert out.part[i] == 0
         assert not np.any(_states(field, _camera_points(pose, float(out.width[i]))) == voxels.SURFACE)
 
@@ -625,3 +627,24 @@ def test_the_grasp_modules_import_one_way():
     for name in graph:
         visit(name)
     assert graph["config"] <= {"gripper"} and graph["terms"] <= {"config"}
+
+
+def test_openings_follow_the_contact_width_and_never_exceed_the_gripper(field, table, big_run):
+    """The planned opening is the contact width plus the clearance: on the 4 × 5.6 cm box most
+    feasible particles of both routines open less than the 8 cm the gripper could. A gripper
+    that opens only 4.5 cm (the same shapes: no recompilation) plans no wider grasp, and still
+    finds the ones across the box's 4 cm side."""
+    out = big_run
+    ok = np.isfinite(np.asarray(out.log_weight))
+    width = np.asarray(out.width)
+    routine = np.asarray(out.routine)
+    for r in (0, 1):
+        mine = ok & (routine == r)
+        assert mine.sum() >= 10
+        assert np.all(width[mine] <= 0.08 + 1e-6)
+        assert np.median(width[mine]) < 0.079
+    narrow = dataclasses.replace(CFG_BIG, gripper=GripperConfig(max_opening=0.045))
+    small = infer_grasps(field, *table, 0, jax.random.key(0), narrow)
+    ok = np.isfinite(np.asarray(small.log_weight))
+    assert ok.sum() >= 10
+    assert np.all(np.asarray(small.width)[ok] <= 0.045 + 1e-6)

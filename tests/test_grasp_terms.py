@@ -44,7 +44,7 @@ from vimex_jax.grasp import (
     infer_grasps,
 )
 from vimex_jax.grasp.affordance import draw, weigh
-from vimex_jax.grasp.occluded import contact_cosines, occupancy_normals, weigh_occluded
+from vimex_jax.grasp.occluded import contact_cosines, occupancy_normals, planned_opening, weigh_occluded
 from vimex_jax.grasp.visible import frame_pose, weigh_visible
 
 # The box of test_grasp.box_field in voxel indices (4 mm voxels, centres -0.062 + 0.004 i in x
@@ -172,6 +172,29 @@ def test_occluded_weight_carries_the_contact_cosines_and_needs_something_to_hold
     pts = _camera_points(missing.pose, 0.08)
     assert np.all(_states(field, pts) == voxels.NULL)
     assert float(_occ(field, ctx, missing)) == -np.inf
+
+
+@pytest.mark.parametrize("axis, extent", [(0, 0.040), (1, 0.056)])
+def test_occluded_opening_is_the_occupied_span_plus_clearance_centred_on_it(field, axis, extent):
+    """The box is 4 cm across x and 5.6 cm across y (voxel faces). A fingertip centre 1 cm off
+    the box's middle along the closing axis moves back onto it, and the opening is the span the
+    closing line crosses (within one 3.5 mm sample each side) plus the clearance, never more
+    than the gripper opens; a line that misses the box keeps the centre and the full opening."""
+    cfg = GraspConfig(clearance=0.01)
+    closing = jnp.asarray(np.eye(3)[axis], jnp.float32)
+    off = BOX_CENTRE + 0.01 * np.eye(3)[axis]
+    centre, width = jax.jit(planned_opening, static_argnums=3)(field, jnp.asarray(off, jnp.float32), closing, cfg)
+    step = 0.08 / (SAMPLES - 1)
+    np.testing.assert_allclose(np.asarray(centre)[axis], BOX_CENTRE[axis], atol=step)
+    np.testing.assert_allclose(np.delete(np.asarray(centre), axis), np.delete(off, axis), atol=1e-6)
+    assert extent + cfg.clearance - step <= float(width) <= min(extent + cfg.clearance + 2 * step, 0.08)
+    miss = jnp.asarray(BOX_CENTRE + [0.0, -0.035, 0.0], jnp.float32)
+    centre, width = planned_opening(field, miss, jnp.asarray([1.0, 0.0, 0.0]), cfg)
+    np.testing.assert_allclose(centre, miss)
+    assert float(width) == pytest.approx(0.08)
+    _, wide = planned_opening(field, jnp.asarray(BOX_CENTRE, jnp.float32), jnp.asarray([0.0, 1.0, 0.0]),
+                              GraspConfig(clearance=0.05))
+    assert float(wide) == pytest.approx(0.08)  # 5.6 cm + 5 cm, capped at the opening
 
 
 # --------------------------------------------------------------------------- far tilt
@@ -497,8 +520,8 @@ def test_visible_sampler_draws_each_mode_by_its_probability(field, table):
     cfg = GraspConfig()
     samples = jax.jit(lambda k: draw(VISIBLE_GRASP, mixed, _context(table, cfg), k, 2000))(jax.random.key(3))
     width = np.asarray(samples.width)
-    deep = np.isclose(width, DEPTH + cfg.visible.clearance, atol=1e-5)
-    shallow = np.isclose(width, SHALLOW + cfg.visible.clearance, atol=1e-5)
+    deep = np.isclose(width, DEPTH + cfg.clearance, atol=1e-5)
+    shallow = np.isclose(width, SHALLOW + cfg.clearance, atol=1e-5)
     assert deep.sum() + shallow.sum() == 2000
     assert abs(deep.mean() - P_DEEP) < 0.04  # binomial std ≈ 0.01
     # The fingertip centre sits half the drawn mode behind the contact.

@@ -1,19 +1,25 @@
-"""Gripper geometry: collision points, box distances, point collisions and the mesh."""
+"""Gripper geometry: collision points, box distances, point collisions and the mesh; presets."""
+
+import argparse
+import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vimex_jax.cli import GRIPPER_NAMES, add_gripper_option, gripper_from
 from vimex_jax.errors import InputError
 from vimex_jax.geometry import se3
 from vimex_jax.grasp.gripper import (
+    GRIPPERS,
     GripperConfig,
     box_distance,
     collides_with_points,
     gripper_boxes,
     gripper_mesh,
     gripper_points,
+    load_gripper,
     to_open3d,
 )
 
@@ -114,3 +120,40 @@ def test_dimensions_are_traced_counts_static():
     assert np.isclose(a, 0.05) and np.isclose(b, 0.06)
     spread(GripperConfig(finger_samples=(2, 2, 2)))
     assert len(traces) == 2
+
+
+def test_presets_carry_the_published_stroke_and_force_and_load_by_name_or_file(tmp_path):
+    robotiq, franka = GripperConfig.robotiq_2f85(), GripperConfig.franka_hand()
+    assert robotiq.max_opening == 0.085 and 20.0 <= robotiq.grip_force <= 235.0
+    assert franka.max_opening == 0.08 and franka.grip_force == 70.0
+    for name, make in GRIPPERS.items():
+        assert load_gripper(name) == make()
+        # Each preset's solid: the fingers' inner faces at ±width/2, the palm behind them.
+        boxes = gripper_boxes(make(), 0.05)
+        np.testing.assert_allclose([boxes.hi[0, 0], boxes.lo[1, 0]], [-0.025, 0.025], atol=1e-7)
+        assert float(boxes.hi[2, 2]) == pytest.approx(make().tip_extent - make().finger_length)
+    assert GRIPPER_NAMES == tuple(GRIPPERS)  # the CLI's help spells the same names
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps({"max_opening": 0.11, "grip_force": 50, "finger_samples": [3, 4, 10]}))
+    loaded = load_gripper(str(path))
+    assert (loaded.max_opening, loaded.grip_force, loaded.finger_samples) == (0.11, 50, (3, 4, 10))
+    assert loaded.palm_width == pytest.approx(0.11 + 2 * loaded.finger_thickness)
+    with pytest.raises(InputError, match="unknown gripper 'robotiq'"):
+        load_gripper("robotiq")
+    with pytest.raises(InputError, match="cannot read the gripper file"):
+        load_gripper(str(tmp_path / "missing.json"))
+    path.write_text(json.dumps({"max_openning": 0.1}))
+    with pytest.raises(InputError, match="max_openning"):
+        load_gripper(str(path))
+    path.write_text(json.dumps({"grip_force": -3}))
+    with pytest.raises(InputError, match="grip_force must be > 0"):
+        load_gripper(str(path))
+
+
+def test_cli_gripper_flag_names_what_is_wrong():
+    parser = argparse.ArgumentParser()
+    add_gripper_option(parser)
+    assert gripper_from(parser.parse_args([])) == GripperConfig()
+    assert gripper_from(parser.parse_args(["--gripper", "franka_hand"])) == GripperConfig.franka_hand()
+    with pytest.raises(InputError, match="--gripper: unknown gripper 'hand'"):
+        gripper_from(parser.parse_args(["--gripper", "hand"]))

@@ -71,6 +71,28 @@ def add_deprecated_alias(p: argparse.ArgumentParser, old: str, new: str, dest: s
     p.add_argument(old, dest=dest, action=_Deprecated, new=new, metavar="NAME", help=argparse.SUPPRESS)
 
 
+#: ``grasp.gripper.GRIPPERS``' names, spelled here so that building the parser does not import JAX.
+GRIPPER_NAMES = ("default", "robotiq_2f85", "franka_hand")
+
+
+def add_gripper_option(p: argparse.ArgumentParser) -> None:
+    """``--gripper NAME|file.json``: the gripper the grasps are planned for (and judged with)."""
+    p.add_argument("--gripper", default="default", metavar="NAME|JSON",
+                   help=f"gripper preset ({', '.join(GRIPPER_NAMES)}) or a JSON file of GripperConfig fields "
+                        "(default: default, an 8 cm parallel gripper)")
+
+
+def gripper_from(args):
+    """The :class:`~vimex_jax.grasp.gripper.GripperConfig` ``--gripper`` names (InputError if unknown)."""
+    from vimex_jax.errors import InputError
+    from vimex_jax.grasp.gripper import load_gripper
+
+    try:
+        return load_gripper(args.gripper)
+    except InputError as err:
+        raise InputError(f"--gripper: {err}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vimex",

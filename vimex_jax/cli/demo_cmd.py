@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from vimex_jax.cli import add_gripper_option, gripper_from
+
 HELP = "describe a task from synthetic exemplars and run it on synthetic scenes (no weights, no downloads)"
 
 DESCRIPTION = """\
@@ -44,6 +46,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the scenes and grasp sampling (default 0)")
     p.add_argument("--quick", action="store_true", help="320x240 images, 3 views, 256 particles: a fast smoke test")
     p.add_argument("--no-ply", action="store_true", help="skip the .ply point clouds")
+    add_gripper_option(p)
     p.set_defaults(func=run)
 
 
@@ -74,6 +77,7 @@ def _tick(ok: bool) -> str:
 def run(args) -> int:
     from vimex_jax.errors import InputError
 
+    gripper = gripper_from(args)
     n_scenes = args.scenes if args.scenes is not None else (2 if args.quick else 3)
     if n_scenes < 1:
         raise InputError(f"--scenes must be >= 1, got {n_scenes}")
@@ -81,6 +85,7 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a directory")
 
+    import dataclasses
     import json
 
     import numpy as np
@@ -103,7 +108,8 @@ def run(args) -> int:
     print(task.summary())
     print(f"wrote {out / 'task'} and {out / 'negatives.store'}")
 
-    engine = Engine(task, featurizer, demo.engine_config(featurizer, config, len(task.objects)))
+    base = demo.engine_config(featurizer, config, len(task.objects))
+    engine = Engine(task, featurizer, base.replace(grasp=dataclasses.replace(base.grasp, gripper=gripper)))
     rng = np.random.default_rng(args.seed)
     verdicts, recog, scenes_doc = [], [], []
     print("running the engine (the first scene compiles it)", file=sys.stderr)
@@ -113,10 +119,10 @@ def run(args) -> int:
         result = engine.infer(scene.rgb, scene.depth, scene.intrinsics.to_camera(), key=args.seed * 1000 + s)
         matches = demo.match_detections(scene, result)
         summary = demo.recognition_summary(scene, result, matches, task.object_names())
-        graded = demo.grade_grasps(scene, result, matches, GraspEvaluator(scene))
+        graded = demo.grade_grasps(scene, result, matches, GraspEvaluator(scene, gripper))
         stem = f"scene{s}"
         demo.write_outputs(out, stem, scene.rgb, scene.depth, scene.intrinsics.to_camera(), result,
-                           described.thumbnails, ply=not args.no_ply)
+                           described.thumbnails, gripper=gripper, ply=not args.no_ply)
         tqdm.write(f"scene {s}: {', '.join(names)}", file=sys.stdout)
         for i, (det, gt) in enumerate(zip(result, matches)):
             truth = scene.names[gt] if gt >= 0 else "nothing"
@@ -153,7 +159,8 @@ def run(args) -> int:
     rate = sum(v.success for v in verdicts) / max(len(verdicts), 1)
     print(f"grasp success: {sum(v.success for v in verdicts)}/{len(verdicts)} ({100 * rate:.0f} %)")
     doc = {"config": {"quick": bool(args.quick), "scenes": n_scenes, "seed": args.seed,
-                      "image_size": list(config.image_size), "particles": config.particles},
+                      "image_size": list(config.image_size), "particles": config.particles,
+                      "gripper": args.gripper},
            "recognition": total, "grasp_success": rate, "scenes": scenes_doc}
     (out / "summary.json").write_text(json.dumps(doc, indent=1, default=bool))
     print(f"wrote pictures, grasps (JSON, graspnet .npy, .ply) and summary.json to {out}")

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from vimex_jax.cli import add_deprecated_alias
+from vimex_jax.cli import add_deprecated_alias, add_gripper_option, gripper_from
 
 HELP = "find a task's objects in an RGB-D image and write part fields and 6-DoF grasps"
 
@@ -69,6 +69,7 @@ def register(subparsers) -> None:
     p.add_argument("--depth-scale", type=float, default=None, metavar="M",
                    help="metres per depth unit for integer depth images (default 0.001, millimetres)")
     p.add_argument("--exemplars", metavar="DIR", help="the task's positive photos, for thumbnails of the nearest exemplars")
+    add_gripper_option(p)
     p.add_argument("--particles", type=int, default=1024, help="grasp particles per object part (default 1024)")
     p.add_argument("--max-proposals", type=int, default=8, help="mask slots (default 8)")
     p.add_argument("--top", type=int, default=5, help="best grasps per part written and drawn (default 5)")
@@ -236,6 +237,7 @@ def run(args) -> int:
         register_config = RegisterConfig(scale_range=args.scale_range)
     except InputError as err:
         raise InputError(f"--scale-range: {err}") from None
+    gripper = gripper_from(args)
     if args.depth_scale is not None and not args.depth_scale > 0:
         raise InputError(f"--depth-scale must be a positive number of metres per unit, got {args.depth_scale}")
     out = Path(args.out)
@@ -257,7 +259,8 @@ def run(args) -> int:
     scanned = any(o.scan is not None for o in task.objects.values())
     completion = register_config if scanned and not args.no_shape_completion else None
     config = capacity_config(task, featurizer, rgb.shape[:2], max_proposals=args.max_proposals,
-                             grasp=GraspConfig(num_particles=args.particles, top_k=min(16, args.particles)),
+                             grasp=GraspConfig(num_particles=args.particles, top_k=min(16, args.particles),
+                                               gripper=gripper),
                              shape=None if completion is None else ShapeCompletion(register=completion))
     engine = Engine(task, featurizer, config)
     thumbs = _thumbnails(task, args.exemplars) if args.exemplars else None
@@ -280,7 +283,8 @@ def _report(args, task, engine, completion, out, rgb_path, rgb, depth, intr, res
 
     from vimex_jax import demo
 
-    paths = demo.write_outputs(out, rgb_path.stem, rgb, depth, intr, result, thumbs, top=args.top, ply=not args.no_ply)
+    paths = demo.write_outputs(out, rgb_path.stem, rgb, depth, intr, result, thumbs, gripper=engine.config.grasp.gripper,
+                               top=args.top, ply=not args.no_ply)
     if not result:
         print(f"no object of the task found in {rgb_path}")
     for i, det in enumerate(result):

@@ -28,8 +28,6 @@ from vimex_jax.grasp.gripper import GripperConfig
 class VisibleGraspConfig:
     """The visible routine's proposal and weight (:mod:`vimex_jax.grasp.visible`).
 
-    clearance:     opening = antipodal distance R + clearance, metres (up to the gripper's
-                   ``max_opening``; a particle keeps at least a quarter of it).
     mid_sigma:     std of the fingertip-centre proposal around ``x_c - R/2 n_c``, metres (> 0).
     tilt_sigma:    std of the closing-axis perturbation away from the normal, in units of the
                    unit normal (0.05 is about 3°).
@@ -39,7 +37,6 @@ class VisibleGraspConfig:
                    (:func:`~vimex_jax.grasp.visible.cavity_width`); 0 turns it off.
     """
 
-    clearance: float = 0.02
     mid_sigma: float = 0.003
     tilt_sigma: float = 0.05
     center_sigma: float = 0.005
@@ -161,6 +158,10 @@ class GraspConfig:
                        occluded.
     top_k:             static: how many best particles to index, in [1, num_particles].
     gripper:           the :class:`~vimex_jax.grasp.gripper.GripperConfig`.
+    clearance:         the planned opening is the contact width plus this, metres, up to the
+                       gripper's ``max_opening``: the visible routine's antipodal distance R,
+                       the occluded routine's occupied span on the closing line. A visible
+                       particle keeps at least a quarter of it.
     align_temperature: the scale of every alignment term, > 0: the visible routine's
                        ``(|ŵ·n_c| - 1) / align_temperature``, its concave-contact term, the
                        occluded contact cosines and the scan's friction cones.
@@ -171,6 +172,7 @@ class GraspConfig:
     visible_fraction: float = static(0.75)
     top_k: int = static(16)
     gripper: GripperConfig = GripperConfig()
+    clearance: float = 0.02
     align_temperature: float = 0.05
     visible: VisibleGraspConfig = VisibleGraspConfig()
     occluded: OccludedGraspConfig = OccludedGraspConfig()

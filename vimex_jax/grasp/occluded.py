@@ -12,8 +12,10 @@ an angle α"):
 * ``x_mid = x_s + d · z`` with ``d ~ U[insert_depth_min, insert_depth_max]``: the fingertips go
   past the seen surface so that the fingers straddle the object's unseen body — a top-down grasp
   holds the object between two faces the camera does not see;
-* the opening is ``max_opening``: without metadata the width is unknown, so the gripper opens
-  fully and closes on contact.
+* the opening (:func:`planned_opening`): the occupied span on the closing line through ``x_mid``
+  plus ``clearance``, at most ``max_opening``, with ``x_mid`` moved to the span's middle. Opening
+  no wider than the object keeps the far finger off a neighbouring part (a mug's body beside its
+  handle) and the gripper out of clutter.
 
 Log-weight (every term ≤ 0 at its best)::
 
@@ -189,9 +191,31 @@ def sample_occluded(key: PRNGKeyArray, field: ObjectField, context: GraspContext
     depth = jax.random.uniform(k_depth, (), minval=occ.insert_depth_min, maxval=occ.insert_depth_max)
     alpha = jax.random.uniform(k_alpha, (), maxval=jnp.pi)
     closing = se3.rotation_about_axis(approach, alpha) @ perpendicular(approach)
-    x_mid = x_s + depth * approach
-    width = jnp.asarray(cfg.gripper.max_opening, jnp.float32)
+    x_mid, width = planned_opening(field, x_s + depth * approach, closing, cfg)
     return GraspSample(frame_pose(closing, approach, x_mid), width, x_s)
+
+
+def planned_opening(
+    field: ObjectField, x_mid: Float[Array, "3"], closing: Float[Array, "3"], cfg
+) -> tuple[Float[Array, "3"], Float[Array, ""]]:
+    """Centre the fingers on what they will close on, and open them only as far as needed.
+
+    Marches the closing line through ``x_mid`` across the full opening: the occupied span on it
+    (first to last occupied sample, plus one sample) is the predicted contact width. Returns the
+    fingertip centre moved along ``closing`` to the span's middle and the opening ``span +
+    clearance``, at most ``max_opening``. An empty line keeps ``x_mid`` and the full opening (the
+    weight rejects it: nothing lies between the fingers).
+    """
+    full = jnp.asarray(cfg.gripper.max_opening, jnp.float32)
+    t = jnp.linspace(-0.5, 0.5, _CLOSING_SAMPLES) * full
+    _, occupied = occupied_along(field, x_mid[:, None] + closing[:, None] * t[None, :])
+    first = t[jnp.argmax(occupied)]
+    last = t[_CLOSING_SAMPLES - 1 - jnp.argmax(occupied[::-1])]
+    step = full / (_CLOSING_SAMPLES - 1)
+    hit = jnp.any(occupied)
+    centre = jnp.where(hit, x_mid + 0.5 * (first + last) * closing, x_mid)
+    width = jnp.where(hit, jnp.minimum(last - first + step + cfg.clearance, full), full)
+    return centre, width
 
 
 def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:

@@ -205,7 +205,7 @@ def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext)
     closing = unit(-n + vis.tilt_sigma * jax.random.normal(k_tilt, (3,)))
     alpha = jax.random.uniform(k_alpha, (), maxval=2.0 * jnp.pi)
     approach = se3.rotation_about_axis(closing, alpha) @ perpendicular(closing)
-    width = jnp.clip(r + vis.clearance, 0.0, cfg.gripper.max_opening)
+    width = jnp.clip(r + cfg.clearance, 0.0, cfg.gripper.max_opening)
     return GraspSample(frame_pose(closing, approach, x_mid), width, x_c)
 
 
@@ -268,7 +268,7 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
         (state_at(field, x_c) == voxels.SURFACE)
         & (r > 0)
         & (width <= grip.max_opening)
-        & (width - r >= _MIN_CLEARANCE_SHARE * vis.clearance)
+        & (width - r >= _MIN_CLEARANCE_SHARE * cfg.clearance)
         & ~hits_surface
         & ~hits_hidden
         & ~hits_scene
