@@ -2,6 +2,9 @@
 
 - :mod:`~vimex_jax.sim.objects`: procedural objects (mug, pan, drill; two instances each) whose
   triangles carry part labels.
+- :mod:`~vimex_jax.sim.pieces`: objects made of convex pieces, exact for every referee.
+- :mod:`~vimex_jax.sim.families`: ten parametric families of such objects, their rest poses.
+- :mod:`~vimex_jax.sim.protocol`: the benchmark's splits, scenes, cases and depth noise.
 - :mod:`~vimex_jax.sim.render`: Open3D ray-cast RGB-D renderer with per-pixel object/part ids.
 - :mod:`~vimex_jax.sim.scenes`: random scenes, exemplar views, scribbles, the benchmark protocol.
 - :mod:`~vimex_jax.sim.evaluate`: antipodal / collision / on-part verdicts for grasps.
@@ -10,7 +13,17 @@ Host-side NumPy and Open3D throughout: this package makes the data the engine is
 """
 
 from vimex_jax.sim.evaluate import GraspEval, GraspEvaluator, evaluate_grasp, evaluate_grasps
+from vimex_jax.sim.families import FAMILIES, Family, RestPose, make_instance, rest_poses
 from vimex_jax.sim.objects import CATALOG, SimObject, instance_names, make_object
+from vimex_jax.sim.protocol import (
+    SPLITS,
+    DepthNoise,
+    SplitCase,
+    annotated_instance,
+    noisy_depth,
+    split_cases,
+    split_families,
+)
 from vimex_jax.sim.render import Intrinsics, default_intrinsics
 from vimex_jax.sim.scenes import (
     BENCHMARK_PARTS,
@@ -28,6 +41,12 @@ from vimex_jax.sim.scenes import (
 __all__ = [
     "BENCHMARK_PARTS",
     "CATALOG",
+    "DepthNoise",
+    "FAMILIES",
+    "Family",
+    "RestPose",
+    "SPLITS",
+    "SplitCase",
     "BenchmarkCase",
     "GraspEval",
     "GraspEvaluator",
@@ -35,6 +54,7 @@ __all__ = [
     "MemoryInput",
     "Scene",
     "SimObject",
+    "annotated_instance",
     "benchmark_scenes",
     "compose_scene",
     "default_intrinsics",
@@ -42,8 +62,13 @@ __all__ = [
     "evaluate_grasps",
     "exemplar_views",
     "instance_names",
+    "make_instance",
     "make_object",
     "make_scene",
     "memory_input",
+    "noisy_depth",
+    "rest_poses",
     "scribbles_from_parts",
+    "split_cases",
+    "split_families",
 ]

@@ -1,10 +1,10 @@
 """Synthetic table-top scenes, exemplar views, scribbles and the benchmark protocol (section 7).
 
-World frame: metres, the table is the plane z = 0 with z up; objects stand on it upright,
-rotated about the vertical. Cameras look down at the table from 45–60° elevation and 0.6–0.9 m
-away. Every :class:`Scene` carries its images, intrinsics, the world→camera pose, per-pixel
-object and part ids, and the placed meshes in the camera frame — the ground truth that the
-recognition, field and grasp stages are tested and benchmarked against.
+World frame: metres, the table is the plane z = 0 with z up; objects stand on it upright (or in
+a given rest pose, e.g. lying), rotated about the vertical. Cameras look down at the table from
+45–60° elevation and 0.6–0.9 m away. Every :class:`Scene` carries its images, intrinsics, the
+world→camera pose, per-pixel object and part ids, and the placed meshes in the camera frame — the
+ground truth that the recognition, field and grasp stages are tested and benchmarked against.
 
 Exemplar views (the task description's photos) are rendered "away from the scene": the object
 alone on another support, with another background, light and pose. Scribbles are sparse strokes
@@ -232,8 +232,13 @@ def _place(
     margin: float,
     tries: int,
     yaws: Sequence[float] | None,
+    rests: Sequence[np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Random non-overlapping upright poses on the table (footprints at least ``margin`` apart)."""
+    """Random non-overlapping poses on the table (footprints at least ``margin`` apart).
+
+    Object k is first put in its resting pose ``rests[k]`` (upright, the identity, when ``None``),
+    then turned about the vertical and shifted.
+    """
     half = np.asarray(table_size, np.float64) / 2
     grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(margin / _CELL) + 1,) * 2)
     taken = np.zeros(_raster_shape(half), bool)
@@ -244,6 +249,8 @@ def _place(
         for _ in range(tries):
             yaw = rng.uniform(0, 2 * np.pi) if yaws is None else yaws[k]
             pose = yaw_pose(yaw, *rng.uniform(-spread, spread))
+            if rests is not None:
+                pose = pose @ rests[k]
             xy = transform_points(pose, obj.vertices)[:, :2]
             if np.any(np.abs(xy) > half - margin):
                 continue
@@ -295,6 +302,19 @@ def _bbox_center(obj: SimObject, pose: np.ndarray) -> np.ndarray:
     return 0.5 * (p.min(0) + p.max(0))
 
 
+def _check_rests(objs: Sequence[SimObject], rests) -> list[np.ndarray]:
+    if len(rests) != len(objs):
+        raise InputError(f"got {len(rests)} rests for {len(objs)} objects")
+    checked = []
+    for k, (obj, rest) in enumerate(zip(objs, rests)):
+        rest = check_pose(rest, f"rests[{k}]")
+        low = float(transform_points(rest, obj.vertices)[:, 2].min())
+        if abs(low) > 1e-6:
+            raise InputError(f"rests[{k}] puts {obj.name!r} with its lowest point at z = {low:.4g} m, not on z = 0")
+        checked.append(rest)
+    return checked
+
+
 def make_scene(
     objects: Sequence[str | SimObject] | None = None,
     seed: int = 0,
@@ -307,6 +327,7 @@ def make_scene(
     margin: float = 0.02,
     tries: int = 200,
     yaws: Sequence[float] | None = None,
+    rests: Sequence[Float[np.ndarray, "4 4"]] | None = None,
 ) -> Scene:
     """A random table-top scene, deterministic in ``seed``.
 
@@ -318,8 +339,12 @@ def make_scene(
     margin:      minimum gap (m) between object footprints.
     yaws:        fixed rotations (radians, about the vertical) of the objects, in order; random
                  when ``None``. Positions are random either way.
+    rests:       per object, a rigid (4, 4) rest transform applied before the yaw: the object
+                 frame → a frame where the object lies on z = 0 (e.g. ``families.rest_poses``);
+                 ``None`` stands every object upright as built.
 
-    Raises InputError for unknown objects, an impossible count, or objects that do not fit.
+    Raises InputError for unknown objects, an impossible count, a rest that does not put its
+    object on the table, or objects that do not fit.
     """
     rng = np.random.default_rng(seed)
     intrinsics = intrinsics or default_intrinsics()
@@ -336,7 +361,9 @@ def make_scene(
     objs = [_resolve(o) for o in objects]
     if yaws is not None and len(yaws) != len(objs):
         raise InputError(f"got {len(yaws)} yaws for {len(objs)} objects")
-    poses = _place(objs, rng, backdrop.table_size, margin, tries, yaws)
+    if rests is not None:
+        rests = _check_rests(objs, rests)
+    poses = _place(objs, rng, backdrop.table_size, margin, tries, yaws, rests)
     target = np.mean([_bbox_center(o, p) for o, p in zip(objs, poses)], axis=0)
     dist = tuple(distance)
     for _ in range(200):
