@@ -120,7 +120,7 @@ def test_demo_rejects_a_bad_scene_count(capsys):
 def test_bench_lists_and_refuses_unknown_names(capsys, tmp_path, monkeypatch):
     assert main(["bench", "--list"]) == 0
     listed = capsys.readouterr().out
-    assert "grasp_sim" in listed and "Affordance benchmark" in listed
+    assert "grasp_sim" in listed and "Grasp benchmark over procedural object families" in listed
     assert main(["bench", "no_such_bench"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no benchmark 'no_such_bench'" in err[0]
@@ -142,6 +142,9 @@ def test_bench_lists_and_refuses_unknown_names(capsys, tmp_path, monkeypatch):
     ("--engine", "shape.no_such=1", "--engine names 'shape.no_such', not a number field of EngineConfig"),
     ("--engine", "shape.part_weight=-1", "--engine: ShapeCompletion.part_weight must be >= 0, got -1.0"),
     ("--engine", "shape.part_weight=x", "--engine takes PATH=VALUE with a number field of EngineConfig"),
+    ("--gripper", "robotiq", "--gripper: unknown gripper 'robotiq'"),
+    ("--split", "test", "argument --split: invalid choice: 'test'"),
+    ("--referee", "human", "argument --referee: invalid choice: 'human'"),
 ])
 def test_grasp_benchmark_names_a_bad_override(flag, option, message):
     """The overrides are read before anything is built, so a mistyped one fails in seconds."""

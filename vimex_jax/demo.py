@@ -180,17 +180,19 @@ def negative_instances(config: DemoConfig) -> tuple[str, ...]:
     return tuple(n for c, names in CATALOG.items() if c not in cats for n in names)
 
 
-def negative_store(featurizer, config: DemoConfig, progress: Callable | None = None):
-    """The demo's negative store: exemplar-like views of the negative instances and background
-    crops. Returns (ArraySource, NegativeStats, names, thumbnails {id: image})."""
+def negative_store(featurizer, config: DemoConfig, instances: Sequence | None = None, progress: Callable | None = None):
+    """The demo's negative store: exemplar-like views of the negative ``instances`` (catalog
+    names or ``sim.SimObject`` s; default :func:`negative_instances`) and background crops.
+    Returns (ArraySource, NegativeStats, names, thumbnails {id: image})."""
     from vimex_jax import visualize
     from vimex_jax.recognition import stats as stats_mod
     from vimex_jax.recognition.source import ArraySource
     from vimex_jax.sim import exemplar_views
 
     rgbs, masks, labels = [], [], []
-    for name in negative_instances(config):
-        for k, v in enumerate(exemplar_views(name, config.views, seed=config.seed + 1000, intrinsics=config.intrinsics)):
+    for instance in negative_instances(config) if instances is None else instances:
+        name = instance if isinstance(instance, str) else instance.name
+        for k, v in enumerate(exemplar_views(instance, config.views, seed=config.seed + 1000, intrinsics=config.intrinsics)):
             rgbs.append(v.rgb)
             masks.append(v.mask(0))
             labels.append(f"{name}_{k}")
@@ -253,40 +255,73 @@ def benchmark_parts(instance: str) -> tuple[str, ...]:
     return BENCHMARK_PARTS[category_of(instance)]
 
 
+class Annotation(NamedTuple):
+    """One task object described from one instance (module doc, step 1).
+
+    name:     the task object's name.
+    instance: the annotated instance (a catalog name or a ``sim.SimObject``): its exemplar views
+              are the positives, its scribbles the parts, its mesh the memory and the scan.
+    parts:    the parts scribbled on it.
+    peers:    other instances whose exemplar views are also positives of the object.
+    """
+
+    name: str
+    instance: Any
+    parts: tuple[str, ...]
+    peers: tuple = ()
+
+
+def catalog_annotations(config: DemoConfig) -> list[Annotation]:
+    """``config.instances`` as annotations: named by category, the benchmark's two parts, and
+    with ``config.category_positives`` the category's other instances as peers."""
+    return [Annotation(category_of(n), n, benchmark_parts(n), _category_peers(n) if config.category_positives else ())
+            for n in config.instances]
+
+
 def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 512,
                progress: Callable | None = None) -> DemoTask:
-    """Describe ``config.instances`` from synthetic exemplars (module doc, step 1).
+    """Describe ``config.instances`` from synthetic exemplars (module doc, step 1): the
+    :func:`catalog_annotations` with :func:`negative_instances` in the store (:func:`describe`)."""
+    return describe(featurizer, config, catalog_annotations(config), negative_instances(config), max_memory, progress)
 
-    Scribbles are drawn on each view where the part is visible; a part visible in no view, or
-    covered by no patch, raises InputError naming it. With ``config.scan_labels`` the scribbles
-    also label the scan's samples (``memory.scribble_parts`` of the strokes back-projected with
-    the views' depth). ``progress(n)`` is called as work is done
-    (one unit per instance and per negative instance).
+
+def describe(featurizer, config: DemoConfig, annotations: Sequence[Annotation], negatives: Sequence,
+             max_memory: int = 512, progress: Callable | None = None) -> DemoTask:
+    """Describe each annotation's object from synthetic exemplars (module doc, step 1), with a
+    store of ``negatives`` (instances) and ``config.backgrounds`` background crops.
+
+    ``config`` gives the sizes (views, image size, K, seed, scan labels); its ``instances`` are
+    not read. Scribbles are drawn on each view where the part is visible; a part visible in no
+    view, or covered by no patch, raises InputError naming it. With ``config.scan_labels`` the
+    scribbles also label the scan's samples (``memory.scribble_parts`` of the strokes
+    back-projected with the views' depth). ``progress(n)`` is called as work is done (one unit
+    per object and per negative instance).
     """
     from vimex_jax import scribbles, visualize
     from vimex_jax.memory import scribble_parts, scribble_points, shape_metadata, shape_model, vertex_descriptors
     from vimex_jax.sim import exemplar_views, memory_input, scribbles_from_parts
     from vimex_jax.task import TaskDescription
 
-    source, stats, neg_names, neg_thumbs = negative_store(featurizer, config, progress)
+    source, stats, neg_names, neg_thumbs = negative_store(featurizer, config, negatives, progress)
     task = TaskDescription(featurizer.identity(), c_mean=float(_c_mean(stats)))
     geometry = scribbles.PatchGeometry.of(featurizer)
     views_of, thumbs = {}, {"negatives": neg_thumbs}
-    for instance in config.instances:
-        name = category_of(instance)
+    for name, instance, parts, peers in annotations:
+        label = instance if isinstance(instance, str) else instance.name
         views = exemplar_views(instance, config.views, seed=config.seed, intrinsics=config.intrinsics)
         glb, spatial, tr = _describe(featurizer, [v.rgb for v in views], [v.mask(0) for v in views])
-        image_names = [f"{instance}_view{k}" for k in range(len(views))]
+        image_names = [f"{label}_view{k}" for k in range(len(views))]
         task.add_object(name, k=config.k)
         task.add_positive(name, glb, spatial, image_names)
-        for other in _category_peers(instance) if config.category_positives else ():
+        for other in peers:
             peer_views = exemplar_views(other, config.views, seed=config.seed, intrinsics=config.intrinsics)
             peer_glb, peer_spatial, _ = _describe(featurizer, [v.rgb for v in peer_views], [v.mask(0) for v in peer_views])
-            task.add_positive(name, peer_glb, peer_spatial, [f"{other}_view{k}" for k in range(len(peer_views))])
+            peer = other if isinstance(other, str) else other.name
+            task.add_positive(name, peer_glb, peer_spatial, [f"{peer}_view{k}" for k in range(len(peer_views))])
         scan = memory_input(views)
         posed = _posed_views(views, scan, spatial, tr)
         strokes = {}  # with config.scan_labels: each part's scribbled points on the scan
-        for part in benchmark_parts(instance):
+        for part in parts:
             descs, strokes[part] = [], []
             for k, v in enumerate(views):
                 if not v.part_mask(0, part).any():
@@ -301,7 +336,7 @@ def build_task(featurizer, config: DemoConfig = DemoConfig(), max_memory: int = 
                 except InputError:
                     continue  # a scribble too thin for any patch on this view; others carry the part
             if not descs:
-                raise InputError(f"part {part!r} of {instance!r} is covered by no patch in any of {len(views)} views")
+                raise InputError(f"part {part!r} of {label!r} is covered by no patch in any of {len(views)} views")
             task.add_part(name, scribbles.make_part(part, descs, stats))
         task.set_memory(name, _memory_records(featurizer, posed, scan, max_memory))
         surface = shape_model((scan.vertices, scan.triangles))

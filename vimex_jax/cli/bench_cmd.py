@@ -22,7 +22,7 @@ Benchmarks: backbone, ot, topk, global_search, store_build, particles, engine, g
 examples:
   vimex bench --list
   vimex bench engine
-  vimex bench grasp_sim --quick
+  vimex bench grasp_sim --split heldout --referee physics --gripper franka_hand
   vimex bench topk --sizes 2000 --queries 2
 """
 

@@ -8,13 +8,16 @@
 - :mod:`~vimex_jax.sim.render`: Open3D ray-cast RGB-D renderer with per-pixel object/part ids.
 - :mod:`~vimex_jax.sim.scenes`: random scenes, exemplar views, scribbles, the benchmark protocol.
 - :mod:`~vimex_jax.sim.evaluate`: antipodal / collision / on-part verdicts for grasps.
+- :mod:`~vimex_jax.sim.physics`: grasps executed in MuJoCo (the ``sim`` extra): lifted, held,
+  on the part.
 
-Host-side NumPy and Open3D throughout: this package makes the data the engine is tested on.
+Host-side NumPy, Open3D and MuJoCo throughout: this package makes the data the engine is tested on.
 """
 
 from vimex_jax.sim.evaluate import GraspEval, GraspEvaluator, evaluate_grasp, evaluate_grasps
 from vimex_jax.sim.families import FAMILIES, Family, RestPose, make_instance, rest_poses
 from vimex_jax.sim.objects import CATALOG, SimObject, instance_names, make_object
+from vimex_jax.sim.physics import PhysicsReferee, PhysicsVerdict
 from vimex_jax.sim.protocol import (
     SPLITS,
     DepthNoise,
@@ -52,6 +55,8 @@ __all__ = [
     "GraspEvaluator",
     "Intrinsics",
     "MemoryInput",
+    "PhysicsReferee",
+    "PhysicsVerdict",
     "Scene",
     "SimObject",
     "annotated_instance",

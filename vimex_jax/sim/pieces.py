@@ -104,6 +104,8 @@ def piece_points(piece: Piece) -> Float[np.ndarray, "N 3"]:
     if piece.kind == "box":
         hx, hy, hz = piece.size
         return np.array([[x, y, z] for x in (-hx, hx) for y in (-hy, hy) for z in (-hz, hz)], np.float64)
+    if piece.kind == "hull":
+        return piece.points
     ang = np.linspace(0, 2 * np.pi, SEGMENTS, endpoint=False)
     circle = np.stack([np.cos(ang), np.sin(ang)], 1)
     r, h = piece.size
@@ -115,8 +117,7 @@ def piece_points(piece: Piece) -> Float[np.ndarray, "N 3"]:
             for phi in np.linspace(0, np.pi / 2, 5)[:-1]:  # the equator and three rings towards the pole
                 rings.append(np.c_[r * np.cos(phi) * circle, np.full(SEGMENTS, end * (h + r * np.sin(phi)))])
             rings.append(np.array([[0.0, 0.0, end * (h + r)]]))
-        return np.concatenate(rings)
-    return piece.points
+    return np.concatenate(rings)
 
 
 def _hull_mesh(points: np.ndarray) -> Mesh:
