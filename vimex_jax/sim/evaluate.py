@@ -36,7 +36,7 @@ from jaxtyping import Bool, Float, Int
 from vimex_jax.errors import InputError
 from vimex_jax.geometry.se3 import transform_points
 from vimex_jax.grasp.gripper import GripperConfig, gripper_points
-from vimex_jax.sim.render import check_pose
+from vimex_jax.sim.render import check_grasps
 from vimex_jax.sim.scenes import Scene
 
 
@@ -140,23 +140,8 @@ class GraspEvaluator:
         self._pad = np.stack([yy.ravel(), zz.ravel()], 1)  # (S, 2): y, z on a pad
 
     def _check(self, poses, widths, target_object, target_part):
-        poses = np.asarray(poses, np.float64)
-        if poses.ndim == 2:
-            poses = poses[None]
-        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
-            raise InputError(f"grasp poses must have shape (G, 4, 4) with G >= 1 or (4, 4), got {poses.shape}")
-        for k, p in enumerate(poses):
-            check_pose(p, f"grasp pose {k}")
-        widths = np.broadcast_to(np.asarray(widths, np.float64), poses.shape[:1])
-        bad = ~((widths > 0) & (widths <= self.gripper.max_opening + 1e-9))
-        if np.any(bad):
-            raise InputError(
-                f"grasp widths must be in (0, {self.gripper.max_opening}] metres; "
-                f"grasp {int(np.argmax(bad))} has {float(widths[np.argmax(bad)])}"
-            )
-        target = self.scene.check_object(target_object)
-        part = self.scene.objects[target].object.part_index(target_part)
-        return poses, widths, target, part
+        return check_grasps(self.scene, poses, widths, self.gripper.max_opening, target_object, target_part,
+                            zero_width=False)
 
     def _contacts_of(self, poses: np.ndarray, widths: np.ndarray):
         """Per finger: found, contact point, normal, cone angle, object and part (see module doc)."""

@@ -68,7 +68,7 @@ from jaxtyping import Bool, Float, Int
 from vimex_jax.errors import InputError
 from vimex_jax.grasp.gripper import GripperConfig
 from vimex_jax.sim.pieces import piece_points
-from vimex_jax.sim.render import check_pose
+from vimex_jax.sim.render import check_grasps
 from vimex_jax.sim.scenes import Scene
 
 #: Failure reasons in the order of the execution steps ("" = success).
@@ -512,27 +512,8 @@ class PhysicsReferee:
     # -- public -----------------------------------------------------------------------------
 
     def _check(self, poses, widths, target_object, target_part):
-        poses = np.asarray(poses, np.float64)
-        if poses.ndim == 2:
-            poses = poses[None]
-        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
-            raise InputError(f"grasp poses must have shape (G, 4, 4) with G >= 1 or (4, 4), got {poses.shape}")
-        for k, p in enumerate(poses):
-            check_pose(p, f"grasp pose {k}")
-        widths = np.asarray(widths, np.float64)
-        if widths.ndim > 1 or (widths.ndim == 1 and len(widths) != len(poses)):
-            raise InputError(f"grasp widths must have shape ({len(poses)},) to match the poses, got {widths.shape}")
-        widths = np.broadcast_to(widths, poses.shape[:1])
-        bad = ~((widths >= 0) & (widths <= self.gripper.max_opening + 1e-9))
-        if np.any(bad):
-            k = int(np.argmax(bad))
-            raise InputError(
-                f"grasp widths must be in [0, {self.gripper.max_opening}] metres (the gripper's max_opening); "
-                f"grasp {k} has {float(widths[k])}"
-            )
-        target = self.scene.check_object(target_object)
-        part = self.scene.objects[target].object.part_index(target_part)
-        return poses, np.minimum(widths, self.gripper.max_opening), target, part
+        return check_grasps(self.scene, poses, widths, self.gripper.max_opening, target_object, target_part,
+                            zero_width=True)
 
     def evaluate(
         self,

@@ -110,6 +110,32 @@ def check_pose(pose, name: str) -> Float[np.ndarray, "4 4"]:
     return pose
 
 
+def check_grasps(scene, poses, widths, max_opening: float, target_object: int, target_part, *, zero_width: bool):
+    """A referee's inputs checked: (G, 4, 4) poses (one 4×4 taken as G = 1), (G,) or scalar widths
+    within [0 or above, ``max_opening``], the target object and part of ``scene`` (by index or
+    name). Returns (poses, widths, object index, part index); InputError names what is wrong."""
+    poses = np.asarray(poses, np.float64)
+    if poses.ndim == 2:
+        poses = poses[None]
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
+        raise InputError(f"grasp poses must have shape (G, 4, 4) with G >= 1 or (4, 4), got {poses.shape}")
+    for k, p in enumerate(poses):
+        check_pose(p, f"grasp pose {k}")
+    widths = np.asarray(widths, np.float64)
+    if widths.ndim > 1 or (widths.ndim == 1 and len(widths) != len(poses)):
+        raise InputError(f"grasp widths must have shape ({len(poses)},) to match the poses, got {widths.shape}")
+    widths = np.broadcast_to(widths, poses.shape[:1])
+    low_ok = widths >= 0 if zero_width else widths > 0
+    bad = ~(low_ok & (widths <= max_opening + 1e-9))
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        raise InputError(f"grasp widths must be in {'[' if zero_width else '('}0, {max_opening}] metres (the gripper's "
+                         f"max_opening); grasp {k} has {float(widths[k])}")
+    target = scene.check_object(target_object)
+    part = scene.objects[target].object.part_index(target_part)
+    return poses, np.minimum(widths, max_opening), target, part
+
+
 def pixel_rays(intrinsics: Intrinsics) -> Float[np.ndarray, "H W 3"]:
     """Per-pixel directions ``((u - cx)/fx, (v - cy)/fy, 1)`` through pixel centres (u, v) = (j, i)."""
     u = np.arange(intrinsics.width, dtype=np.float64)
