@@ -132,6 +132,23 @@ def test_bench_lists_and_refuses_unknown_names(capsys, tmp_path, monkeypatch):
     assert "VIMEX_BENCHMARKS" in capsys.readouterr().err
 
 
+@pytest.fixture(scope="module")
+def grasp_sim():
+    """benchmarks/grasp_sim.py loaded as a module, so its argument checks run in this process
+    (one interpreter start instead of one per case); sys.path is left as it was."""
+    import importlib.util
+    import sys
+
+    path = list(sys.path)
+    try:
+        spec = importlib.util.spec_from_file_location("grasp_sim_under_test", GRASP_SIM)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path[:] = path
+    return module
+
+
 @pytest.mark.parametrize("flag, option, message", [
     ("--classical", "no_such=1", "--classical names a field ClassicalConfig does not have"),
     ("--classical", "weight_lab=heavy", "--classical takes FIELD=VALUE with a ClassicalConfig number field"),
@@ -146,14 +163,24 @@ def test_bench_lists_and_refuses_unknown_names(capsys, tmp_path, monkeypatch):
     ("--split", "test", "argument --split: invalid choice: 'test'"),
     ("--referee", "human", "argument --referee: invalid choice: 'human'"),
 ])
-def test_grasp_benchmark_names_a_bad_override(flag, option, message):
+def test_grasp_benchmark_names_a_bad_override(grasp_sim, capsys, flag, option, message):
     """The overrides are read before anything is built, so a mistyped one fails in seconds."""
+    with pytest.raises(SystemExit) as exited:
+        grasp_sim.main([flag, option])
+    assert exited.value.code == 2
+    assert message in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+def test_grasp_benchmark_script_exits_with_the_message():
+    """Run as a script, a bad override ends the process with exit code 2 and its message."""
     import subprocess
     import sys
 
-    done = subprocess.run([sys.executable, str(GRASP_SIM), flag, option], capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, str(GRASP_SIM), "--grasp", "part_mass.weight=-1"], capture_output=True,
+                          text=True, timeout=120)
     assert done.returncode == 2
-    assert message in done.stderr.strip().splitlines()[-1]
+    assert done.stderr.strip().splitlines()[-1].endswith(
+        "--grasp: GraspConfig.part_mass.weight must be >= 0, got -1.0")
 
 
 def test_grasp_benchmark_ceilings_take_the_heaviest_particle_of_each_kind():

@@ -100,14 +100,21 @@ def two_object_scene():
     return sim.make_scene(list(OBJECTS), seed=3, intrinsics=INTR)
 
 
+@pytest.fixture(scope="module")
+def two_object_result(setup, two_object_scene):
+    """The engine's result on the two-object scene (key 0): the checks of one call share it."""
+    engine, _ = setup
+    scene = two_object_scene
+    return engine.infer(scene.rgb, scene.depth, INTR._asdict(), key=0)
+
+
 def _iou(a, b):
     return (a & b).sum() / max((a | b).sum(), 1)
 
 
-def test_two_task_objects_found_with_right_labels(setup, two_object_scene):
+def test_two_task_objects_found_with_right_labels(setup, two_object_scene, two_object_result):
     engine, _ = setup
-    scene = two_object_scene
-    result = engine.infer(scene.rgb, scene.depth, INTR._asdict(), key=0)
+    scene, result = two_object_scene, two_object_result
     assert {d.object for d in result} == set(OBJECTS)
     for name in OBJECTS:
         truth = scene.mask(scene.names.index(name))
@@ -130,10 +137,9 @@ def test_two_task_objects_found_with_right_labels(setup, two_object_scene):
             assert lw == sorted(lw, reverse=True)
 
 
-def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_scene):
+def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_scene, two_object_result):
     engine, _ = setup
-    scene = two_object_scene
-    result = engine.infer(scene.rgb, scene.depth, INTR._asdict(), key=0)
+    scene, result = two_object_scene, two_object_result
     mug = max((d for d in result if d.object == SCANNED), key=lambda d: d.mask.sum())
     truth = scene.objects[scene.names.index(SCANNED)].object_to_camera
     assert mug.shape.ok and bool(mug.field.completed)
@@ -270,13 +276,17 @@ def test_the_scans_labels_ride_only_a_fit_that_barely_stretches_it(setup):
 
 
 @pytest.mark.parametrize("objects", [OBJECTS, ("drill_blue", "mug_red")])
-def test_recognition_equals_exhaustive_search(setup, two_object_scene, objects):
+def test_recognition_equals_exhaustive_search(setup, two_object_scene, two_object_result, objects):
     """Where the engine says exact, its label and nearest-positive distance are brute force's
     over every positive and negative (same solver), with solves skipped where the bounds decide
     (the drill is every object's negative: its decisions settle on K nearer negatives)."""
     engine, negatives = setup
-    scene = two_object_scene if objects == OBJECTS else sim.make_scene(list(objects), seed=4, intrinsics=INTR)
-    out = jax.tree.map(np.asarray, engine.infer_output(scene.rgb, scene.depth, INTR._asdict(), key=0))
+    if objects == OBJECTS:
+        scene, out = two_object_scene, two_object_result.output
+    else:
+        scene = sim.make_scene(list(objects), seed=4, intrinsics=INTR)
+        out = engine.infer_output(scene.rgb, scene.depth, INTR._asdict(), key=0)
+    out = jax.tree.map(np.asarray, out)
     feats = engine.featurizer.describe(scene.rgb[None].repeat(out.proposals.masks.shape[0], 0), out.proposals.masks)[0]
     search = SearchConfig(sinkhorn=SINKHORN, chunk=8)
     rec = out.recognition

@@ -305,9 +305,11 @@ def _finite_first(samples, logw, k):
 
 
 def _drawn_and_weighed(aff, field, table):
-    """32 particles of ``aff`` and their vmapped weights, for the compiled-against-loop/eager checks."""
+    """CFG_SMALL's count of ``aff``'s particles (48 visible, 16 occluded: the programs the mixing
+    check compiles too) and their vmapped weights, for the compiled-against-loop/eager checks."""
     ctx = _context(table, CFG_SMALL)
-    samples = _draw(aff, field, ctx, jax.random.key(4), 32)
+    n = CFG_SMALL.num_visible if aff is VISIBLE_GRASP else CFG_SMALL.num_occluded
+    samples = _draw(aff, field, ctx, jax.random.key(3), n)
     return ctx, samples, np.asarray(_weigh(aff, field, ctx, samples))
 
 
@@ -315,7 +317,7 @@ def _drawn_and_weighed(aff, field, table):
 def test_vmapped_weighting_equals_a_loop(field, table, aff):
     ctx, samples, batched = _drawn_and_weighed(aff, field, table)
     assert np.isfinite(batched).sum() >= 2 and np.isinf(batched).sum() >= 2
-    looped = [float(_ONE[aff](field, ctx, jax.tree.map(lambda a, i=i: a[i], samples))) for i in range(32)]
+    looped = [float(_ONE[aff](field, ctx, jax.tree.map(lambda a, i=i: a[i], samples))) for i in range(len(batched))]
     np.testing.assert_allclose(batched, looped, rtol=1e-5)
 
 
@@ -571,7 +573,7 @@ def _wedge_scan(tilt_deg):
     return grasp.posed_surface(m.points, m.normals, m.valid, jnp.eye(4), jnp.bool_(True))
 
 
-def test_a_registered_scan_keeps_both_contacts_in_their_friction_cones(field, table):
+def test_a_registered_scan_keeps_both_contacts_in_their_friction_cones(field, table, big_run):
     from vimex_jax.grasp.contacts import pad_contacts
 
     wedge = _wedge_scan(40.0)
@@ -584,7 +586,7 @@ def test_a_registered_scan_keeps_both_contacts_in_their_friction_cones(field, ta
 
     # One view: the best grasp closes through the front face, and its far finger meets the
     # 40° slope it cannot see, outside the cone.
-    assert best_cos(infer_grasps(field, *table, 0, jax.random.key(0), CFG_BIG)).min() < limit - 0.1
+    assert best_cos(big_run).min() < limit - 0.1
     # With the scan, the best grasp's two contacts both hold.
     out = infer_grasps(field, *table, 0, jax.random.key(0), CFG_BIG, surface=wedge)
     assert np.isfinite(np.asarray(out.log_weight)[int(out.best[0])])

@@ -19,14 +19,15 @@ from test_grasp import (  # noqa: F401  (field and table are the box fixtures, s
     FRONT_Z,
     TABLE_Y,
     _camera_points,
+    _draw,
     _hand_grasp,
     _states,
     _wedge_scan,
+    _weigh,
     box_field,
     field,
     make_field,
     table,
-    table_points,
 )
 from vimex_jax import engine, fields
 from vimex_jax.engine.stages import support_plane
@@ -43,7 +44,6 @@ from vimex_jax.grasp import (
     SceneCollision,
     infer_grasps,
 )
-from vimex_jax.grasp.affordance import draw, weigh
 from vimex_jax.grasp.occluded import contact_cosines, occupancy_normals, planned_opening, weigh_occluded
 from vimex_jax.grasp.visible import frame_pose, weigh_visible
 
@@ -369,34 +369,54 @@ def test_support_plane_fit_without_a_plane_is_no_support():
     np.testing.assert_array_equal(support_plane(config, table, everything, key), [0.0, 0.0, 0.0, 1.0])
 
 
-def test_all_parts_weights_equal_per_part_weights_of_the_same_particles():
-    """infer_grasps_all_parts shares one particle set across parts: part n's weights must be
-    exactly what weigh() gives those particles for part n, and the particles what draw() gives."""
-    from vimex_jax.grasp import infer_grasps_all_parts
-    from vimex_jax.grasp.affordance import normalize_log_weights
+# The all-parts checks below share one two-part box field, one config and one key, so each
+# compiled program (the all-parts inference with and without a scan, draw and weigh of each
+# routine) is built once for all of them.
+ALL_PARTS_CFG = GraspConfig(num_particles=96, visible_fraction=0.5, top_k=8)
+ALL_PARTS_KEY = 3
 
+
+@pytest.fixture(scope="module")
+def two_parts():
+    """The box field with a second part whose probability is the first's complement on the
+    object (a mix-up of parts would show), with its summed-area table."""
     one = box_field()
-    # A second part whose probability is the first's complement on the object (a mix-up of
-    # parts would show), with its summed-area table.
     p0 = np.asarray(one.part_prob[0])
     p1 = np.where(np.asarray(one.state) == voxels.NULL, 0.0, 1.0 - p0).astype(np.float32)
     prob = jnp.asarray(np.stack([p0, p1]))
-    field = one._replace(part_prob=prob, part_sat=jax.vmap(voxels.summed_area_table)(prob))
-    n_parts = 2
-    pts, ok = table_points()
-    cfg = GraspConfig(num_particles=96, visible_fraction=0.5, top_k=8)
-    key = jax.random.key(3)
-    out = infer_grasps_all_parts(field, pts, ok, key, cfg)
+    return one._replace(part_prob=prob, part_sat=jax.vmap(voxels.summed_area_table)(prob))
+
+
+@pytest.fixture(scope="module")
+def all_parts_plain(two_parts, table):
+    """infer_grasps_all_parts on the two-part field without a scan."""
+    from vimex_jax.grasp import infer_grasps_all_parts
+
+    return infer_grasps_all_parts(two_parts, *table, jax.random.key(ALL_PARTS_KEY), ALL_PARTS_CFG)
+
+
+def _weighed_per_routine(field, table, part, cfg=ALL_PARTS_CFG):
+    """draw()'s particles of each routine for ``part`` (the all-parts key split as
+    infer_grasps_all_parts splits it) and weigh()'s weights of them, concatenated."""
+    k_vis, k_occ = jax.random.split(jax.random.key(ALL_PARTS_KEY))
+    ctx = GraspContext(SceneCollision(*table), jnp.int32(part), cfg)
+    sets = [_draw(a, field, ctx, k, n) for a, k, n in
+            ((VISIBLE_GRASP, k_vis, cfg.num_visible), (OCCLUDED_GRASP, k_occ, cfg.num_occluded))]
+    weights = jnp.concatenate([_weigh(a, field, ctx, s) for a, s in zip((VISIBLE_GRASP, OCCLUDED_GRASP), sets)])
+    return sets, weights
+
+
+def test_all_parts_weights_equal_per_part_weights_of_the_same_particles(two_parts, table, all_parts_plain):
+    """infer_grasps_all_parts shares one particle set across parts: part n's weights must be
+    exactly what weigh() gives those particles for part n, and the particles what draw() gives."""
+    from vimex_jax.grasp.affordance import normalize_log_weights
+
+    field, out, n_parts = two_parts, all_parts_plain, 2
     assert out.log_weight.shape == (n_parts, 96)
-    k_vis, k_occ = jax.random.split(key)
-    draw_jit, weigh_jit = jax.jit(draw, static_argnums=(0, 4)), jax.jit(weigh, static_argnums=0)
     for n in range(n_parts):
-        ctx = GraspContext(SceneCollision(pts, ok), jnp.int32(n), cfg)
-        vis = draw_jit(VISIBLE_GRASP, field, ctx, k_vis, cfg.num_visible)
-        occ = draw_jit(OCCLUDED_GRASP, field, ctx, k_occ, cfg.num_occluded)
+        (vis, occ), weights = _weighed_per_routine(field, table, n)
         np.testing.assert_allclose(out.pose[n], np.concatenate([vis.pose, occ.pose]), atol=1e-6)
-        want = normalize_log_weights(jnp.concatenate([weigh_jit(VISIBLE_GRASP, field, ctx, vis),
-                                                      weigh_jit(OCCLUDED_GRASP, field, ctx, occ)]))
+        want = normalize_log_weights(weights)
         finite = np.isfinite(np.asarray(want))
         assert finite.sum() >= 3, "the fixture should admit some grasps"
         np.testing.assert_array_equal(np.isfinite(out.log_weight[n]), finite)
@@ -542,39 +562,45 @@ def test_visible_weight_opens_past_the_clearance_only_to_the_gripper_limit(field
     assert float(_vis(wide, ctx, g._replace(width=jnp.float32(big_r + 0.003)))) == -np.inf
 
 
-def test_a_scan_adds_exactly_its_contact_term_to_both_routines():
+@pytest.fixture(scope="module")
+def wedge():
+    return _wedge_scan(40.0)
+
+
+@pytest.fixture(scope="module")
+def all_parts_on_wedge(two_parts, table, wedge):
+    """infer_grasps_all_parts on the two-part field with the wedge's scan registered."""
+    from vimex_jax.grasp import infer_grasps_all_parts
+
+    return infer_grasps_all_parts(two_parts, *table, jax.random.key(ALL_PARTS_KEY), ALL_PARTS_CFG, surface=wedge)
+
+
+def test_a_scan_adds_exactly_its_contact_term_to_both_routines(two_parts, table, wedge, all_parts_plain,
+                                                               all_parts_on_wedge):
     """With a registered scan, every particle's weight is what weigh() gives it plus
     scan_contact_term, before the joint normalisation: the same particles, re-ranked."""
     from vimex_jax.grasp import infer_grasps_all_parts, scan_contact_term
     from vimex_jax.grasp.affordance import normalize_log_weights
 
-    field = box_field()
-    pts, ok = table_points()
-    cfg = GraspConfig(num_particles=96, visible_fraction=0.5, top_k=8)
-    key = jax.random.key(3)
-    wedge = _wedge_scan(40.0)
-    out = infer_grasps_all_parts(field, pts, ok, key, cfg, surface=wedge)
-    plain = infer_grasps_all_parts(field, pts, ok, key, cfg)
+    field, cfg, out, plain = two_parts, ALL_PARTS_CFG, all_parts_on_wedge, all_parts_plain
     np.testing.assert_allclose(out.pose, plain.pose, atol=1e-6)
-    k_vis, k_occ = jax.random.split(key)
-    ctx = GraspContext(SceneCollision(pts, ok), jnp.int32(0), cfg)
-    sets = [jax.jit(draw, static_argnums=(0, 4))(a, field, ctx, k, n) for a, k, n in
-            ((VISIBLE_GRASP, k_vis, cfg.num_visible), (OCCLUDED_GRASP, k_occ, cfg.num_occluded))]
-    weights = jnp.concatenate([weigh(a, field, ctx, s) for a, s in zip((VISIBLE_GRASP, OCCLUDED_GRASP), sets)])
     term = scan_contact_term(wedge, out.pose[0], out.width[0], cfg)
     assert np.any(np.asarray(term) < -1.0)  # the slope is outside the cone for some particles
-    want = np.asarray(normalize_log_weights(weights + term))
-    finite = np.isfinite(want)
-    assert finite.sum() >= 3
-    np.testing.assert_array_equal(np.isfinite(out.log_weight[0]), finite)
-    np.testing.assert_allclose(np.asarray(out.log_weight[0])[finite], want[finite], rtol=1e-4, atol=1e-4)
+    for n in range(2):  # the particles are shared by the parts, so is their term
+        _, weights = _weighed_per_routine(field, table, n)
+        want = np.asarray(normalize_log_weights(weights + term))
+        finite = np.isfinite(want)
+        assert finite.sum() >= 3
+        np.testing.assert_array_equal(np.isfinite(out.log_weight[n]), finite)
+        np.testing.assert_allclose(np.asarray(out.log_weight[n])[finite], want[finite], rtol=1e-4, atol=1e-4)
     # A refused registration (no valid sample) gives the one-view weights back.
-    refused = infer_grasps_all_parts(field, pts, ok, key, cfg, surface=wedge._replace(valid=jnp.zeros_like(wedge.valid)))
+    refused = infer_grasps_all_parts(field, *table, jax.random.key(ALL_PARTS_KEY), cfg,
+                                     surface=wedge._replace(valid=jnp.zeros_like(wedge.valid)))
     np.testing.assert_allclose(np.asarray(refused.log_weight), np.asarray(plain.log_weight), rtol=1e-6, atol=1e-6)
 
 
 
-def test_a_labelled_scan_adds_the_contacts_part_term_to_every_particle():
+def test_a_labelled_scan_adds_the_contacts_part_term_to_every_particle(two_parts, table, wedge, all_parts_on_wedge):
     """A scan carrying part probabilities adds scan_part_term to each particle's weight, on top
     of the friction-cone term: a grasp whose pads press on the part keeps its weight, one whose
     pads press elsewhere loses up to scan.part_weight."""
@@ -582,31 +608,25 @@ def test_a_labelled_scan_adds_the_contacts_part_term_to_every_particle():
     from vimex_jax.grasp.affordance import normalize_log_weights
     from vimex_jax.grasp.contacts import scan_contacts
 
-    field = box_field()
-    pts, ok = table_points()
-    cfg = GraspConfig(num_particles=96, visible_fraction=0.5, top_k=8)
-    key = jax.random.key(3)
-    wedge = _wedge_scan(40.0)
-    # The handle strip (x < -5 mm) is part 0 on the scan as on the field.
-    labelled = wedge._replace(part_prob=jnp.where(wedge.points[:, 0] < -0.005, 0.9, 0.1)[None])
-    out = infer_grasps_all_parts(field, pts, ok, key, cfg, surface=labelled)
-    bare = infer_grasps_all_parts(field, pts, ok, key, cfg, surface=wedge)
+    field, cfg, bare, key = two_parts, ALL_PARTS_CFG, all_parts_on_wedge, jax.random.key(ALL_PARTS_KEY)
+    # The handle strip (x < -5 mm) is part 0 on the scan as on the field, the rest part 1.
+    strip = jnp.where(wedge.points[:, 0] < -0.005, 0.9, 0.1)
+    labelled = wedge._replace(part_prob=jnp.stack([strip, 1.0 - strip]))
+    out = infer_grasps_all_parts(field, *table, key, cfg, surface=labelled)
     np.testing.assert_allclose(out.pose, bare.pose, atol=1e-6)
     contacts = scan_contacts(labelled, out.pose[0], out.width[0], cfg)
-    part = np.asarray(scan_part_term(labelled, contacts, jnp.int32(0), cfg))
-    assert part.min() < -1.0 and part.max() > -1e-6  # some pads on the strip, some off it
-    k_vis, k_occ = jax.random.split(key)
-    ctx = GraspContext(SceneCollision(pts, ok), jnp.int32(0), cfg)
-    sets = [jax.jit(draw, static_argnums=(0, 4))(a, field, ctx, k, n) for a, k, n in
-            ((VISIBLE_GRASP, k_vis, cfg.num_visible), (OCCLUDED_GRASP, k_occ, cfg.num_occluded))]
-    weights = jnp.concatenate([weigh(a, field, ctx, s) for a, s in zip((VISIBLE_GRASP, OCCLUDED_GRASP), sets)])
-    want = np.asarray(normalize_log_weights(weights + scan_contact_term(wedge, out.pose[0], out.width[0], cfg) + part))
-    finite = np.isfinite(want)
-    np.testing.assert_array_equal(np.isfinite(out.log_weight[0]), finite)
-    np.testing.assert_allclose(np.asarray(out.log_weight[0])[finite], want[finite], rtol=1e-4, atol=1e-4)
+    cone = scan_contact_term(wedge, out.pose[0], out.width[0], cfg)
+    for n in range(2):
+        part = np.asarray(scan_part_term(labelled, contacts, jnp.int32(n), cfg))
+        assert part.min() < -1.0 and part.max() > -1e-6  # some pads on the part, some off it
+        _, weights = _weighed_per_routine(field, table, n)
+        want = np.asarray(normalize_log_weights(weights + cone + part))
+        finite = np.isfinite(want)
+        np.testing.assert_array_equal(np.isfinite(out.log_weight[n]), finite)
+        np.testing.assert_allclose(np.asarray(out.log_weight[n])[finite], want[finite], rtol=1e-4, atol=1e-4)
     # scan.part_weight 0 is the unlabelled scan's weights.
-    off = infer_grasps_all_parts(field, pts, ok, key, replace_path(cfg, "scan.part_weight", 0.0), surface=labelled)
+    off = infer_grasps_all_parts(field, *table, key, replace_path(cfg, "scan.part_weight", 0.0), surface=labelled)
     np.testing.assert_allclose(np.asarray(off.log_weight), np.asarray(bare.log_weight), rtol=1e-5, atol=1e-5)
     # One row of probabilities per part of the field, one column per sample.
     with pytest.raises(InputError, match="part_prob must be"):
-        infer_grasps_all_parts(field, pts, ok, key, cfg, surface=wedge._replace(part_prob=jnp.ones((2, 4096))))
+        infer_grasps_all_parts(field, *table, key, cfg, surface=wedge._replace(part_prob=jnp.ones((1, 4096))))
