@@ -362,27 +362,102 @@ def test_scribble_points_put_the_strokes_back_in_the_mesh_frame():
         memory.scribble_points(view, scribble.astype(np.uint8))
 
 
-def test_scribble_parts_give_each_sample_its_nearest_parts_strokes():
-    samples = np.stack([np.linspace(0.0, 0.2, 41), np.zeros(41), np.zeros(41)], 1)  # 5 mm apart along x
-    strokes_a = np.stack([np.linspace(0.0, 0.01, 5), np.zeros(5), np.full(5, 0.002)], 1)
-    strokes_b = np.stack([np.linspace(0.05, 0.06, 5), np.zeros(5), np.full(5, 0.002)], 1)
-    p = memory.scribble_parts(samples, [strokes_a, strokes_b, np.zeros((0, 3))], reach=0.01, none_distance=0.03)
-    assert p.shape == (3, 41) and np.all(p >= 0) and np.all(p.sum(0) <= 1 + 1e-6)
-    assert not p[2].any()  # a part with no strokes
-    x = samples[:, 0]
-    assert np.all(p[0, x <= 0.01] > 0.85) and np.all(p[1, (x >= 0.05) & (x <= 0.06)] > 0.85)
-    np.testing.assert_allclose(p[0, x == 0.03], p[1, x == 0.03], rtol=1e-5)  # 2 cm from both
-    assert np.all(p[:, x >= 0.12].sum(0) < 0.05)  # far from every stroke: none of the parts
-    # The formula at one sample: x = 2 cm, 1 cm (and 2 mm up) from a's nearest stroke, 3 cm from b's.
-    i = int(np.argmin(np.abs(x - 0.02)))
-    d = np.array([np.hypot(0.01, 0.002), np.hypot(0.03, 0.002)])
-    np.testing.assert_allclose(p[:2, i], np.exp(-d / 0.01) / (np.exp(-d / 0.01).sum() + np.exp(-3.0)), rtol=1e-5)
-    for args, match in (((samples[:, :2], [strokes_a]), r"\(S, 3\)"), ((samples, []), "no parts"),
-                        ((samples, [strokes_a * np.nan]), "part 0's scribbled points must be finite")):
+def _boxes(*boxes, count: int, seed: int = 0):
+    """Surface samples of a union of axis-aligned boxes ``(low corner, high corner, part)``:
+    points, normals and each sample's part (the box whose face it lies on)."""
+    from vimex_jax.sim.pieces import Piece, piece_mesh, translation
+
+    meshes = [piece_mesh(Piece("box", tuple((np.subtract(hi, lo) / 2).tolist()),
+                               translation(*((np.add(lo, hi)) / 2)), part)) for lo, hi, part in boxes]
+    offsets = np.cumsum([0] + [len(m.vertices) for m in meshes])
+    v = np.concatenate([m.vertices for m in meshes])
+    f = np.concatenate([m.triangles + o for m, o in zip(meshes, offsets)])
+    face_part = np.concatenate([np.full(len(m.triangles), part) for m, (_, _, part) in zip(meshes, boxes)])
+    s = memory.sample_surface((v, f), count, seed)
+    return s.points, s.normals, face_part[s.faces]
+
+
+def _check_probabilities(p, parts: int, samples: int):
+    assert p.shape == (parts, samples) and p.dtype == np.float32
+    assert np.all(p >= 0) and np.all(p <= 1) and np.all(p.sum(0) <= 1 + 1e-5)
+
+
+def test_scribbles_on_a_handle_leave_the_body_it_touches_unlabelled():
+    # A hammer: a 10 x 3 x 3 cm head, a 2.4 x 2 x 20 cm handle standing on it, sunk 5 mm in.
+    pts, nrm, part = _boxes(((-0.05, -0.015, 0.0), (0.05, 0.015, 0.03), 0),
+                            ((-0.012, -0.01, 0.025), (0.012, 0.01, 0.225), 1), count=8192)
+    # Strokes down the handle's four sides (as seen from all around), from 1 cm above the head.
+    z, across = np.linspace(0.04, 0.21, 60), np.zeros(60)
+    strokes = np.concatenate([np.stack([across, np.full(60, s * 0.01), z], 1) for s in (-1, 1)]
+                             + [np.stack([np.full(60, s * 0.012), across, z], 1) for s in (-1, 1)])
+    p = memory.scribble_parts(pts, nrm, [strokes])
+    _check_probabilities(p, 1, len(pts))
+    on_handle = (part == 1) & (pts[:, 2] > 0.035) & (pts[:, 2] < 0.215)
+    assert np.all(p[0, on_handle] > 0.5)
+    # The head away from the handle's root: below its top face's rim or beyond the root's ends.
+    head = (part == 0) & ((pts[:, 2] < 0.02) | (np.abs(pts[:, 0]) > 0.025))
+    near = np.min(np.linalg.norm(pts[head][:, None] - strokes[None], axis=-1), axis=1) < 0.03
+    assert near.sum() > 300  # many of them lie within 3 cm of a stroke in space ...
+    assert np.all(p[0, head] < 0.5) and np.mean(p[0, head] < 0.01) > 0.99  # ... and none reads "handle"
+    # Without the cost of the concave crease the label runs twice as far over the root.
+    flat = memory.scribble_parts(pts, nrm, [strokes], concave_cost=0.0)
+    assert np.sum(flat[0, part == 0] > 0.5) > 1.5 * np.sum(p[0, part == 0] > 0.5)
+
+
+def test_two_arms_close_in_space_but_far_along_the_surface_keep_their_labels():
+    # A U lying on its side: two arms 3 mm thick, 5 mm apart, joined at x < 0; the lower one
+    # 1 cm longer, so their end faces do not lie in one plane (a graph sees no gap there).
+    arms = (((0.0, -0.02, 0.008), (0.1, 0.02, 0.011), 0), ((0.0, -0.02, 0.0), (0.11, 0.02, 0.003), 1),
+            ((-0.004, -0.02, 0.0), (0.001, 0.02, 0.011), 2))
+    pts, nrm, part = _boxes(*arms, count=1024)
+    from vimex_jax.geometry import surface_graph
+
+    h = surface_graph.sample_spacing(pts)
+    assert 2 * h < 0.005 < 3 * h  # the gap is within the graph's reach: only the normals keep it shut
+    # Each arm scribbled on its inner face at the open end, 5 mm from the other arm's strokes.
+    x = np.linspace(0.06, 0.095, 15)
+    a = np.stack([x, np.zeros_like(x), np.full_like(x, 0.008)], 1)
+    b = np.stack([x, np.zeros_like(x), np.full_like(x, 0.003)], 1)
+    p = memory.scribble_parts(pts, nrm, [a, b])
+    _check_probabilities(p, 2, len(pts))
+    # Around the strokes (the arms' outer halves), each arm reads its own part, never the other's.
+    label = np.argmax(np.concatenate([p, 1 - p.sum(0, keepdims=True)]), axis=0)
+    outer = pts[:, 0] > 0.05
+    assert np.all(label[outer & (part == 0)] == 0) and np.all(label[outer & (part == 1)] == 1)
+    assert np.all(p[1, part == 0] < 0.5) and np.all(p[0, part == 1] < 0.5)
+    # Facing faces are kept apart twice over: by the normals' test and by the fold's cost (the
+    # jump from one inner face to the other is concave). With neither, the graph jumps the gap.
+    for cos, cost, apart in ((-0.5, 0.0, True), (-1.01, memory.CONCAVE_COST, True), (-1.01, 0.0, False)):
+        graph = surface_graph.surface_graph(pts, nrm, h, min_normal_cos=cos, concave_cost=cost)
+        g = surface_graph.geodesic_distances(graph, pts, [a], attach=2 * h)[0]
+        below = (part == 1) & (pts[:, 0] > 0.06) & (pts[:, 0] < 0.08) & (pts[:, 2] > 0.002)
+        assert (np.min(g[below]) > 0.015) == apart  # the inner face 5 mm under a's strokes
+
+
+def test_scribble_parts_reject_bad_input_by_name():
+    pts, nrm, _ = _boxes(((0.0, 0.0, 0.0), (0.05, 0.05, 0.05), 0), count=256)
+    strokes = pts[:5]
+    p = memory.scribble_parts(pts, nrm, [strokes, np.zeros((0, 3))])
+    _check_probabilities(p, 2, len(pts))
+    assert not p[1].any()  # a part with no strokes
+    bad_points = pts.copy()
+    bad_points[3, 1] = np.nan
+    zero, infinite = nrm.copy(), nrm.copy()
+    zero[7] = 0.0
+    infinite[2, 0] = np.inf
+    for args, kwargs, match in (
+        ((bad_points, nrm, [strokes]), {}, r"points must be a finite \(S, 3\)"),
+        ((pts[:, :2], nrm, [strokes]), {}, r"points must be a finite \(S, 3\)"),
+        ((pts, nrm[:-1], [strokes]), {}, r"normals must be finite, non-zero and match the points \(256, 3\)"),
+        ((pts, zero, [strokes]), {}, "normals must be finite, non-zero"),
+        ((pts, infinite, [strokes]), {}, "normals must be finite"),
+        ((pts, nrm, []), {}, "no parts"),
+        ((pts, nrm, [strokes * np.nan]), {}, "part 0's scribbled points must be finite"),
+        ((pts, nrm, [strokes]), {"radius": 0.0}, "radius and softness must be positive"),
+        ((pts, nrm, [strokes]), {"softness": -1.0}, "radius and softness must be positive"),
+    ):
         with pytest.raises(InputError, match=match):
-            memory.scribble_parts(*args)
-    with pytest.raises(InputError, match="reach and none_distance must be positive"):
-        memory.scribble_parts(samples, [strokes_a], reach=0.0)
+            memory.scribble_parts(*args, **kwargs)
 
 
 def test_scribbles_on_the_exemplar_views_label_the_scan_as_its_mesh_is_labelled():
@@ -400,7 +475,7 @@ def test_scribbles_on_the_exemplar_views_label_the_scan_as_its_mesh_is_labelled(
     strokes = [np.concatenate([memory.scribble_points(posed[k], scribbles_from_parts(v, part, seed=k))
                                for k, v in enumerate(views) if v.part_mask(0, part).any()]) for part in names]
     surface = memory.shape_model((scan.vertices, scan.triangles), count=2048)
-    labels = memory.scribble_parts(surface.points, strokes)
+    labels = memory.scribble_parts(surface.points, surface.normals, strokes)
     # The truth: the part of the mesh face each sample lies on.
     mesh = o3d.t.geometry.TriangleMesh(o3d.core.Tensor(np.asarray(scan.vertices, np.float32)),
                                        o3d.core.Tensor(np.asarray(scan.triangles, np.int32)))
@@ -408,9 +483,10 @@ def test_scribbles_on_the_exemplar_views_label_the_scan_as_its_mesh_is_labelled(
     rays.add_triangles(mesh)
     face = rays.compute_closest_points(o3d.core.Tensor(np.asarray(surface.points, np.float32)))["primitive_ids"].numpy()
     truth = np.asarray(scan.triangle_parts)[face]
-    agree = np.mean(np.argmax(labels, axis=0) == truth)
-    handle = truth == names.index("handle")
-    # The strokes are eroded into the parts' middles, so the body next to the handle's roots is
-    # nearer a handle stroke: about 12 % of the body reads as handle here, 6 % of the handle as body.
-    assert agree > 0.85, agree
-    assert np.mean(np.argmax(labels[:, handle], axis=0) == names.index("handle")) > 0.9
+    said = np.argmax(np.concatenate([labels, 1 - labels.sum(0, keepdims=True)]), axis=0)  # len(names): none
+    handle, h = truth == names.index("handle"), names.index("handle")
+    # Of the labelled samples 91 % carry their own part; 93 % of the handle reads handle and 8 %
+    # of the body does (the body's strip beside the handle's roots), 15 % of all reads none.
+    labelled = said < len(names)
+    assert np.mean(said[labelled] == truth[labelled]) > 0.88
+    assert np.mean(said[handle] == h) > 0.9 and np.mean(said[~handle] == h) < 0.1

@@ -343,7 +343,7 @@ def describe(featurizer, config: DemoConfig, annotations: Sequence[Annotation], 
         task.set_shape(name, surface, vertex_descriptors(surface.points, posed, featurizer.patch_size, featurizer.stride),
                        shape_metadata((scan.vertices, scan.triangles), surface, **_antipodal_options(scan)))
         if config.scan_labels:
-            labels = scribble_parts(surface.points, [np.concatenate(strokes[p]) for p in strokes])
+            labels = scribble_parts(surface.points, surface.normals, [np.concatenate(strokes[p]) for p in strokes])
             task.set_shape_parts(name, dict(zip(strokes, labels)))
         views_of[name] = views
         thumbs[name] = {n: visualize.thumbnail(v.rgb, v.mask(0)) for n, v in zip(image_names, views)}

@@ -429,6 +429,12 @@ def shape_metadata(
     return np.where(escaped[:, None], 0.0, meta).astype(np.float32)
 
 
+#: :func:`scribble_parts`' default radius (sample spacings) and cost of a concave fold
+#: (spacings per unit of fold).
+RADIUS = 25.0
+CONCAVE_COST = 100.0
+
+
 def scribble_points(view: PosedView, scribble: Any) -> np.ndarray:
     """The scribbled pixels of one posed photo as points (K, 3) in the mesh (world) frame of
     ``view.world_to_camera``: each pixel of ``scribble`` ((H, W) bool, the photo's size) with
@@ -446,44 +452,66 @@ def scribble_points(view: PosedView, scribble: Any) -> np.ndarray:
     return ((cam - pose[:3, 3]) @ pose[:3, :3]).astype(np.float32)  # R^T (p - t), row by row
 
 
-def scribble_parts(points: Any, scribbled: Sequence[Any], reach: float = 0.01,
-                   none_distance: float = 0.03, chunk: int = 1024) -> np.ndarray:
+def scribble_parts(points: Any, normals: Any, scribbled: Sequence[Any], radius: float = RADIUS,
+                   softness: float = 2.0, concave_cost: float = CONCAVE_COST) -> np.ndarray:
     """Each scan sample's part probabilities ``p[A = A_n]`` (N, S) from the parts' scribbles:
-    ``points`` (S, 3) are the scan's samples, ``scribbled[n]`` (K_n, 3) part n's scribbled
-    points in the scan's frame (:func:`scribble_points` of every photo it was drawn on,
-    stacked). A sample at distance ``d_n`` (metres) from part n's nearest scribbled point gets
-    ``p_n = exp(−d_n / reach) / (Σ_m exp(−d_m / reach) + exp(−none_distance / reach))``: the
-    nearest part's strokes win, and a sample farther than ``none_distance`` from every stroke
-    leans to "none of the parts" (the remainder ``1 − Σ_n p_n``). A part with no scribbled
-    point has probability 0 everywhere.
+    ``points`` (S, 3) and ``normals`` (S, 3) are the scan's samples and their outward normals,
+    ``scribbled[n]`` (K_n, 3) part n's scribbled points in the scan's frame
+    (:func:`scribble_points` of every photo it was drawn on, stacked).
+
+    Distances run along the scan's surface, not through space (``geometry.surface_graph``): a
+    graph joins samples a few spacings apart whose normals do not oppose, an edge over a
+    concave fold costs ``concave_cost`` spacings more per unit of fold, each scribbled point
+    starts at the samples within two spacings of it, and ``g_n`` is a sample's shortest path
+    from part n's points, in sample spacings ``h`` (the median nearest-sample distance). Then
+    ``p_n = exp(−g_n / softness) / (Σ_m exp(−g_m / softness) + exp(−radius / softness))``: the
+    part whose strokes are nearest along the surface wins, with an edge ``softness`` spacings
+    wide, and a sample more than ``radius`` spacings from every stroke leans to "none of the
+    parts" (the remainder ``1 − Σ_n p_n``). So the strokes on a hammer's handle do not label the
+    head they touch in space, the top of a thin blade does not label its underside through it,
+    and the parts nobody scribbled on stay unlabelled. A part with no scribbled point near the
+    scan has probability 0 everywhere, as has a sample cut off from every stroke.
+
+    ``radius`` (spacings): how far along the surface a part's label reaches from its strokes.
+    ``concave_cost`` (spacings per unit of fold, see ``surface_graph.surface_graph``): parts
+    meet at concave creases (a handle's root on a body, a cap on a neck), so a label that has
+    to cross one pays about the radius at a right-angled crease and stops there. Both defaults
+    were chosen on the benchmark's train families (``benchmarks/part_labels.md``).
+    ``softness`` (spacings): the width of the edges between parts and towards "none"; it moves
+    no sample's most likely label, only how sharply the probabilities change there.
 
     These are what the person said, read on the scan itself, for ``TaskDescription.
     set_shape_parts``; the descriptor-based reading (``fields.scan_sample_parts``) instead
     asks each sample's descriptor which part's mean it resembles, which fails where two parts
-    look alike (a mug's handle and its body are one colour)."""
+    look alike (a mug's handle and its body are one colour). Raises InputError for non-finite or
+    misshapen points, normals that do not match them or are zero, no parts, non-finite
+    scribbled points, or a radius or softness that is not positive."""
+    from vimex_jax.geometry import surface_graph as sg
+
     pts = np.asarray(points, np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
-        raise InputError(f"scribble_parts: points must be a finite (S, 3) array, got shape {pts.shape}")
-    if not (reach > 0 and none_distance > 0):
-        raise InputError(f"scribble_parts: reach and none_distance must be positive, got {reach}, {none_distance}")
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2 or not np.all(np.isfinite(pts)):
+        raise InputError(f"scribble_parts: points must be a finite (S, 3) array with S >= 2, got shape {pts.shape}")
+    nrm = np.asarray(normals, np.float64)
+    if nrm.shape != pts.shape or not np.all(np.isfinite(nrm)) or not np.all(np.linalg.norm(nrm, axis=1) > 0):
+        raise InputError(f"scribble_parts: normals must be finite, non-zero and match the points {pts.shape}, "
+                         f"got shape {nrm.shape}")
+    if not (radius > 0 and softness > 0):
+        raise InputError(f"scribble_parts: radius and softness must be positive spacings, got {radius}, {softness}")
     if not len(scribbled):
         raise InputError("scribble_parts: no parts' scribbled points given")
-    dist = np.full((len(scribbled), len(pts)), np.inf)
+    strokes = []
     for n, q in enumerate(scribbled):
         q = np.asarray(q, np.float64).reshape(-1, 3) if np.size(q) else np.zeros((0, 3))
         if not np.all(np.isfinite(q)):
             raise InputError(f"scribble_parts: part {n}'s scribbled points must be finite")
-        if not len(q):
-            continue
-        qq = np.sum(q**2, axis=1)
-        for i in range(0, len(pts), chunk):
-            b = pts[i: i + chunk]
-            d2 = np.sum(b**2, axis=1)[:, None] - 2.0 * b @ q.T + qq[None]
-            dist[n, i: i + chunk] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
-    # exp(−d/reach) relative to the nearest stroke, so far samples do not underflow to 0/0.
-    shift = np.minimum(dist.min(axis=0), none_distance)
-    e = np.exp(-(dist - shift) / reach)
-    none = np.exp(-(none_distance - shift) / reach)
+        strokes.append(q)
+    h = sg.sample_spacing(pts)
+    graph = sg.surface_graph(pts, nrm, h, concave_cost=concave_cost)
+    g = sg.geodesic_distances(graph, pts, strokes, attach=2.0 * h) / h
+    # exp(−g/softness) relative to the nearest stroke, so far samples do not underflow to 0/0.
+    shift = np.minimum(g.min(axis=0), radius)
+    e = np.exp(-(g - shift) / softness)
+    none = np.exp(-(radius - shift) / softness)
     return (e / (e.sum(axis=0) + none)).astype(np.float32)
 
 

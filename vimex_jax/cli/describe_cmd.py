@@ -282,4 +282,4 @@ def _scan_labels(layout: dict, posed: dict, scan, views_dir) -> dict:
         strokes[part] = np.concatenate([
             memory.scribble_points(posed[stem], scribbles.read_scribble(f, np.shape(posed[stem].depth)))
             for stem, f in files.items() if stem in posed])
-    return dict(zip(strokes, memory.scribble_parts(scan.points, list(strokes.values()))))
+    return dict(zip(strokes, memory.scribble_parts(scan.points, scan.normals, list(strokes.values()))))
