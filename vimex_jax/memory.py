@@ -468,14 +468,14 @@ def scribble_parts(points: Any, normals: Any, scribbled: Sequence[Any], radius: 
     part whose strokes are nearest along the surface wins, with an edge ``softness`` spacings
     wide, and a sample more than ``radius`` spacings from every stroke leans to "none of the
     parts" (the remainder ``1 − Σ_n p_n``). So the strokes on a hammer's handle do not label the
-    head they touch in space, the top of a thin blade does not label its underside through it,
+    head beyond the handle's root, the top of a thin blade does not label its underside through it,
     and the parts nobody scribbled on stay unlabelled. A part with no scribbled point near the
     scan has probability 0 everywhere, as has a sample cut off from every stroke.
 
     ``radius`` (spacings): how far along the surface a part's label reaches from its strokes.
     ``concave_cost`` (spacings per unit of fold, see ``surface_graph.surface_graph``): parts
     meet at concave creases (a handle's root on a body, a cap on a neck), so a label that has
-    to cross one pays about the radius at a right-angled crease and stops there. Both defaults
+    to cross one pays several radii at a right-angled crease and stops there. Both defaults
     were chosen on the benchmark's train families (``benchmarks/part_labels.md``).
     ``softness`` (spacings): the width of the edges between parts and towards "none"; it moves
     no sample's most likely label, only how sharply the probabilities change there.
