@@ -114,17 +114,12 @@ def drill_view():
     return scene, scene.intrinsics.to_camera()
 
 
-def _scan(model, config=reg.RegisterConfig()):
-    """A host ShapeModel and its distance field, on the device."""
-    return jax.tree.map(jnp.asarray, model), jax.tree.map(jnp.asarray, reg.scan_field(model, config))
-
-
-def _fit(scene, intr, name, stretch=(1.0, 1.0, 1.0), config=reg.RegisterConfig(), mask=None):
+def _fit(scene, intr, name, stretch=(1.0, 1.0, 1.0), config=reg.RegisterConfig()):
     """Register ``name``'s scan, its mesh shrunk by ``stretch`` (so the fit must stretch it back)."""
     obj = make_object(name)
-    model, field = _scan(shape_model((obj.vertices / np.asarray(stretch), obj.triangles), 2048), config)
-    mask = jnp.asarray(scene.object_ids == 0) if mask is None else mask
-    return jax.tree.map(np.asarray, _register(model, field, jnp.asarray(scene.depth, jnp.float32), mask, intr,
+    model = jax.tree.map(jnp.asarray, shape_model((obj.vertices / np.asarray(stretch), obj.triangles), 2048))
+    mask = jnp.asarray(scene.object_ids == 0)
+    return jax.tree.map(np.asarray, _register(model, jnp.asarray(scene.depth, jnp.float32), mask, intr,
                                               jax.random.key(0), config))
 
 
@@ -173,11 +168,11 @@ def test_the_support_plane_holds_a_stretched_fit_on_the_table():
     scene = make_scene(["mug_blue"], seed=1)
     intr = scene.intrinsics.to_camera()
     red = make_object("mug_red")
-    config = reg.RegisterConfig(scale_range=0.2)
-    model, field = _scan(shape_model((red.vertices, red.triangles), 4096), config)
+    model = jax.tree.map(jnp.asarray, shape_model((red.vertices, red.triangles), 4096))
     depth, mask = jnp.asarray(scene.depth, jnp.float32), jnp.asarray(scene.object_ids == 0)
+    config = reg.RegisterConfig(scale_range=0.2)
     plane = _table_plane(scene)
-    fit = jax.tree.map(np.asarray, _register(model, field, depth, mask, intr, jax.random.key(0), config, plane))
+    fit = jax.tree.map(np.asarray, _register(model, depth, mask, intr, jax.random.key(0), config, plane))
     truth = scene.objects[0].object_to_camera
     assert fit.ok
     placed, _ = reg.place(model, jnp.asarray(fit.pose), jnp.asarray(fit.scale))
@@ -188,14 +183,14 @@ def test_the_support_plane_holds_a_stretched_fit_on_the_table():
     # The same plane 5 cm lower: the object does not stand on it, and the fit is the plain one
     # (to the float noise of a solve with zero-weight rows added; held to it, it would move 5 cm).
     lower = plane.at[3].add(0.05)
-    far = jax.tree.map(np.asarray, _register(model, field, depth, mask, intr, jax.random.key(0), config, lower))
-    plain = jax.tree.map(np.asarray, _register(model, field, depth, mask, intr, jax.random.key(0), config))
+    far = jax.tree.map(np.asarray, _register(model, depth, mask, intr, jax.random.key(0), config, lower))
+    plain = jax.tree.map(np.asarray, _register(model, depth, mask, intr, jax.random.key(0), config))
     plain_foot = np.min(scene.table_height(np.asarray(reg.place(model, jnp.asarray(plain.pose), jnp.asarray(plain.scale))[0])))
     assert plain_foot > 0.02  # without the table, this fit floats above it (the short one)
     np.testing.assert_allclose(far.pose, plain.pose, atol=3e-3)
     np.testing.assert_allclose(far.scale, plain.scale, atol=3e-3)
     # No plane at all (a zero normal) is the plain fit too.
-    none = jax.tree.map(np.asarray, _register(model, field, depth, mask, intr, jax.random.key(0), config,
+    none = jax.tree.map(np.asarray, _register(model, depth, mask, intr, jax.random.key(0), config,
                                               jnp.array([0.0, 0.0, 0.0, 1.0])))
     np.testing.assert_allclose(none.pose, plain.pose, atol=3e-3)
 
@@ -204,7 +199,9 @@ def test_register_refuses_a_scan_of_another_object(drill_view):
     scene, intr = drill_view
     fit = _fit(scene, intr, "pan_black")
     assert not fit.ok
-    empty = _fit(scene, intr, "drill_red", mask=jnp.zeros(scene.depth.shape, bool))
+    empty = jax.tree.map(np.asarray, _register(
+        jax.tree.map(jnp.asarray, shape_model((make_object("drill_red").vertices, make_object("drill_red").triangles), 2048)),
+        jnp.asarray(scene.depth, jnp.float32), jnp.zeros(scene.depth.shape, bool), intr, jax.random.key(0)))
     assert not empty.ok and np.all(np.isfinite(empty.pose))
 
 
@@ -220,8 +217,6 @@ def test_register_config_refuses_bad_values():
         reg.RegisterConfig(support_weight=-1.0)
     with pytest.raises(InputError, match="support_points"):
         reg.RegisterConfig(support_points=0)
-    with pytest.raises(InputError, match="field_margin"):
-        reg.RegisterConfig(field_margin=0.01)  # below trim_start: kept pairs would read off the grid
 
 
 def test_shape_model_spreads_unit_normal_points_whose_areas_sum_to_the_mesh():

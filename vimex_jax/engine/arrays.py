@@ -39,10 +39,6 @@ class EngineArrays(NamedTuple):
                    object has no scan).
     shape_parts_read: (O, N, M) the descriptors' reading alone, for a fit stretched past
                    ``ShapeCompletion.label_stretch``.
-    scan_field:    each object's scan as a distance field (a
-                   :class:`~vimex_jax.geometry.distance_field.DistanceField` with a leading (O,)
-                   axis) for registering it (:func:`~vimex_jax.geometry.register.scan_field`);
-                   None without shape completion.
     """
 
     task: Any
@@ -52,7 +48,6 @@ class EngineArrays(NamedTuple):
     off_device: Bool[Array, "O S"]
     shape_parts: Float[Array, "O N M"]
     shape_parts_read: Float[Array, "O N M"]
-    scan_field: Any = None
 
     def candidates(self) -> ObjectCandidates:
         """Every object's candidates for the on-device search (leading (O,) axis)."""
@@ -169,18 +164,5 @@ def build_arrays(task, config: EngineConfig, negatives=None) -> tuple[EngineArra
         off_device=jnp.asarray(candidate),
         shape_parts=shape_parts,
         shape_parts_read=read,
-        scan_field=_scan_fields(ta.scan, config),
     )
     return arrays, sources
-
-
-def _scan_fields(scan, config: EngineConfig):
-    """Every object's :func:`~vimex_jax.geometry.register.scan_field`, stacked (O, ...) on the
-    device; None when the config completes no shapes."""
-    if config.shape is None:
-        return None
-    from vimex_jax.geometry.register import ShapeModel, scan_field
-
-    fields = [scan_field(ShapeModel(*(np.asarray(a)[o] for a in (scan.points, scan.normals, scan.areas, scan.valid))),
-                         config.shape.register) for o in range(np.asarray(scan.valid).shape[0])]
-    return jax.tree.map(lambda *leaves: jnp.asarray(np.stack(leaves)), *fields)

@@ -239,8 +239,7 @@ def stage_register(config: EngineConfig, arrays: EngineArrays, depth, intr, mask
     rival = _runner_up(config, rec, assigned)[slots.proposal]
 
     def fit(o, slot, k):
-        return register(take(t.scan.model, o), take(arrays.scan_field, o), depth, masks[slots.proposal[slot]], intr, k,
-                        reg, support)
+        return register(take(t.scan.model, o), depth, masks[slots.proposal[slot]], intr, k, reg, support)
 
     def settle(slot):
         own = slots.object[slot]

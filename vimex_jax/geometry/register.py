@@ -7,14 +7,11 @@ tested against the far side it will actually meet.
 
 :func:`register` is multi-start ICP with fixed shapes. A fixed set of start rotations is each
 refined by trimmed point-to-plane ICP (Chen and Medioni 1992; the small-angle Gauss-Newton step
-of Low 2004) on the scan's distance field (:mod:`vimex_jax.geometry.distance_field`, built once
-per scan): every scene point, mapped into the scan's frame, reads its signed distance to the
-surface and the surface's normal there, which are the residual and the Jacobian of its pair
-(Fitzgibbon 2003, LM-ICP on a distance transform). Only surface that faces the camera counts,
-since a view sees only part of the model. Every start runs a few iterations, the best few run
-more. A fit is scored by how well the scene points lie on the model and how few model points
-sit where the camera saw empty space (in front of the observed depth). Everything is batched
-over the start rotations: no host round trip, no data-dependent shapes.
+of Low 2004): every scene point is matched to its nearest camera-facing model point, since a
+view sees only part of the model, first against a coarse subsample of the model, then, for the
+best few, against all of it. A fit is scored by how well the scene points lie on the model and
+how few model points sit where the camera saw empty space (in front of the observed depth).
+Everything is batched over the start rotations: no host round trip, no data-dependent shapes.
 
 The fit is rigid by default: the scan is the object. ``RegisterConfig.scale_range`` also lets
 it stretch the scan along the scan's own three axes (three more unknowns in the same
@@ -34,7 +31,6 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from vimex_jax.errors import InputError
 from vimex_jax.geometry import camera, se3
-from vimex_jax.geometry.distance_field import DistanceField, build_field, lookup
 
 
 class ShapeModel(NamedTuple):
@@ -78,19 +74,13 @@ class RegisterConfig:
 
     starts:           start rotations (:func:`start_rotations`: a fixed uniform random set).
     scene_points:     scene points drawn from the object's mask (with replacement).
-    coarse_points, coarse_iterations: every start first runs ``coarse_iterations`` ICP
-                      iterations, its support contact and free-space test on about
-                      ``coarse_points`` model points (an even subsample);
-    keep:             the best ``keep`` coarse fits then run ``iterations`` more with the whole
-                      model, and the best of those is the result.
+    coarse_points, coarse_iterations: every start first runs this many ICP iterations against
+                      about this many model points (an even subsample);
+    keep:             the best ``keep`` coarse fits then run ``iterations`` more against the
+                      whole model, and the best of those is the result.
     trim_start, trim_end: correspondences farther than this are ignored; the cut shrinks
                       geometrically from the first to the second over the iterations.
-    inlier_distance:  a scene point within this of the model's camera-facing surface counts as
-                      explained.
-    field_size, field_margin: the scan's distance field (:func:`scan_field`) has
-                      ``field_size`` nodes per axis over the scan's bounding box grown by
-                      ``field_margin`` (at least ``trim_start``, so every pair the fit keeps
-                      reads the grid).
+    inlier_distance:  a scene point within this of the model counts as explained.
     free_space_tolerance: a model point this far in front of the observed depth contradicts it.
     min_inliers, max_violation: the fit is accepted when both hold. A stretched scan of one
                       instance fitted to another sticks out where the other is smaller (a
@@ -136,8 +126,6 @@ class RegisterConfig:
     support_points: int = 16
     support_weight: float = 0.25
     support_reach: float = 0.02
-    field_size: int = 48
-    field_margin: float = 0.03
 
     def __post_init__(self):
         counts = (self.starts, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep, self.iterations,
@@ -154,16 +142,6 @@ class RegisterConfig:
                              f"{self.support_weight}, {self.support_reach}")
         if not 0 < self.trim_end <= self.trim_start:
             raise InputError(f"RegisterConfig needs 0 < trim_end <= trim_start, got {self.trim_end}, {self.trim_start}")
-        if self.field_size < 2 or not self.field_margin >= self.trim_start:
-            raise InputError(f"RegisterConfig needs field_size >= 2 and field_margin >= trim_start, got "
-                             f"{self.field_size}, {self.field_margin}")
-
-
-def scan_field(model: ShapeModel, config: RegisterConfig = RegisterConfig()) -> DistanceField:
-    """The distance field :func:`register` fits ``model`` (host arrays, one scan) with: built on
-    the host, once per scan (:func:`~vimex_jax.geometry.distance_field.build_field`)."""
-    return build_field(np.asarray(model.points), np.asarray(model.normals), np.asarray(model.areas),
-                       np.asarray(model.valid), config.field_size, config.field_margin)
 
 
 def start_rotations(count: int, seed: int = 0) -> np.ndarray:
@@ -184,6 +162,21 @@ def start_rotations(count: int, seed: int = 0) -> np.ndarray:
          2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1
     )
     return rot.reshape(count, 3, 3).astype(np.float32)
+
+
+def _nearest(a: Float[Array, "N 3"], b: Float[Array, "M 3"], b_ok: Bool[Array, "M"]):
+    """Index of, and distance to, the nearest valid ``b`` for every ``a``."""
+    d2 = jnp.sum(a * a, 1)[:, None] - 2.0 * a @ b.T + jnp.sum(b * b, 1)[None, :]
+    d2 = jnp.where(b_ok[None, :], d2, jnp.inf)
+    idx = jnp.argmin(d2, axis=1)
+    return idx, jnp.sqrt(jnp.maximum(jnp.take_along_axis(d2, idx[:, None], 1)[:, 0], 0.0))
+
+
+def _facing(placed: Float[Array, "M 3"], normals: Float[Array, "M 3"], valid: Bool[Array, "M"]) -> Bool[Array, "M"]:
+    """Model points that face the camera (at the origin) in their current pose: only those can
+    be what a scene point shows. Matching a seen point to the far side of a thin wall would pull
+    the fit by the wall's thickness."""
+    return valid & (jnp.sum(normals * placed, axis=1) < 0.0)
 
 
 def free_space_violation(
@@ -226,22 +219,17 @@ def place(model: ShapeModel, pose: Float[Array, "4 4"], scale: Float[Array, "3"]
     return (model.points * scale) @ rot.T + trans, normals
 
 
-def _plane_step(placed, normals, scene, weight, stretch=None, max_move=None):
+def _plane_step(placed, normals, scene, weight, stretch=None):
     """One damped Gauss-Newton step of point-to-plane ICP: the small motion (ω, v) of the
     placed model, and with ``stretch`` (S, 3) (each pair's ∂p/∂ log scale, projected on the
     normal) its log-scale change σ, minimising ``Σ w ((p + ω × p + v + stretch·σ − q) · n)²``
-    over the matched pairs. ``max_move``: (ω, v) shrink together until ‖v‖ is at most this
-    (a few pairs on one flat face leave its in-plane motion free, and the damping alone lets
-    a step run off)."""
+    over the matched pairs."""
     a = jnp.concatenate([jnp.cross(placed, normals), normals] + ([] if stretch is None else [stretch]), axis=1)
     r = jnp.sum((placed - scene) * normals, axis=1)
     k = a.shape[1]
     lhs = (a * weight[:, None]).T @ a + 1e-6 * jnp.sum(weight) * jnp.eye(k) + 1e-12 * jnp.eye(k)
     x = -jnp.linalg.solve(lhs, (a * weight[:, None]).T @ r)
     omega, v = x[:3], x[3:6]
-    if max_move is not None:
-        shrink = jnp.minimum(1.0, max_move / jnp.maximum(jnp.linalg.norm(v), 1e-12))
-        omega, v = omega * shrink, v * shrink
     angle = jnp.linalg.norm(omega)
     rot = se3.rotation_about_axis(omega / jnp.maximum(angle, 1e-12), angle)
     return rot, v, x[6:]
@@ -254,68 +242,40 @@ def _lowest(placed: Float[Array, "M 3"], valid: Bool[Array, "M"], plane: Float[A
     return idx, -neg
 
 
-class _Frame(NamedTuple):
-    """Where the fit reads the scan: its field, and the centre the fit's model is moved by
-    (the fit runs on the scan minus ``centre``, so a stretch keeps the centroid in place)."""
-
-    field: DistanceField
-    centre: Float[Array, "3"]
-
-
-def _pairs(frame: _Frame, scene, rot, trans, scale):
-    """Every scene point's pair on the fitted surface ``x ↦ R (scale ⊙ m) + t`` (``scale``
-    None: rigid): (foot on the surface, unit normal, signed distance, all in the camera frame;
-    the foot's ``scale ⊙ m`` in the model's rotated frame; found). Only camera-facing surface
-    counts (:func:`~vimex_jax.geometry.distance_field.lookup` with the viewing rays).
-
-    With y = Rᵀ (q − t) = scale ⊙ m, the field reads d and n at m + centre; the surface there
-    is the plane n · m = const, i.e. (n / scale) · y = const in the stretched frame, so the
-    camera-frame distance is d / ‖n / scale‖ and the normal R (n / scale) normalised."""
-    y = (scene - trans) @ rot
-    s = jnp.ones(3) if scale is None else scale
-    # The camera sits at −Rᵀ t in the rotated frame: it looks at y along Rᵀ q.
-    d, n, found = lookup(frame.field, y / s + frame.centre, (scene @ rot) / s)
-    n_y = n / s
-    norm = jnp.maximum(jnp.linalg.norm(n_y, axis=1, keepdims=True), 1e-12)
-    n_y, dist = n_y / norm, d / norm[:, 0]
-    foot_y = y - dist[:, None] * n_y
-    return foot_y @ rot.T + trans, n_y @ rot.T, dist, foot_y, found
-
-
-def _icp(frame: _Frame, model: ShapeModel, scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S"], rot, trans,
-         log_scale, iterations: int, trim_start: float, trim_end: float, scale_range: float,
+def _icp(model: ShapeModel, scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S"], rot, trans, log_scale,
+         iterations: int, trim_start: float, trim_end: float, scale_range: float,
          plane: Float[Array, "4"] | None = None, support_points: int = 16, support_weight=0.0):
-    """Trimmed point-to-plane ICP from (rot, trans, log_scale) on the scan's field; the trim
-    shrinks geometrically. The scale moves only when ``scale_range`` > 0 and stays within
-    ``[1/(1+r), 1+r]`` per axis; it stretches the scan about ``frame.centre``. ``model`` (the
-    scan minus the centre) gives the support contact: with a ``plane`` (and ``support_weight``
-    > 0) its ``support_points`` lowest points are also paired with their feet on it."""
+    """Trimmed point-to-plane ICP from (rot, trans, log_scale); the trim shrinks geometrically.
+    The scale moves only when ``scale_range`` > 0 and stays within ``[1/(1+r), 1+r]`` per axis;
+    it stretches ``model`` about its own origin (the caller centres it). With a support
+    ``plane`` (and ``support_weight`` > 0) the ``support_points`` lowest model points are also
+    paired with their feet on it."""
     ratio = (trim_end / trim_start) ** (1.0 / max(iterations - 1, 1))
     limit = float(np.log1p(scale_range))
 
     def step(k, carry):
         rot, trans, log_scale = carry
         scale = jnp.exp(log_scale) if scale_range > 0 else None
-        src, nrm, dist, foot_y, found = _pairs(frame, scene, rot, trans, scale)
-        weight = (scene_ok & found & (jnp.abs(dist) < trim_start * ratio**k)).astype(jnp.float32)
-        dst = scene
+        placed, normals = place(model, se3.pose(rot, trans), scale)
+        idx, dist = _nearest(scene, placed, _facing(placed, normals, model.valid))
+        weight = (scene_ok & (dist < trim_start * ratio**k)).astype(jnp.float32)
         # p = R (s ⊙ m) + t: ∂p/∂ log s_j = R_j s_j m_j, and its normal component is
-        # (s ⊙ m)_j (Rᵀ n)_j.
-        stretch = None if scale is None else foot_y * (nrm @ rot)
+        # s_j m_j (Rᵀ n)_j.
+        stretch = None if scale is None else (model.points[idx] * scale) * (normals[idx] @ rot)
+        src, nrm, dst = placed[idx], normals[idx], scene
         if plane is not None:  # a zero support_weight pairs nothing
-            placed, _ = place(model, se3.pose(rot, trans), scale)
             low, height = _lowest(placed, model.valid, plane, support_points)
-            found_low = jnp.isfinite(height)
-            height = jnp.where(found_low, height, 0.0)
+            found = jnp.isfinite(height)
+            height = jnp.where(found, height, 0.0)
             n_plane = jnp.broadcast_to(plane[:3], (low.shape[0], 3))
             src = jnp.concatenate([src, placed[low]])
             nrm = jnp.concatenate([nrm, n_plane])
             dst = jnp.concatenate([dst, placed[low] - height[:, None] * n_plane])
-            pull = support_weight * jnp.sum(weight) / low.shape[0] * found_low
+            pull = support_weight * jnp.sum(weight) / low.shape[0] * found
             weight = jnp.concatenate([weight, pull.astype(weight.dtype)])
             if stretch is not None:
                 stretch = jnp.concatenate([stretch, (model.points[low] * scale) * (n_plane @ rot)])
-        d_rot, d_trans, d_log = _plane_step(src, nrm, dst, weight, stretch, trim_start * ratio**k)
+        d_rot, d_trans, d_log = _plane_step(src, nrm, dst, weight, stretch)
         if scale is not None:
             log_scale = jnp.clip(log_scale + d_log, -limit, limit)
         return d_rot @ rot, d_rot @ trans + d_trans, log_scale
@@ -324,18 +284,20 @@ def _icp(frame: _Frame, model: ShapeModel, scene: Float[Array, "S 3"], scene_ok:
 
 
 def fit_scores(
-    frame: _Frame, model: ShapeModel, pose: Float[Array, "4 4"], scene: Float[Array, "S 3"],
-    scene_ok: Bool[Array, "S"], nearest: Float[Array, "H W"], intr: camera.CameraIntrinsics, config: RegisterConfig,
+    model: ShapeModel, pose: Float[Array, "4 4"], scene: Float[Array, "S 3"], scene_ok: Bool[Array, "S"],
+    nearest: Float[Array, "H W"], intr: camera.CameraIntrinsics, config: RegisterConfig,
     scale: Float[Array, "3"] | None = None,
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
-    """(inliers, violation) of ``pose`` and ``scale`` (see :class:`Registration`) for the scan
-    minus ``frame.centre`` (``model``), with ``nearest`` the view's :func:`nearest_readings`
-    (computed once per registration, not per fit). A scene point is explained when the
-    field puts it within ``inlier_distance`` of camera-facing surface."""
-    _, _, dist, _, found = _pairs(frame, scene, pose[:3, :3], pose[:3, 3], scale)
-    explained = scene_ok & found & (jnp.abs(dist) < config.inlier_distance)
+    """(inliers, violation) of ``pose`` and ``scale`` (see :class:`Registration`), with
+    ``nearest`` the view's :func:`nearest_readings` (computed once per registration, not per
+    fit). A scene point is explained when its nearest model point is within ``2 · trim_end``
+    and its distance to that point's tangent plane within ``inlier_distance`` (a sampled
+    surface is judged by its planes, not its samples)."""
+    placed, normals = place(model, pose, scale)
+    idx, dist = _nearest(scene, placed, _facing(placed, normals, model.valid))
+    plane = jnp.abs(jnp.sum((scene - placed[idx]) * normals[idx], axis=1))
+    explained = scene_ok & (dist < 2.0 * config.trim_end) & (plane < config.inlier_distance)
     inliers = jnp.sum(explained) / jnp.maximum(jnp.sum(scene_ok), 1)
-    placed, _ = place(model, pose, scale)
     return inliers, _violation(placed, model.valid, nearest, intr, config.free_space_tolerance)
 
 
@@ -351,7 +313,6 @@ def subsample(model: ShapeModel, count: int) -> ShapeModel:
 
 def register(
     model: ShapeModel,
-    field: DistanceField,
     depth: Float[Array, "H W"],
     mask: Bool[Array, "H W"],
     intr: camera.CameraIntrinsics,
@@ -359,8 +320,7 @@ def register(
     config: RegisterConfig = RegisterConfig(),
     support: Float[Array, "4"] | None = None,
 ) -> Registration:
-    """Register ``model`` to the object under ``mask`` in the depth image (module docstring);
-    ``field`` is the model's :func:`scan_field`.
+    """Register ``model`` to the object under ``mask`` in the depth image (module docstring).
 
     Each start rotation places the model's centroid on the masked points' centroid, pushed back
     along the viewing ray by the model's RMS radius over two (the view sees the near side).
@@ -387,7 +347,6 @@ def register(
     # place; the result is moved back to the model's own frame.
     centred = model._replace(points=model.points - c_model)
     coarse = subsample(centred, config.coarse_points)
-    frame = _Frame(field, c_model)
     mid = 0.5 * (config.trim_start + config.trim_end)
 
     plane, support_weight = None, 0.0
@@ -398,10 +357,10 @@ def register(
         support_weight = jnp.where(rests, config.support_weight, 0.0)
 
     def attempt(m, rot, trans, log_scale, iterations, trim_start, trim_end, scale_range):
-        rot, trans, log_scale = _icp(frame, m, scene, scene_ok, rot, trans, log_scale, iterations, trim_start,
-                                     trim_end, scale_range, plane, config.support_points, support_weight)
+        rot, trans, log_scale = _icp(m, scene, scene_ok, rot, trans, log_scale, iterations, trim_start, trim_end,
+                                     scale_range, plane, config.support_points, support_weight)
         scale = jnp.exp(log_scale) if scale_range > 0 else None
-        inliers, violation = fit_scores(frame, m, se3.pose(rot, trans), scene, scene_ok, nearest, intr, config, scale)
+        inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, nearest, intr, config, scale)
         score = (1.0 - inliers) + config.violation_weight * violation
         if plane is not None:
             placed, _ = place(m, se3.pose(rot, trans), scale)
