@@ -18,12 +18,14 @@ import os
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# Compiling dominates the run, so the tests compile with XLA:CPU's lighter settings: LLVM
-# optimisation level 1 and the classic loop emitters compile the grasp and engine programs in
-# about half the time, and their programs run about as fast and give the same numbers. Set
-# before JAX starts (the CLI subprocesses the tests run inherit it); the cache below keys on it.
-# Flags already in XLA_FLAGS win.
-_FAST_COMPILE = ("--xla_backend_optimization_level=1", "--xla_cpu_use_fusion_emitters=false")
+# Compiling dominates the run, so the tests compile with XLA:CPU's lightest settings: no LLVM
+# optimisation and the classic loop emitters compile the grasp and engine programs in about a
+# third of the default's time; the programs run slower, which the small test sizes do not feel.
+# Numbers agree with optimised builds to float rounding (two programs of one computation may
+# differ in the last bits: tests compare them with a tolerance). Set before JAX starts (the CLI
+# subprocesses the tests run inherit it); the cache below keys on it. Flags already in
+# XLA_FLAGS win.
+_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 _flags = os.environ.get("XLA_FLAGS", "").split()
 _named = {f.split("=")[0] for f in _flags}
 os.environ["XLA_FLAGS"] = " ".join(_flags + [f for f in _FAST_COMPILE if f.split("=")[0] not in _named])

@@ -267,13 +267,14 @@ def test_infer_grasps_with_a_support_plane(field, table):
     plain = infer_grasps(field, *table, 0, key, CFG_SMALL)
     far_below = jnp.asarray([0.0, -1.0, 0.0, TABLE_Y + 1.0])
     far = infer_grasps(field, *table, 0, key, CFG_SMALL, far_below)
+    # Two compiled programs: the same draws and weights, up to float rounding of the poses.
     np.testing.assert_array_equal(np.asarray(far.log_weight), np.asarray(plain.log_weight))
-    np.testing.assert_array_equal(np.asarray(far.pose), np.asarray(plain.pose))
+    np.testing.assert_allclose(np.asarray(far.pose), np.asarray(plain.pose), atol=1e-6)
     # A plane 1.5 cm below the box's centre (y = 1.5 cm): the same draws, the ones reaching
     # below it cut, the rest renormalised by one common shift.
     plane = jnp.asarray([0.0, -1.0, 0.0, 0.015])
     cut = infer_grasps(field, *table, 0, key, CFG_SMALL, plane)
-    np.testing.assert_array_equal(np.asarray(cut.pose), np.asarray(plain.pose))
+    np.testing.assert_allclose(np.asarray(cut.pose), np.asarray(plain.pose), atol=1e-6)
     before, after = np.asarray(plain.log_weight), np.asarray(cut.log_weight)
     keep, had = np.isfinite(after), np.isfinite(before)
     assert np.all(had[keep]) and keep.sum() >= 2 and (had & ~keep).sum() >= 2
