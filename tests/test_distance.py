@@ -152,6 +152,7 @@ def test_bad_inputs_raise_input_error():
         dist.check_descriptors("negatives", np.ones((1, 4)), np.ones((1, 3, 4)), np.zeros((1, 3)))
 
 
+@pytest.mark.slow
 def test_defaults_converge_on_high_contrast_sets():
     """Tight clusters (within-cluster cosine ~0.9) in unequal proportions, half of them unshared:
     plain Sinkhorn at 200 iterations stays above the 1e-3 search slack here; the defaults

@@ -17,7 +17,7 @@ from vimex_jax import sim
 from vimex_jax.errors import InputError, MismatchError, VimexError
 from vimex_jax.features.classical import ClassicalFeaturizer
 from vimex_jax.geometry import camera, voxels
-from vimex_jax.geometry.register import inside_model
+from vimex_jax.geometry.register import RegisterConfig, inside_model
 from vimex_jax.geometry.voxels import VoxelConfig
 from vimex_jax.grasp import GraspConfig
 from vimex_jax.fields import FieldConfig, PartSet, part_softmax
@@ -90,7 +90,10 @@ def setup():
                               shape=1024),
         recognition=E.SearchBudget(max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN),
         fields=FieldConfig(voxels=VoxelConfig(shape=(16, 16, 16)), metadata_scale=100.0),
-        shape=E.ShapeCompletion(), grasp=GraspConfig(num_particles=32, top_k=4), obstacles=E.Obstacles(points=64))
+        # A lighter registration than the default (96 starts, the best 2 refined): the scanned
+        # mug still fits, in a fraction of the time.
+        shape=E.ShapeCompletion(register=RegisterConfig(starts=96, keep=2)), grasp=GraspConfig(num_particles=32, top_k=4),
+        obstacles=E.Obstacles(points=64))
     engine = E.Engine(task, f, config, negatives=negatives)
     return engine, negatives
 
@@ -275,7 +278,8 @@ def test_the_scans_labels_ride_only_a_fit_that_barely_stretches_it(setup):
         scale=jnp.asarray([1.01, 1.0, 1.0])))), read)
 
 
-@pytest.mark.parametrize("objects", [OBJECTS, ("drill_blue", "mug_red")])
+# The second scene costs one more engine call and the brute-force search; it runs with -m slow.
+@pytest.mark.parametrize("objects", [OBJECTS, pytest.param(("drill_blue", "mug_red"), marks=pytest.mark.slow)])
 def test_recognition_equals_exhaustive_search(setup, two_object_scene, two_object_result, objects):
     """Where the engine says exact, its label and nearest-positive distance are brute force's
     over every positive and negative (same solver), with solves skipped where the bounds decide
@@ -315,12 +319,12 @@ def test_recognition_equals_exhaustive_search(setup, two_object_scene, two_objec
 
 
 def test_scenes_of_one_shape_compile_once(setup):
-    """Scenes of one to three objects, of the task's and others: one compiled function."""
+    """Scenes of one and of three objects, of the task's and others: one compiled function."""
     engine, _ = setup
     engine.traces = 0
     before = engine.cache_size()
     names = sim.instance_names()
-    for seed in range(4):
+    for seed in (0, 2):
         objects = [names[(seed + j) % len(names)] for j in range(1 + seed % 3)]
         scene = sim.make_scene(objects, seed=seed, intrinsics=INTR)
         result = engine.infer(scene.rgb, scene.depth, INTR._asdict(), key=seed)

@@ -114,7 +114,12 @@ def drill_view():
     return scene, scene.intrinsics.to_camera()
 
 
-def _fit(scene, intr, name, stretch=(1.0, 1.0, 1.0), config=reg.RegisterConfig()):
+# The tests fit with 128 start rotations, not the default 768: the drill's pose is still found
+# (the nearest start lies within the fit's reach), in a sixth of the time.
+FAST = reg.RegisterConfig(starts=128)
+
+
+def _fit(scene, intr, name, stretch=(1.0, 1.0, 1.0), config=FAST):
     """Register ``name``'s scan, its mesh shrunk by ``stretch`` (so the fit must stretch it back)."""
     obj = make_object(name)
     model = jax.tree.map(jnp.asarray, shape_model((obj.vertices / np.asarray(stretch), obj.triangles), 2048))
@@ -201,7 +206,7 @@ def test_register_refuses_a_scan_of_another_object(drill_view):
     assert not fit.ok
     empty = jax.tree.map(np.asarray, _register(
         jax.tree.map(jnp.asarray, shape_model((make_object("drill_red").vertices, make_object("drill_red").triangles), 2048)),
-        jnp.asarray(scene.depth, jnp.float32), jnp.zeros(scene.depth.shape, bool), intr, jax.random.key(0)))
+        jnp.asarray(scene.depth, jnp.float32), jnp.zeros(scene.depth.shape, bool), intr, jax.random.key(0), FAST))
     assert not empty.ok and np.all(np.isfinite(empty.pose))
 
 

@@ -110,6 +110,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # two fresh processes, each compiling the whole featurization
 def test_two_processes_equal_one(images, tmp_path):
     """`vimex negatives build` as 2 jax.distributed processes on 127.0.0.1 = one process."""
     single = str(tmp_path / "single")
