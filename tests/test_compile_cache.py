@@ -37,7 +37,7 @@ def test_default_folder_follows_xdg_cache_home(tmp_path):
     assert os.listdir(tmp_path / "vimex_jax" / "xla")
 
 
-@pytest.mark.parametrize("value", ["off", "0"])
+@pytest.mark.parametrize("value", ["off", pytest.param("0", marks=pytest.mark.slow)])
 def test_environment_turns_it_off(tmp_path, value):
     assert _run({"VIMEX_COMPILE_CACHE": value, "XDG_CACHE_HOME": str(tmp_path)}) == "None"
     assert not (tmp_path / "vimex_jax").exists()

@@ -54,7 +54,8 @@ def _images(b, h, w, seed=0):
 # -- transformers parity ------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "registers,swiglu",
-    [(0, False), (4, False), (0, True), (4, True)],
+    # plain and both features together by default; each feature alone with -m slow.
+    [(0, False), pytest.param(4, False, marks=pytest.mark.slow), pytest.param(0, True, marks=pytest.mark.slow), (4, True)],
     ids=["plain", "registers", "swiglu", "swiglu+registers"],
 )
 def test_matches_transformers_tiny(registers, swiglu):

@@ -85,6 +85,7 @@ def write_parts(root, per_super: int = 5, seed: int = 0):
     return path, img_dir
 
 
+@pytest.mark.slow  # the whole protocol in a subprocess; its pieces are tested below
 def test_cli_runs_every_setting_and_reports_trials(tmp_path):
     ann, imgs = write_parts(str(tmp_path))
     out = str(tmp_path / "out")

@@ -262,6 +262,7 @@ def _heights(pose, width, plane):
     return pts @ np.asarray(plane[:3], np.float64) + float(plane[3])
 
 
+@pytest.mark.slow  # three compiled grasp programs; the plane's cut is tested on single grasps above
 def test_infer_grasps_with_a_support_plane(field, table):
     key = jax.random.key(11)
     plain = infer_grasps(field, *table, 0, key, CFG_SMALL)

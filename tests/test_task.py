@@ -462,7 +462,10 @@ print("save finished", flush=True)
 """
 
 
-@pytest.mark.parametrize("stage", ["payload", "staged", "aside"])
+# Every stage of the atomic write is crash-tested in test_storage.py; here the payload stage
+# runs by default and the other two with -m slow (each is a fresh process).
+@pytest.mark.parametrize("stage", ["payload", pytest.param("staged", marks=pytest.mark.slow),
+                                   pytest.param("aside", marks=pytest.mark.slow)])
 def test_crash_mid_save_leaves_the_previous_version(tmp_path, crash_at, stage):
     v1 = build()
     out = tmp_path / "cup.task"
