@@ -354,3 +354,55 @@ def test_a_pad_in_a_concave_wall_touches_with_its_corners_and_on_a_convex_one_li
     w = config.scan.contact_weight
     np.testing.assert_allclose(term, -w * (limit - np.cos(np.radians(planned[0]))) / config.align_temperature, rtol=1e-3)
     assert term < -1.0
+
+
+def test_the_solid_center_is_the_volume_centroid_and_moves_with_the_fit():
+    """A 10 × 2 × 2 cm bar beside a 4 cm cube, one scan of two closed parts: its centre of mass
+    is the volume-weighted mean of theirs, 8 mm from the area centroid; a stretched and moved
+    fit carries it to ``R (s ⊙ c) + t``."""
+    from vimex_jax.grasp.contacts import solid_center
+
+    bar = o3d.geometry.TriangleMesh.create_box(0.10, 0.02, 0.02)
+    cube = o3d.geometry.TriangleMesh.create_box(0.04, 0.04, 0.04).translate((0.12, 0.0, 0.0))
+    m = shape_model(bar + cube, 20000)
+    volumes = np.array([0.10 * 0.02 * 0.02, 0.04**3])
+    expected = (volumes[0] * np.array([0.05, 0.01, 0.01]) + volumes[1] * np.array([0.14, 0.02, 0.02])) / volumes.sum()
+    args = [jnp.asarray(a) for a in (m.points, m.normals, m.areas, m.valid)]
+    center = np.asarray(solid_center(*args))
+    np.testing.assert_allclose(center, expected, atol=1.5e-3)
+    area_centroid = np.average(m.points, axis=0, weights=m.areas)
+    assert np.linalg.norm(area_centroid - expected) > 5e-3
+    pose, scale = _about_z(30, (0.1, -0.2, 0.6)), jnp.asarray([1.2, 0.9, 1.1])
+    placed = posed_surface(args[0], args[1], args[3], jnp.asarray(pose), jnp.bool_(True), scale, areas=args[2])
+    np.testing.assert_allclose(np.asarray(placed.center), pose[:3, :3] @ (center * np.asarray(scale)) + pose[:3, 3],
+                               atol=1e-5)
+    assert posed_surface(args[0], args[1], args[3], jnp.asarray(pose), jnp.bool_(True)).center is None
+
+
+def test_the_lever_term_charges_gravity_s_arm_about_the_closing_axis():
+    """A 30 cm bar along y, 2 cm square, standing on the plane z = -1 cm: pinched across x at
+    its middle there is no lever; 10 cm out along it the lever is 10 cm; closed along the
+    vertical there, gravity has no arm about the axis. No plane or no weight: no charge."""
+    from vimex_jax.grasp.contacts import lever_term, scan_contacts
+
+    box = o3d.geometry.TriangleMesh.create_box(0.02, 0.30, 0.02).translate((-0.01, -0.15, -0.01))
+    m = shape_model(box, 20000)
+    bar = posed_surface(jnp.asarray(m.points), jnp.asarray(m.normals), jnp.asarray(m.valid), jnp.eye(4),
+                        jnp.bool_(True), areas=jnp.asarray(m.areas))
+    vertical = np.eye(4, dtype=np.float32)
+    vertical[:3, :3] = [[0, 0, -1], [0, 1, 0], [1, 0, 0]]  # closing axis (x) along z, approach along -x
+    vertical[:3, 3] = (0.0, 0.1, 0.0)
+    poses = jnp.asarray(np.stack([_about_z(0), _about_z(0, (0, 0.1, 0)), vertical]))
+    widths = jnp.full((3,), 0.06, jnp.float32)
+    config = replace_path(BARE, "scan.lever_weight", 2.0)
+    contacts = scan_contacts(bar, poses, widths, config)
+    assert np.asarray(contacts.found).all()
+    plane = jnp.asarray([0.0, 0.0, 1.0, 0.01])
+    term = np.asarray(lever_term(bar, contacts, poses, plane, config))
+    w = config.gripper.finger_width
+    np.testing.assert_allclose(term, [0.0, -2.0 * 0.1 / w, 0.0], atol=2.0 * 0.004 / w)
+    # "Up" is the plane's normal whatever its length; the sign of the arm does not matter.
+    np.testing.assert_allclose(np.asarray(lever_term(bar, contacts, poses, 3 * plane, config)), term, atol=1e-5)
+    assert not np.asarray(lever_term(bar, contacts, poses, None, config)).any()
+    assert not np.asarray(lever_term(bar, contacts, poses, plane, BARE)).any()
+    assert not np.asarray(lever_term(bar._replace(center=None), contacts, poses, plane, config)).any()

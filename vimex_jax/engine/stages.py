@@ -321,7 +321,7 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
             fit = take(shapes, slot)
             # The scan's parts ride with the fit: each finger's contact says which part it is on.
             surface = posed_surface(model.points, model.normals, model.valid, fit.pose, fit.ok, fit.scale,
-                                    scan_sample_parts_of(config, arrays, o, fit))
+                                    scan_sample_parts_of(config, arrays, o, fit), model.areas)
         g = _only_where(slots.valid[slot], lambda: infer_grasps_all_parts(field, scene_pts, scene_ok, keys[slot],
                                                                           config.grasp, support, surface))
         return g._replace(log_weight=jnp.where(part_valid[slot][:, None], g.log_weight, -jnp.inf))

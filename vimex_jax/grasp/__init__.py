@@ -27,7 +27,14 @@ from vimex_jax.grasp.config import (
     ScanContactConfig,
     VisibleGraspConfig,
 )
-from vimex_jax.grasp.contacts import posed_surface, scan_contact_term, scan_contacts, scan_part_term
+from vimex_jax.grasp.contacts import (
+    lever_term,
+    posed_surface,
+    scan_contact_term,
+    scan_contacts,
+    scan_part_term,
+    solid_center,
+)
 from vimex_jax.grasp.gripper import GripperConfig, gripper_mesh, gripper_points
 from vimex_jax.grasp.occluded import OCCLUDED_GRASP, occluded_geometry, occluded_part_score
 from vimex_jax.grasp.particles import OCCLUDED, VISIBLE, GraspParticles, mix
@@ -61,6 +68,8 @@ __all__ = [
     "run_affordance",
     "scan_contact_term",
     "scan_part_term",
+    "lever_term",
+    "solid_center",
 ]
 
 
@@ -137,6 +146,8 @@ def _checked_scene(field, scene_points, scene_valid, config, support_plane, surf
                 f"surface part_prob must be (parts, M) = ({n_parts}, {m[0]}): one row per part of the field, "
                 f"got shape {jnp.shape(surface.part_prob)}"
             )
+        if surface.center is not None and jnp.shape(surface.center) != (3,):
+            raise InputError(f"surface center must be (3,) metres, got shape {jnp.shape(surface.center)}")
     return SceneCollision(points, valid, support_plane, surface)
 
 
@@ -164,13 +175,16 @@ def infer_grasps_all_parts(
 
 
 def _weigh_geometry(aff: Affordance, field: ObjectField, context: GraspContext, samples: GraspSample):
-    """``weigh`` plus, when the scene carries a registered scan, both contacts' friction cones;
-    and the contacts on the scan (None without one), for :func:`_scan_part`."""
+    """``weigh`` plus, when the scene carries a registered scan, both contacts' friction cones
+    and gravity's lever about the closing axis; and the contacts on the scan (None without one),
+    for :func:`_scan_part`."""
     logw = weigh(aff, field, context, samples)
-    if context.scene.surface is None:
+    scene = context.scene
+    if scene.surface is None:
         return logw, None
-    contacts = scan_contacts(context.scene.surface, samples.pose, samples.width, context.config)
-    return logw + contacts.term, contacts
+    contacts = scan_contacts(scene.surface, samples.pose, samples.width, context.config)
+    lever = lever_term(scene.surface, contacts, samples.pose, scene.support, context.config)
+    return logw + contacts.term + lever, contacts
 
 
 def _scan_part(context: GraspContext, contacts, part):

@@ -124,6 +124,8 @@ class ScanContactConfig:
                      (:func:`~vimex_jax.grasp.contacts.scan_part_term`); 0 turns it off.
     collision_weight: log-weight charged to a grasp the scan passes through (a valid sample
                      inside a finger or the palm, ``ScanContacts.pierced``); 0 turns it off.
+    lever_weight:    log-weight per finger width of gravity's lever arm about the closing axis
+                     (:func:`~vimex_jax.grasp.contacts.lever_term`); 0 turns it off.
     """
 
     friction: float = 0.4
@@ -133,6 +135,7 @@ class ScanContactConfig:
     cone_margin: float = 0.087
     part_weight: float = 6.0
     collision_weight: float = 4.0
+    lever_weight: float = 0.0
 
     def __post_init__(self):
         check_numbers(self, "GraspConfig.scan")

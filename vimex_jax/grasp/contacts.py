@@ -26,6 +26,12 @@ samples also say which part each pad presses on: :func:`scan_contacts` returns t
 cone term, and :func:`scan_part_term` weighs them for a part. The parts move with the fit, so
 an instance painted otherwise than the annotated one still has its parts where the scan has
 them.
+
+A parallel gripper holds an object against its weight by the friction of two pads; about the
+line through both contacts (the closing axis) only the pads' small torsional friction resists,
+so a pinch far from the centre of mass, out along a pan's handle, twists out as the object is
+lifted. The scan bounds a solid whose centre of mass (:func:`solid_center`) moves with the fit,
+and :func:`lever_term` charges a grasp by gravity's lever arm about its closing axis.
 """
 
 from __future__ import annotations
@@ -45,14 +51,35 @@ from vimex_jax.grasp.terms import ContactSurface, log_spread
 _BLOCK = 64  # grasps per step of scan_contacts
 
 
-def posed_surface(points, normals, valid, pose, ok, scale=None, part_prob=None) -> ContactSurface:
+def posed_surface(points, normals, valid, pose, ok, scale=None, part_prob=None, areas=None) -> ContactSurface:
     """The model-frame samples ``points``/``normals`` placed by a registration
     (:func:`~vimex_jax.geometry.register.place`: stretched by ``scale`` along the model's axes
     when given, then moved by the 4×4 ``pose``, model → camera); ``ok`` False (a refused
     registration) leaves no valid sample. ``part_prob`` (N, M), optional: the samples' part
-    probabilities (:class:`ContactSurface`)."""
+    probabilities; ``areas`` (M,), optional: the surface area each sample stands for, which
+    gives the surface its centre of mass (:func:`solid_center`, placed with the samples; an
+    affine map keeps centroids). Without ``areas`` there is no centre (:class:`ContactSurface`)."""
     placed, turned = place(ShapeModel(points, normals, jnp.zeros(points.shape[:1]), valid), pose, scale)
-    return ContactSurface(placed, turned, valid & ok, part_prob)
+    center = None
+    if areas is not None:
+        c = solid_center(points, normals, areas, valid)
+        center = pose[:3, :3] @ (c if scale is None else c * scale) + pose[:3, 3]
+    return ContactSurface(placed, turned, valid & ok, part_prob, center)
+
+
+def solid_center(
+    points: Float[Array, "M 3"], normals: Float[Array, "M 3"], areas: Float[Array, "M"], valid: Bool[Array, "M"]
+) -> Float[Array, "3"]:
+    """Centre of mass of the solid a closed surface's samples bound, at uniform density, by the
+    divergence theorem: ``∫_V x dV = ¼ ∮ x (x·n) dA`` and ``V = ⅓ ∮ x·n dA`` (``x`` taken from the
+    samples' area centroid). A surface that bounds no volume (open, or normals inward) gives
+    its area centroid."""
+    a = jnp.where(valid, areas, 0.0)
+    centroid = jnp.sum(a[:, None] * points, 0) / jnp.maximum(jnp.sum(a), 1e-12)
+    x = points - centroid
+    h = a * jnp.sum(x * normals, 1)  # Σ h = 3V
+    shift = 0.75 * jnp.sum(h[:, None] * x, 0) / jnp.maximum(jnp.sum(h), 1e-12)
+    return centroid + jnp.where(jnp.sum(h) > 1e-12, shift, 0.0)
 
 
 def pad_contacts(
@@ -66,15 +93,16 @@ def pad_contacts(
     ``width``): ``found`` (2,) whether the pad's sweep meets a sample, and ``cos`` (2,) the cosine
     between the finger's closing direction and the inward normal at its contact (-1 where none).
     Finger 0 is the -x finger (closing along +x), finger 1 the +x finger."""
-    found, cos, _, _ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth)
+    found, cos, _, _, _ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth)
     return found[0], cos[0]
 
 
 def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
     """:func:`pad_contacts` of B grasps, each pad widened by ``margin`` on each side: found,
-    cos (B, 2), the index of each finger's contact sample (B, 2; 0 where none), and
-    ``pierced`` (B,): whether a valid sample lies inside a finger or the palm
-    (:func:`~vimex_jax.grasp.gripper.gripper_boxes`)."""
+    cos (B, 2), the index of each finger's contact sample (B, 2; 0 where none), ``pierced``
+    (B,): whether a valid sample lies inside a finger or the palm
+    (:func:`~vimex_jax.grasp.gripper.gripper_boxes`), and ``pivot`` (B, 3): the mean of both
+    contact patches' centroids, camera frame (the grasp's origin where neither finger touches)."""
     m = surface.points.shape[0]
     # Every grasp's gripper-frame sample coordinates and normal component along its closing
     # axis, as one (M, 7) @ (7, 4B) product: [p, 1, n] against [Rᵀ, -Rᵀt, 0] and [0, 0, x̂].
@@ -96,16 +124,22 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
         # Inward normal -n against the closing direction -sign·x̂: cos = sign · n_x.
         hit = jnp.isfinite(first)
         facing = jnp.where(patch, sign * n_x, -2.0)
-        return hit, jnp.where(hit, jnp.max(facing, axis=1), -1.0), jnp.where(hit, jnp.argmax(facing, axis=1), 0)
+        share = patch / jnp.maximum(jnp.sum(patch, axis=1, keepdims=True), 1)
+        centroid = jnp.stack([jnp.sum(share * c, axis=1) for c in (lx, ly, lz)], 1)  # (B, 3), gripper frame
+        return (hit, jnp.where(hit, jnp.max(facing, axis=1), -1.0), jnp.where(hit, jnp.argmax(facing, axis=1), 0),
+                centroid)
 
-    found, cos, index = [], [], []
+    found, cos, index, centroids = [], [], [], []
     for sign in (-1.0, 1.0):
         # Travel of the finger at x = sign·width/2 to each sample, towards the other finger.
         travel = 0.5 * widths[:, None] - sign * lx
-        hit, c, i = pad_sweep(sign, travel)
+        hit, c, i, centroid = pad_sweep(sign, travel)
         found.append(hit)
         cos.append(c)
         index.append(i)
+        centroids.append(centroid)
+    pivot_local = 0.5 * (centroids[0] + centroids[1])
+    pivot = jnp.einsum("bij,bj->bi", poses[:, :3, :3], pivot_local) + poses[:, :3, 3]
     boxes = jax.vmap(lambda w: gripper_boxes(gripper, w))(widths)  # lo, hi: (B, 3 boxes, 3 axes)
     pierced = jnp.zeros(lx.shape, bool)
     for b in range(3):
@@ -113,7 +147,7 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
         for axis, coord in enumerate((lx, ly, lz)):
             inside = inside & (coord > boxes.lo[:, b, axis, None]) & (coord < boxes.hi[:, b, axis, None])
         pierced = pierced | inside
-    return jnp.stack(found, 1), jnp.stack(cos, 1), jnp.stack(index, 1), jnp.any(pierced, axis=1)
+    return jnp.stack(found, 1), jnp.stack(cos, 1), jnp.stack(index, 1), jnp.any(pierced, axis=1), pivot
 
 
 class ScanContacts(NamedTuple):
@@ -125,12 +159,15 @@ class ScanContacts(NamedTuple):
     found:   (P, 2) whether the finger meets the surface at all.
     pierced: (P,) whether the scan passes through the gripper: a valid sample inside a finger
              or the palm.
+    pivot:   (P, 3) the midpoint of both contact patches' centroids, camera frame: a point of
+             the line the object would turn about in the grasp (:func:`lever_term`).
     """
 
     term: Float[Array, "P"]
     index: Int[Array, "P 2"]
     found: Bool[Array, "P 2"]
     pierced: Bool[Array, "P"]
+    pivot: Float[Array, "P 3"]
 
 
 def scan_contacts(
@@ -148,20 +185,20 @@ def scan_contacts(
         poses_b = jnp.concatenate([poses, jnp.broadcast_to(jnp.eye(4, dtype=poses.dtype), (pad, 4, 4))])
         widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
         # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
-        found, cos, index, pierced = jax.lax.map(
+        found, cos, index, pierced, pivot = jax.lax.map(
             lambda a: _block_contacts(surface, a[0], a[1], config.gripper, scan.contact_depth, scan.pad_margin),
             (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
         )  # a finger that meets nothing has cos = -1, the worst angle
         found, cos, index = (a.reshape(-1, 2)[:n] for a in (found, cos, index))
-        pierced = pierced.reshape(-1)[:n]
+        pierced, pivot = pierced.reshape(-1)[:n], pivot.reshape(-1, 3)[:n]
         limit = jnp.cos(jnp.maximum(jnp.arctan(scan.friction) - scan.cone_margin, 0.0))
         term = -scan.contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
         term = term - jnp.where(pierced, scan.collision_weight, 0.0)
-        return ScanContacts(term, index, found, pierced)
+        return ScanContacts(term, index, found, pierced, pivot)
 
     def none():
         return ScanContacts(jnp.zeros((n,), poses.dtype), jnp.zeros((n, 2), jnp.int32), jnp.zeros((n, 2), bool),
-                            jnp.zeros((n,), bool))
+                            jnp.zeros((n,), bool), poses[:, :3, 3])
 
     # A refused registration (no valid sample) skips the work (under vmap both sides run).
     return jax.lax.cond(jnp.any(surface.valid), sweep, none)
@@ -177,6 +214,30 @@ def scan_contact_term(
     through the gripper (``ScanContacts.pierced``); 0 for every grasp when ``surface`` has no
     valid sample."""
     return scan_contacts(surface, poses, widths, config).term
+
+
+def lever_term(
+    surface: ContactSurface,
+    contacts: ScanContacts,
+    poses: Float[Array, "P 4 4"],
+    support: Float[Array, "4"] | None,
+    config: GraspConfig,
+) -> Float[Array, "P"]:
+    """Log-weight term per grasp, ``-w d / finger_width`` with w = ``config.scan.lever_weight``
+    and ``d`` gravity's lever arm about the grasp's closing axis: the distance, across both the
+    axis and the vertical, from the line through the contact patches' midpoint
+    (``ScanContacts.pivot``) along the closing axis to the object's centre of mass
+    (``surface.center``). The weight's torque about that line is
+    ``m g d``, which only the pads' torsional friction resists; a pad's width is the lever such
+    friction reaches. "Up" is ``support``'s normal. 0 for a grasp without both contacts (the cone
+    term charges it), and for every grasp without a centre, a support plane or a valid sample."""
+    n = poses.shape[0]
+    if surface.center is None or support is None:
+        return jnp.zeros((n,), poses.dtype)
+    up = support[:3] / jnp.maximum(jnp.linalg.norm(support[:3]), 1e-12)  # a zero normal: no plane
+    lever = jnp.abs(jnp.sum(poses[:, :3, 0] * jnp.cross(surface.center - contacts.pivot, up), axis=1))
+    term = -config.scan.lever_weight * lever / config.gripper.finger_width
+    return jnp.where(jnp.all(contacts.found, axis=1), term, 0.0)
 
 
 def scan_part_term(

@@ -28,12 +28,17 @@ class ContactSurface(NamedTuple):
                the scan (``TaskDescription.set_shape``), which move with the fit to an instance
                painted otherwise. With them each finger's contact says which part it touches
                (:func:`~vimex_jax.grasp.contacts.scan_part_term`); None: no part term.
+    center:    optional (3,) the object's centre of mass, metres, the solid the samples bound at
+               uniform density (:func:`~vimex_jax.grasp.contacts.solid_center`); with it gravity's
+               lever about a grasp's closing axis is weighed
+               (:func:`~vimex_jax.grasp.contacts.lever_term`); None: no lever term.
     """
 
     points: Float[Array, "M 3"]
     normals: Float[Array, "M 3"]
     valid: Bool[Array, "M"]
     part_prob: Float[Array, "N M"] | None = None
+    center: Float[Array, "3"] | None = None
 
 
 class SceneCollision(NamedTuple):
