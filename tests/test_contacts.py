@@ -404,5 +404,5 @@ def test_the_lever_term_charges_gravity_s_arm_about_the_closing_axis():
     # "Up" is the plane's normal whatever its length; the sign of the arm does not matter.
     np.testing.assert_allclose(np.asarray(lever_term(bar, contacts, poses, 3 * plane, config)), term, atol=1e-5)
     assert not np.asarray(lever_term(bar, contacts, poses, None, config)).any()
-    assert not np.asarray(lever_term(bar, contacts, poses, plane, BARE)).any()
+    assert not np.asarray(lever_term(bar, contacts, poses, plane, replace_path(config, "scan.lever_weight", 0.0))).any()
     assert not np.asarray(lever_term(bar._replace(center=None), contacts, poses, plane, config)).any()
