@@ -64,11 +64,11 @@ __all__ = [
     "gripper_points",
     "infer_grasps",
     "infer_grasps_all_parts",
+    "lever_term",
     "posed_surface",
     "run_affordance",
     "scan_contact_term",
     "scan_part_term",
-    "lever_term",
     "solid_center",
 ]
 
