@@ -54,7 +54,7 @@ def annotated_scans(split: str, samples: int = 8192):
 
     from vimex_jax import demo, memory
     from vimex_jax.features import preprocess
-    from vimex_jax.sim import exemplar_views, memory_input, scribbles_from_parts
+    from vimex_jax.sim import exemplar_views, memory_input
     from vimex_jax.sim.families import FAMILIES
     from vimex_jax.sim.protocol import annotated_instance, split_families
 
@@ -70,9 +70,8 @@ def annotated_scans(split: str, samples: int = 8192):
         posed = demo._posed_views(views, scan, spatial, crops)
         strokes = {}
         for part in FAMILIES[fam].asked_parts:
-            strokes[part] = np.concatenate([
-                memory.scribble_points(posed[k], scribbles_from_parts(v, part, seed=config.seed + k))
-                for k, v in enumerate(views) if v.part_mask(0, part).any()])
+            strokes[part] = np.concatenate([memory.scribble_points(posed[k], mask)
+                                            for k, mask in demo.view_scribbles(views, part, config.seed)])
         surface = memory.shape_model((scan.vertices, scan.triangles), count=samples)
         mesh = o3d.t.geometry.TriangleMesh(o3d.core.Tensor(np.asarray(scan.vertices, np.float32)),
                                            o3d.core.Tensor(np.asarray(scan.triangles, np.int32)))

@@ -223,6 +223,15 @@ def _posed_views(views, mi, spatial, transforms):
     ]
 
 
+def view_scribbles(views, part: str, seed: int) -> list:
+    """The demo's scribbles of ``part`` on its exemplar ``views``: ``(k, mask)`` for each view k
+    where the part shows (``sim.scribbles_from_parts``, seeded ``seed + k``)."""
+    from vimex_jax.sim import scribbles_from_parts
+
+    return [(k, scribbles_from_parts(v, part, seed=seed + k))
+            for k, v in enumerate(views) if v.part_mask(0, part).any()]
+
+
 def _antipodal_options(mi) -> dict:
     """How the demo measures antipodal distances on an instance's mesh (``mi``, its
     ``sim.memory_input``), for its memory records and its scan's samples alike: across hollows
@@ -299,7 +308,7 @@ def describe(featurizer, config: DemoConfig, annotations: Sequence[Annotation], 
     """
     from vimex_jax import scribbles, visualize
     from vimex_jax.memory import scribble_parts, scribble_points, shape_metadata, shape_model, vertex_descriptors
-    from vimex_jax.sim import exemplar_views, memory_input, scribbles_from_parts
+    from vimex_jax.sim import exemplar_views, memory_input
     from vimex_jax.task import TaskDescription
 
     source, stats, neg_names, neg_thumbs = negative_store(featurizer, config, negatives, progress)
@@ -323,10 +332,8 @@ def describe(featurizer, config: DemoConfig, annotations: Sequence[Annotation], 
         strokes = {}  # with config.scan_labels: each part's scribbled points on the scan
         for part in parts:
             descs, strokes[part] = [], []
-            for k, v in enumerate(views):
-                if not v.part_mask(0, part).any():
-                    continue
-                s = scribbles_from_parts(v, part, seed=config.seed + k)
+            for k, s in view_scribbles(views, part, config.seed):
+                v = views[k]
                 if config.scan_labels:
                     strokes[part].append(scribble_points(posed[k], s))
                 t = type(tr)(tr.offset[k], tr.scale[k], tr.valid[k])

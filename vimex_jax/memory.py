@@ -20,6 +20,7 @@ from jaxtyping import Array, Bool, Float, Int
 from vimex_jax.errors import InputError, MismatchError
 from vimex_jax.features import preprocess
 from vimex_jax.geometry import camera, se3
+from vimex_jax.geometry import surface_graph as sg
 from vimex_jax.geometry.register import ShapeModel
 
 
@@ -486,8 +487,6 @@ def scribble_parts(points: Any, normals: Any, scribbled: Sequence[Any], radius: 
     look alike (a mug's handle and its body are one colour). Raises InputError for non-finite or
     misshapen points, normals that do not match them or are zero, no parts, non-finite
     scribbled points, or a radius or softness that is not positive."""
-    from vimex_jax.geometry import surface_graph as sg
-
     pts = np.asarray(points, np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2 or not np.all(np.isfinite(pts)):
         raise InputError(f"scribble_parts: points must be a finite (S, 3) array with S >= 2, got shape {pts.shape}")
