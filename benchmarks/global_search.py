@@ -89,7 +89,9 @@ def main(argv=None) -> int:
     ap.add_argument("--dim", type=int, default=768)
     ap.add_argument("--queries", type=int, default=64, help="queries per batch (mask proposals)")
     ap.add_argument("-k", type=int, default=100)
-    ap.add_argument("--chunk", type=int, default=16384, help="rows per block (ours)")
+    ap.add_argument("--chunk", type=int, default=16384, help="rows per block (ours, host)")
+    ap.add_argument("--jit-chunk", type=int, default=None,
+                    help="rows per block (ours, jit; default: its own, 256 MiB of scores)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--large-repeats", type=int, default=1, help="repeats at >= 10^6 rows")
     args = ap.parse_args(argv)
@@ -107,7 +109,7 @@ def main(argv=None) -> int:
         index.add(db)
         fns = {
             "ours (host)": lambda: global_topk(q, db, args.k, chunk=args.chunk),
-            "ours (jit)": lambda: global_topk_arrays(q, dev, k=args.k, chunk=args.chunk),
+            "ours (jit)": lambda: global_topk_arrays(q, dev, k=args.k, chunk=args.jit_chunk),
             "faiss IndexFlatIP": lambda: index.search(q, args.k),
             "numpy matmul+argpartition": lambda: numpy_topk(q, db, args.k),
         }

@@ -234,7 +234,7 @@ def test_global_topk_equals_brute_force_with_ties(dtype):
             np.testing.assert_array_equal(np.asarray(s), ref_s.astype(np.float32))
 
 
-def test_global_topk_random_scores_and_small_buffer():
+def test_global_topk_random_scores_blocks_and_groups():
     rng = np.random.default_rng(4)
     db = unit(rng.normal(size=(3000, 32)))
     q = unit(rng.normal(size=(9, 32)))
@@ -242,10 +242,15 @@ def test_global_topk_random_scores_and_small_buffer():
     s, i = topk.global_topk(q, ArraySource(db, db[:, None, :]), k=50, chunk=700)
     np.testing.assert_array_equal(i, ref_i)
     np.testing.assert_allclose(s, ref_s, atol=1e-6)
-    # A buffer smaller than the candidates of a block forces the full top-k fallback.
-    for buffer in (1, 8, None):
-        sj, ij = topk.global_topk_arrays(q, db, k=50, chunk=200, buffer=buffer)
-        np.testing.assert_array_equal(np.asarray(ij), ref_i)
+    # Whole blocks, a tail that overlaps its predecessor (3000 = 14 * 208 + 88), one block,
+    # groups of one row and of more rows than a block's top-k spans.
+    for chunk, group in ((200, 8), (208, 16), (None, 16), (3000, 1), (256, 64)):
+        sj, ij = topk.global_topk_arrays(q, db, k=50, chunk=chunk, group=group)
+        np.testing.assert_array_equal(np.asarray(ij), ref_i, err_msg=f"chunk={chunk} group={group}")
+        np.testing.assert_allclose(np.asarray(sj), ref_s, atol=1e-5)
+    # Fewer rows than one group: the padding rows never enter.
+    sj, ij = topk.global_topk_arrays(q, db[:5], k=7, group=16)
+    np.testing.assert_array_equal(np.asarray(ij), lexsort_topk(q, db[:5], 7)[1])
 
 
 def test_appearance_scores_and_global_topk_inputs():

@@ -121,56 +121,115 @@ def global_topk(
     return best_s, best_i
 
 
-@functools.partial(jax.jit, static_argnames=("k", "chunk", "buffer"))
-def global_topk_arrays(
-    query_glb: Float[Array, "Q D"], db: Float[Array, "M D"], k: int, chunk: int = 4096,
-    buffer: int | None = None,
-) -> tuple[Float[Array, "Q k"], Int[Array, "Q k"]]:
-    """:func:`global_topk` under ``jit`` for a device-resident database (float32/16, bfloat16).
+# -- device path -------------------------------------------------------------------------------
+#
+# Blocks of ``chunk`` rows: one matmul gives a block's (Q, chunk) scores, their maxima over
+# groups of ``group`` consecutive rows are taken, and the block's top-k rows are found among
+# the rows of its k best groups. Only k·group scores per query reach ``lax.top_k``, whose
+# XLA:CPU form costs tens of nanoseconds per element at k = 100 (more than the matmul does
+# per score), not the whole block.
 
-    A ``lax.scan`` over blocks of ``chunk`` rows: one matmul (float32 accumulation), then the
-    scores above each query's running k-th best are compacted into ``buffer`` slots (default
-    k) and merged by a top-k over k + buffer values; a block with more candidates than that
-    (the first one, always) takes a full ``lax.top_k`` of the block instead. Returns (scores,
-    int32 indices), best first, ties by index; -inf and -1 past the database.
+
+def _block_top(s, base, c, group, skip=0):
+    """The c best of block scores ``s`` (Q, n), n a multiple of ``group``, leaving out the
+    block's first ``skip`` rows (fewer than ``group``): (values, row indices ``base + j``),
+    best first, equal values in row order.
+
+    Groups are runs of ``group`` rows; a row outside the c groups of largest maximum has c
+    rows before it (larger, or equal and in an earlier group), so the c best lie among those
+    groups' rows. Only group 0 and the gathered scores are masked for ``skip`` (masking the
+    whole block costs as much as its matmul on XLA:CPU).
     """
-    m, d = db.shape
-    chunk = min(chunk, m)
-    buffer = min(buffer or k, chunk)
-    nchunks = -(-m // chunk)
-    dbp = jnp.pad(db, ((0, nchunks * chunk - m), (0, 0))).reshape(nchunks, chunk, d)
-    q = query_glb.astype(jnp.float32)
+    nq, n = s.shape
+    ng = n // group
+    sg = s.reshape(nq, ng, group)
+    gmax = sg.max(-1)
+    if skip:
+        first = jnp.where(jnp.arange(group) >= skip, sg[:, 0], -jnp.inf).max(-1)
+        gmax = gmax.at[:, 0].set(first)
+    _, gi = jax.lax.top_k(gmax, min(c, ng))
+    gi = jnp.sort(gi, axis=1)  # the gathered scores then lie in row order, so ties keep it
+    cs = jnp.take_along_axis(sg, gi[:, :, None], 1).reshape(nq, -1)
+    rows = (gi[:, :, None] * group + jnp.arange(group, dtype=jnp.int32)).reshape(nq, -1)
+    if skip:
+        cs = jnp.where(rows >= skip, cs, -jnp.inf)
+    vs, vi = jax.lax.top_k(cs, c)
+    return vs, base + jnp.take_along_axis(rows, vi, 1)
+
+
+def _block_scores(q, blk):
+    """(Q, n) float32 scores of a block; XLA:CPU multiplies (n, D) x (D, Q) faster than the
+    transposed form."""
+    blk = blk.astype(jnp.float32)
+    return jax.lax.dot_general(blk, q, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32).T
+
+
+def _scan_top(q, rows, k, chunk, group):
+    """Exact top-k of ``q @ rows.T`` (values, int32 indices), best first, ties by index.
+
+    Whole blocks need no mask (masking a block's scores before the selection costs as much as
+    its matmul on XLA:CPU); the rows past the last whole block form a block that ends at the
+    last row and overlaps its predecessor by fewer than ``group`` rows, which are skipped.
+    """
     nq = q.shape[0]
-    neg = -jnp.inf
+    m = rows.shape[0]
+    full, tail = divmod(m, chunk)
+    vs, vi = [], []
+    if full:
+        def step(_, b):
+            blk = jax.lax.dynamic_slice_in_dim(rows, b * chunk, chunk)
+            return None, _block_top(_block_scores(q, blk), b * chunk, min(k, chunk), group)
 
-    def merge(best_s, best_i, cs, ci):
-        # Best entries hold lower indices than the block's and top_k keeps equal values in
-        # position order, so ties stay ordered by index.
-        ts, ti = jax.lax.top_k(jnp.concatenate([best_s, cs], 1), k)
-        return ts, jnp.take_along_axis(jnp.concatenate([best_i, ci], 1), ti, 1)
-
-    def full(best_s, best_i, s, idx):
-        cs, ci = jax.lax.top_k(s, min(k, chunk))
-        return merge(best_s, best_i, cs, idx[ci])
-
-    def sparse(best_s, best_i, s, idx):
-        mask = s > best_s[:, -1:]
-        pos = jnp.where(mask, jnp.cumsum(mask, axis=1) - 1, buffer)
-        rows = jnp.broadcast_to(jnp.arange(nq)[:, None], s.shape)
-        cs = jnp.full((nq, buffer + 1), neg).at[rows, pos].set(s)[:, :buffer]
-        ci = jnp.full((nq, buffer + 1), -1, jnp.int32).at[rows, pos].set(
-            jnp.broadcast_to(idx, s.shape))[:, :buffer]
-        return merge(best_s, best_i, cs, ci)
-
-    def step(carry, inp):
-        best_s, best_i = carry
-        c, rows = inp
-        s = jnp.matmul(q, rows.astype(jnp.float32).T)
-        idx = c * chunk + jnp.arange(chunk, dtype=jnp.int32)
-        s = jnp.where(idx[None, :] < m, s, neg)
-        many = jnp.max(jnp.sum(s > best_s[:, -1:], axis=1)) > buffer
-        return jax.lax.cond(many, full, sparse, best_s, best_i, s, idx), None
-
-    init = (jnp.full((nq, k), neg), jnp.full((nq, k), -1, jnp.int32))
-    (s, i), _ = jax.lax.scan(step, init, (jnp.arange(nchunks), dbp))
+        _, (s, i) = jax.lax.scan(step, None, jnp.arange(full, dtype=jnp.int32))
+        vs += [s.transpose(1, 0, 2).reshape(nq, -1)]
+        vi += [i.transpose(1, 0, 2).reshape(nq, -1)]
+    if tail:
+        n = -(-tail // group) * group
+        start = max(m - n, 0)
+        blk = rows[start:]
+        if blk.shape[0] < n:
+            blk = jnp.pad(blk, ((0, n - blk.shape[0]), (0, 0)))
+        sc = _block_scores(q, blk)
+        if start + n > m:  # zero rows padding a database under `group` rows would score 0
+            sc = jnp.where(jnp.arange(n) < m, sc, -jnp.inf)
+        s, i = _block_top(sc, start, min(k, n), group, skip=full * chunk - start)
+        vs += [s]
+        vi += [i]
+    # Blocks in row order, each best first with ties by row: top_k keeps equal values in
+    # position order, which is then row order.
+    vs, vi = jnp.concatenate(vs, 1), jnp.concatenate(vi, 1)
+    s, t = jax.lax.top_k(vs, min(k, vs.shape[1]))
+    i = jnp.take_along_axis(vi, t, 1)
+    if s.shape[1] < k:  # k > M
+        s = jnp.pad(s, ((0, 0), (0, k - s.shape[1])), constant_values=-jnp.inf)
+        i = jnp.pad(i, ((0, 0), (0, k - i.shape[1])))
     return s, jnp.where(jnp.isfinite(s), i, -1)
+
+
+_SCORE_BLOCK = 1 << 26  # float32 scores per block by default (256 MiB)
+
+
+def _layout(m: int, nq: int, chunk: int | None, group: int) -> int:
+    """Rows per block: a multiple of ``group``, at most m rounded up to one. XLA:CPU runs one
+    large matmul faster than a loop of small ones, so the default block is large."""
+    chunk = chunk or max(group, _SCORE_BLOCK // max(nq, 1))
+    return -(-min(chunk, m) // group) * group
+
+
+@functools.partial(jax.jit, static_argnames=("k", "chunk", "group"))
+def global_topk_arrays(
+    query_glb: Float[Array, "Q D"], db: Float[Array, "M D"], k: int, chunk: int | None = None,
+    group: int = 16,
+) -> tuple[Float[Array, "Q k"], Int[Array, "Q k"]]:
+    """:func:`global_topk` under ``jit`` for a device-resident (M, D) database (float32,
+    float16 or bfloat16; scored in float32).
+
+    ``chunk`` rows per block (default: as many as keep the (Q, chunk) float32 scores within
+    256 MiB, the whole database for 64 queries and up to 10⁶ rows), ``group`` rows per group
+    maximum. Returns (scores, int32 indices), best first, ties by index; -inf and -1 past the
+    database.
+    """
+    q = jnp.asarray(query_glb, jnp.float32)
+    m = db.shape[0]
+    chunk = _layout(m, q.shape[0], chunk, group)
+    return _scan_top(q, db, k, chunk, group)
