@@ -7,7 +7,7 @@ and are timed interleaved in one process:
 - ours (host): :func:`vimex_jax.recognition.global_search.global_topk` (BLAS matmul per block,
   threshold from the first block, survivors merged);
 - ours (jit): :func:`vimex_jax.recognition.global_search.global_topk_arrays` on a
-  device-resident copy (the same algorithm under ``lax.scan``);
+  device-resident copy (one large XLA matmul block, top-k among the best groups' rows);
 - faiss ``IndexFlatIP`` (float32, exact);
 - numpy: one ``q @ db.T``, ``np.argpartition`` per query and a sort of the K.
 

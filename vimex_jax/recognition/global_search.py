@@ -8,11 +8,13 @@ Three entry points, all exact (no approximate index):
 - :func:`global_topk`: the exact top-k rows per query on the host (BLAS matmul per block).
 - :func:`global_topk_arrays`: the same top-k under ``jit`` for a device-resident database.
 
-Both top-k forms are a blocked matmul with a running top-k: the first block gives every
-query its k-th best score, and later blocks only pass on the (few) scores strictly above the
-running k-th best, compacted into a small buffer and merged. A block whose candidates would
-overflow the buffer falls back to a full top-k of that block, so the result never depends on
-the buffer size. No sort over M is ever done.
+Both top-k forms are blocked matmuls that never sort over M. The host form keeps a running
+top-k: the first block gives every query its k-th best score, and later blocks only pass on
+the (few) scores strictly above it. The jit form takes each block's top-k among the rows of
+its k best groups of consecutive rows (one cheap reduction, then ``lax.top_k`` over k·group
+scores instead of the block) and merges the blocks' lists once; its default block is as
+large as 256 MiB of scores allow, since XLA:CPU runs one large matmul faster than a loop of
+small ones.
 
 Ties: neighbours are ordered by decreasing score, equal scores by increasing row index, so the
 top-k is a deterministic set, equal to ``np.lexsort((index, -score))[:k]`` over all rows. A row
