@@ -265,6 +265,12 @@ def test_appearance_scores_and_global_topk_inputs():
         topk.global_topk(q, db, k=0)
     with pytest.raises(InputError, match="NaN"):
         topk.global_topk(np.full((1, 8), np.nan), db, k=3)
+    for bad, what in (({"k": 0}, "k must"), ({"k": 3, "group": 0}, "group must"),
+                      ({"k": 3, "chunk": 0}, "chunk must")):
+        with pytest.raises(InputError, match=what):
+            topk.global_topk_arrays(q, db, **bad)
+    with pytest.raises(InputError, match="query_glb"):
+        topk.global_topk_arrays(q[:, :4], db, k=3)
 
 
 def test_choose_k_curve_matches_direct_evaluation(clustered):

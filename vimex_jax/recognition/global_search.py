@@ -232,6 +232,11 @@ def global_topk_arrays(
     database.
     """
     q = jnp.asarray(query_glb, jnp.float32)
+    if q.ndim != 2 or db.ndim != 2 or q.shape[1] != db.shape[1]:
+        raise InputError(f"query_glb must be (Q, D) and db (M, D), got {q.shape} and {db.shape}")
+    for name, v in (("k", k), ("group", group), ("chunk", 1 if chunk is None else chunk)):
+        if not isinstance(v, (int, np.integer)) or v < 1:
+            raise InputError(f"{name} must be a positive integer, got {v!r}")
     m = db.shape[0]
     chunk = _layout(m, q.shape[0], chunk, group)
     return _scan_top(q, db, k, chunk, group)
