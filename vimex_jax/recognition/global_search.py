@@ -212,10 +212,11 @@ _SCORE_BLOCK = 1 << 26  # float32 scores per block by default (256 MiB)
 
 
 def _layout(m: int, nq: int, chunk: int | None, group: int) -> int:
-    """Rows per block: a multiple of ``group``, at most m rounded up to one. XLA:CPU runs one
-    large matmul faster than a loop of small ones, so the default block is large."""
-    chunk = chunk or max(group, _SCORE_BLOCK // max(nq, 1))
-    return -(-min(chunk, m) // group) * group
+    """Rows per block: a multiple of ``group``, at most m (rounded down, so that the rows left
+    over form a tail of fewer than ``group`` rows, not a padded block). XLA:CPU runs one large
+    matmul faster than a loop of small ones, so the default block is large."""
+    chunk = chunk or _SCORE_BLOCK // max(nq, 1)
+    return max(group, min(chunk, m) // group * group)
 
 
 @functools.partial(jax.jit, static_argnames=("k", "chunk", "group"))
