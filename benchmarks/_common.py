@@ -29,13 +29,16 @@ def block(x: Any) -> Any:
 
 
 def time_alternating(
-    fns: Mapping[str, Callable[[], Any]], repeats: int = 5, warmup: int = 1
+    fns: Mapping[str, Callable[[], Any]], repeats: int = 5, warmup: int = 1, pause: float = 0.0
 ) -> dict[str, float]:
     """Median wall seconds per call of each function, runs interleaved (a b c a b c ...).
 
     Interleaving spreads machine noise (other processes, thermal state) evenly over the
     methods. Each function is called ``warmup`` times first (compilation) and its result is
-    blocked on, so asynchronous JAX work is counted.
+    blocked on, so asynchronous JAX work is counted. ``pause`` seconds of sleep precede each
+    timed call: thread pools (OpenBLAS, OpenMP, XLA's) keep spinning for a while after a call,
+    and without the pause one library's idle spinners take cores from the next one's call,
+    which a process running only one of them never sees.
     """
     for fn in fns.values():
         for _ in range(warmup):
@@ -43,6 +46,7 @@ def time_alternating(
     samples: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
+            time.sleep(pause)
             t0 = time.perf_counter()
             block(fn())
             samples[name].append(time.perf_counter() - t0)

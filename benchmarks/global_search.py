@@ -2,7 +2,9 @@
 
 All methods get the same float32 database, the same batch of queries and the same threads
 (faiss ``omp_set_num_threads(os.cpu_count())``; OpenBLAS and XLA use every core by default),
-and are timed interleaved in one process:
+and are timed interleaved in one process, each call after a ``--pause`` (default 0.3 s) in
+which the previous library's worker threads stop spinning (OpenBLAS's spin for about 0.1 s
+after a call and would otherwise halve the next method's cores):
 
 - ours (host): :func:`vimex_jax.recognition.global_search.global_topk` (BLAS matmul per block,
   threshold from the first block, survivors merged);
@@ -11,9 +13,9 @@ and are timed interleaved in one process:
 - faiss ``IndexFlatIP`` (float32, exact);
 - numpy: one ``q @ db.T``, ``np.argpartition`` per query and a sort of the K.
 
-The work is 2·Q·M·D flops per batch; the sgemm peak is the best large square numpy matmul
-timed in the same run (before the first size and after each), and each method's achieved
-GFLOP/s is reported as a fraction of it. Answers are
+The work is 2·Q·M·D flops per batch; the float32 matmul peak is the best large square matmul
+of numpy (OpenBLAS) or XLA timed in the same run (before the first size and after each), and
+each method's achieved GFLOP/s is reported as a fraction of it. Answers are
 checked against a brute force over the same float32 scores (``q @ db.T``, ties by index).
 Random unit vectors, D = 768. Prints a Markdown table and writes
 benchmarks/results/global_search.json; the verdict line states whether the goal ratio was met.
@@ -51,16 +53,22 @@ def random_db(rng, m, d, batch=65536):
     return out
 
 
-def sgemm_peak(n: int = 3072, repeats: int = 3) -> float:
-    """GFLOP/s of the best of ``repeats`` float32 (n x n) @ (n x n) numpy matmuls."""
+def sgemm_peak(n: int = 3072, repeats: int = 3) -> dict[str, float]:
+    """GFLOP/s of the best of ``repeats`` float32 (n x n) @ (n x n) matmuls, numpy and XLA."""
     a = np.random.default_rng(1).standard_normal((n, n), dtype=np.float32)
-    a @ a
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        a @ a
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n**3 / best / 1e9
+    dev = jax.device_put(a)
+    mm = jax.jit(lambda x: x @ x)
+    out = {}
+    for name, fn in (("numpy", lambda: a @ a), ("xla", lambda: mm(dev).block_until_ready())):
+        fn()
+        best = np.inf
+        for _ in range(repeats):
+            time.sleep(0.3)  # the other library's threads park
+            t0 = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t0)
+        out[name] = 2 * n**3 / best / 1e9
+    return out
 
 
 def numpy_topk(q, db, k):
@@ -92,8 +100,10 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=16384, help="rows per block (ours, host)")
     ap.add_argument("--jit-chunk", type=int, default=None,
                     help="rows per block (ours, jit; default: its own, 256 MiB of scores)")
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--large-repeats", type=int, default=1, help="repeats at >= 10^6 rows")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--large-repeats", type=int, default=3, help="repeats at >= 10^6 rows")
+    ap.add_argument("--pause", type=float, default=0.3,
+                    help="seconds of sleep before each timed call, for spinning thread pools to park")
     args = ap.parse_args(argv)
 
     threads = os.cpu_count()
@@ -114,7 +124,7 @@ def main(argv=None) -> int:
             "numpy matmul+argpartition": lambda: numpy_topk(q, db, args.k),
         }
         repeats = args.large_repeats if m >= 10**6 else args.repeats
-        times = time_alternating(fns, repeats=repeats)
+        times = time_alternating(fns, repeats=repeats, pause=args.pause)
         ref = reference(q, db, args.k)
         flops = 2.0 * args.queries * m * args.dim
         rec = {"rows": m, "repeats": repeats, "methods": {}}
@@ -132,16 +142,18 @@ def main(argv=None) -> int:
                   flush=True)
         records.append(rec)
         del dev, index, db
-        peak = max(peak, sgemm_peak())  # the machine is shared: keep the best seen
+        peak = {n: max(v, p) for (n, v), p in zip(peak.items(), sgemm_peak().values())}  # keep the best seen
+    best_peak = max(peak.values())
     for rec in records:
         for name, r in rec["methods"].items():
-            r["fraction_of_peak"] = r["gflops"] / peak
+            r["fraction_of_peak"] = r["gflops"] / best_peak
             rows.append([rec["rows"], name, r["qps"], r["vs_faiss"], r["gflops"],
                          r["fraction_of_peak"], r["identical_lists"], r["overlap"]])
     print(f"D={args.dim}, K={args.k}, {args.queries} queries per batch, chunk {args.chunk}, "
-          f"{threads} threads, jax on {jax.devices()[0].platform}, float32 everywhere; "
-          f"sgemm peak (best 3072^3 numpy matmul, measured before and after each size) "
-          f"{peak:.1f} GFLOP/s")
+          f"{threads} threads, jax on {jax.devices()[0].platform}, float32 everywhere, "
+          f"{args.pause} s pause before each timed call; float32 matmul peak (best 3072^3 "
+          f"matmul, measured before and after each size): numpy {peak['numpy']:.1f}, "
+          f"XLA {peak['xla']:.1f} GFLOP/s; 'of peak' is of {best_peak:.1f}")
     print(markdown_table(["rows", "method", "queries/s", "vs faiss", "GFLOP/s", "of peak",
                           "lists identical to brute force", "top-K overlap"], rows))
     best = max(r["methods"][n]["vs_faiss"] for r in records for n in ("ours (host)", "ours (jit)"))

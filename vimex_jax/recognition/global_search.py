@@ -133,25 +133,26 @@ def global_topk(
 
 
 def _block_top(s, base, c, group, skip=0):
-    """The c best of block scores ``s`` (Q, n), n a multiple of ``group``, leaving out the
-    block's first ``skip`` rows (fewer than ``group``): (values, row indices ``base + j``),
-    best first, equal values in row order.
+    """The c best of block scores ``s`` (n, Q), n a multiple of ``group``, leaving out the
+    block's first ``skip`` rows (fewer than ``group``): (values, row indices ``base + j``) as
+    (Q, c), best first, equal values in row order.
 
     Groups are runs of ``group`` rows; a row outside the c groups of largest maximum has c
     rows before it (larger, or equal and in an earlier group), so the c best lie among those
-    groups' rows. Only group 0 and the gathered scores are masked for ``skip`` (masking the
-    whole block costs as much as its matmul on XLA:CPU).
+    groups' rows. The group maxima are taken in the matmul's own (rows, queries) layout, so
+    only they are transposed, not the block. Only group 0 and the gathered scores are masked
+    for ``skip`` (masking the whole block costs as much as its matmul on XLA:CPU).
     """
-    nq, n = s.shape
+    n, nq = s.shape
     ng = n // group
-    sg = s.reshape(nq, ng, group)
-    gmax = sg.max(-1)
+    sg = s.reshape(ng, group, nq)
+    gmax = sg.max(1).T  # (Q, groups)
     if skip:
-        first = jnp.where(jnp.arange(group) >= skip, sg[:, 0], -jnp.inf).max(-1)
+        first = jnp.where(jnp.arange(group)[:, None] >= skip, sg[0], -jnp.inf).max(0)
         gmax = gmax.at[:, 0].set(first)
     _, gi = jax.lax.top_k(gmax, min(c, ng))
     gi = jnp.sort(gi, axis=1)  # the gathered scores then lie in row order, so ties keep it
-    cs = jnp.take_along_axis(sg, gi[:, :, None], 1).reshape(nq, -1)
+    cs = sg[gi, :, jnp.arange(nq)[:, None]].reshape(nq, -1)  # (Q, c·group)
     rows = (gi[:, :, None] * group + jnp.arange(group, dtype=jnp.int32)).reshape(nq, -1)
     if skip:
         cs = jnp.where(rows >= skip, cs, -jnp.inf)
@@ -160,10 +161,10 @@ def _block_top(s, base, c, group, skip=0):
 
 
 def _block_scores(q, blk):
-    """(Q, n) float32 scores of a block; XLA:CPU multiplies (n, D) x (D, Q) faster than the
-    transposed form."""
+    """(n, Q) float32 scores of a block: XLA:CPU multiplies (n, D) x (D, Q) faster than the
+    transposed form, and transposing the block's scores would cost a quarter of the matmul."""
     blk = blk.astype(jnp.float32)
-    return jax.lax.dot_general(blk, q, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32).T
+    return jax.lax.dot_general(blk, q, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32)
 
 
 def _scan_top(q, rows, k, chunk, group):
@@ -193,7 +194,7 @@ def _scan_top(q, rows, k, chunk, group):
             blk = jnp.pad(blk, ((0, n - blk.shape[0]), (0, 0)))
         sc = _block_scores(q, blk)
         if start + n > m:  # zero rows padding a database under `group` rows would score 0
-            sc = jnp.where(jnp.arange(n) < m, sc, -jnp.inf)
+            sc = jnp.where(jnp.arange(n)[:, None] < m, sc, -jnp.inf)
         s, i = _block_top(sc, start, min(k, n), group, skip=full * chunk - start)
         vs += [s]
         vi += [i]
