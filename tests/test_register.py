@@ -141,6 +141,22 @@ def test_register_recovers_the_pose_of_the_scanned_object(drill_view):
     np.testing.assert_array_equal(fit.scale, 1.0)  # rigid by default
 
 
+def test_screening_keeps_the_fit_of_the_full_search(drill_view):
+    """Screening the starts (the best 32 of 128 go on to the coarse fits) lands on the pose
+    the coarse fits from every start find; screening down to 1 start of 128 is still a fit
+    (the identity start is not the answer, so it shows the screen ranks, not only keeps)."""
+    scene, intr = drill_view
+    full = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, screen=128))
+    screened = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, screen=32))
+    assert full.ok and screened.ok
+    assert _angle(screened.pose, full.pose) < 0.5
+    assert np.linalg.norm(screened.pose[:3, 3] - full.pose[:3, 3]) < 0.001
+    truth = scene.objects[0].object_to_camera
+    assert _angle(np.eye(4), truth) > 30.0
+    one = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, screen=1))
+    assert one.ok and _angle(one.pose, truth) < 3.0
+
+
 @pytest.mark.slow
 def test_a_scale_range_fits_a_scan_of_other_proportions(drill_view):
     """The scan is the drill shrunk by 12 % along its length and grown by 8 % in height: a
@@ -213,6 +229,8 @@ def test_register_refuses_a_scan_of_another_object(drill_view):
 def test_register_config_refuses_bad_values():
     with pytest.raises(InputError, match="starts"):
         reg.RegisterConfig(starts=0)
+    with pytest.raises(InputError, match="screen"):
+        reg.RegisterConfig(screen=0)
     with pytest.raises(InputError, match="trim_end"):
         reg.RegisterConfig(trim_start=0.01, trim_end=0.02)
     for bad in (-0.1, 1.5):

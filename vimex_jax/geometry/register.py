@@ -8,8 +8,9 @@ tested against the far side it will actually meet.
 :func:`register` is multi-start ICP with fixed shapes. A fixed set of start rotations is each
 refined by trimmed point-to-plane ICP (Chen and Medioni 1992; the small-angle Gauss-Newton step
 of Low 2004): every scene point is matched to its nearest camera-facing model point, since a
-view sees only part of the model, first against a coarse subsample of the model, then, for the
-best few, against all of it. A fit is scored by how well the scene points lie on the model and
+view sees only part of the model, first a screening of every start against a sparse subsample,
+then, for the best starts, against a coarse subsample, and for the best few of those against
+all of it. A fit is scored by how well the scene points lie on the model and
 how few model points sit where the camera saw empty space (in front of the observed depth).
 Everything is batched over the start rotations: no host round trip, no data-dependent shapes.
 
@@ -73,6 +74,10 @@ class RegisterConfig:
     """Static settings of :func:`register` (metres).
 
     starts:           start rotations (:func:`start_rotations`: a fixed uniform random set).
+    screen:           when fewer than ``starts``, every start first runs the coarse iterations
+                      rigidly against half the coarse points and half the scene points, and only
+                      the ``screen`` best rotations start the coarse fits (a quarter of the work
+                      per start; the fits it keeps are the ones the full search finds).
     scene_points:     scene points drawn from the object's mask (with replacement).
     coarse_points, coarse_iterations: every start first runs this many ICP iterations against
                       about this many model points (an even subsample);
@@ -109,6 +114,7 @@ class RegisterConfig:
     """
 
     starts: int = 768
+    screen: int = 64
     scene_points: int = 256
     coarse_points: int = 256
     coarse_iterations: int = 8
@@ -128,11 +134,11 @@ class RegisterConfig:
     support_reach: float = 0.02
 
     def __post_init__(self):
-        counts = (self.starts, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep, self.iterations,
+        counts = (self.starts, self.screen, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep, self.iterations,
                   self.inside_points, self.support_points)
         if min(counts) < 1:
             raise InputError(
-                "RegisterConfig starts, scene_points, coarse_points, coarse_iterations, keep, iterations, "
+                "RegisterConfig starts, screen, scene_points, coarse_points, coarse_iterations, keep, iterations, "
                 f"inside_points and support_points must be >= 1, got {counts}"
             )
         if not 0 <= self.scale_range <= 1:
@@ -165,11 +171,15 @@ def start_rotations(count: int, seed: int = 0) -> np.ndarray:
 
 
 def _nearest(a: Float[Array, "N 3"], b: Float[Array, "M 3"], b_ok: Bool[Array, "M"]):
-    """Index of, and distance to, the nearest valid ``b`` for every ``a``."""
-    d2 = jnp.sum(a * a, 1)[:, None] - 2.0 * a @ b.T + jnp.sum(b * b, 1)[None, :]
+    """Index of, and distance to, the nearest valid ``b`` for every ``a``.
+
+    The squared distances are summed coordinate by coordinate, which XLA fuses into one pass
+    with the minimum (a third faster on CPU than ``|a|² − 2 a·b + |b|²`` through a K = 3
+    matmul, and free of its cancellation)."""
+    d2 = sum((a[:, j, None] - b[None, :, j]) ** 2 for j in range(3))
     d2 = jnp.where(b_ok[None, :], d2, jnp.inf)
     idx = jnp.argmin(d2, axis=1)
-    return idx, jnp.sqrt(jnp.maximum(jnp.take_along_axis(d2, idx[:, None], 1)[:, 0], 0.0))
+    return idx, jnp.sqrt(jnp.min(d2, axis=1))
 
 
 def _facing(placed: Float[Array, "M 3"], normals: Float[Array, "M 3"], valid: Bool[Array, "M"]) -> Bool[Array, "M"]:
@@ -340,7 +350,6 @@ def register(
     radius = jnp.sqrt((w_model @ jnp.sum((model.points - c_model) ** 2, 1)) / jnp.maximum(jnp.sum(w_model), 1.0))
     c_scene = (scene_ok.astype(jnp.float32) @ scene) / jnp.maximum(jnp.sum(scene_ok), 1)
     ray = c_scene / jnp.maximum(jnp.linalg.norm(c_scene), 1e-9)
-    rots = jnp.asarray(start_rotations(config.starts))
     nearest = nearest_readings(depth)
 
     # The fit runs on the model centred on its centroid, so a stretch keeps the centroid in
@@ -356,9 +365,10 @@ def register(
         rests = (jnp.linalg.norm(plane[:3]) > 0) & (seen_low <= config.support_reach)
         support_weight = jnp.where(rests, config.support_weight, 0.0)
 
-    def attempt(m, rot, trans, log_scale, iterations, trim_start, trim_end, scale_range):
-        rot, trans, log_scale = _icp(m, scene, scene_ok, rot, trans, log_scale, iterations, trim_start, trim_end,
-                                     scale_range, plane, config.support_points, support_weight)
+    def attempt(stages, scene, scene_ok, rot, trans, log_scale, scale_range):
+        for m, iterations, trim_start, trim_end in stages:  # (model, iterations, trims) in turn
+            rot, trans, log_scale = _icp(m, scene, scene_ok, rot, trans, log_scale, iterations, trim_start, trim_end,
+                                         scale_range, plane, config.support_points, support_weight)
         scale = jnp.exp(log_scale) if scale_range > 0 else None
         inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, nearest, intr, config, scale)
         score = (1.0 - inliers) + config.violation_weight * violation
@@ -369,23 +379,33 @@ def register(
             score = score + support_weight * jnp.maximum(gap - config.inlier_distance, 0.0) / config.trim_end
         return rot, trans, log_scale, inliers, violation, score
 
+    def fits(stages, rot, trans, log_scale, points, scale_range):
+        return jax.vmap(lambda r, t, s: attempt(stages, scene[:points], scene_ok[:points], r, t, s, scale_range))(
+            rot, trans, log_scale)
+
+    rots = jnp.asarray(start_rotations(config.starts))
     trans0 = jnp.broadcast_to(c_scene + 0.5 * radius * ray, (config.starts, 3))
     log0 = jnp.zeros((config.starts, 3))
-
-    def coarse_fits(scale_range):
-        return jax.vmap(lambda r, t, s: attempt(coarse, r, t, s, config.coarse_iterations, config.trim_start, mid,
-                                                scale_range))(rots, trans0, log0)
+    if config.screen < config.starts:
+        # Screening: every start runs a few rigid iterations on half the points, and only the
+        # rotations of the ``screen`` best start the coarse fits.
+        half = max(config.coarse_points // 2, 1)
+        *_, score = fits([(subsample(centred, half), config.coarse_iterations, config.trim_start, mid)], rots, trans0,
+                         log0, max(config.scene_points // 2, 1), 0.0)
+        _, top = jax.lax.top_k(-score, config.screen)
+        rots, trans0, log0 = rots[top], trans0[top], log0[top]
 
     # With a scale range every start is tried both rigid and stretched, and the best few of
     # both sets go on. A scan of another size needs the stretch to find its orientation at all;
     # the scanned object itself is found best rigidly (a free stretch lets a wrong start score
     # nearly as well).
-    fits = [coarse_fits(0.0)] + ([coarse_fits(config.scale_range)] if config.scale_range > 0 else [])
-    rot, trans, log_scale, _, _, score = (jnp.concatenate(parts) for parts in zip(*fits))
+    coarse_fits = [fits([(coarse, config.coarse_iterations, config.trim_start, mid)], rots, trans0, log0,
+                        config.scene_points, r) for r in ([0.0, config.scale_range] if config.scale_range > 0 else [0.0])]
+    rot, trans, log_scale, _, _, score = (jnp.concatenate(parts) for parts in zip(*coarse_fits))
     _, top = jax.lax.top_k(-score, min(config.keep, score.shape[0]))
-    rot, trans, log_scale, inliers, violation, score = jax.vmap(
-        lambda r, t, s: attempt(centred, r, t, s, config.iterations, mid, config.trim_end, config.scale_range))(
-            rot[top], trans[top], log_scale[top])
+    stages = [(centred, config.iterations, mid, config.trim_end)]
+    rot, trans, log_scale, inliers, violation, score = fits(stages, rot[top], trans[top], log_scale[top],
+                                                            config.scene_points, config.scale_range)
     best = jnp.argmin(score)
     scale = jnp.exp(log_scale[best])
     accepted = (n_ok > 0) & jnp.any(model.valid) & (inliers[best] >= config.min_inliers) & (violation[best] <= config.max_violation)
