@@ -82,7 +82,8 @@ class RegisterConfig:
     coarse_points, coarse_iterations: every start first runs this many ICP iterations against
                       about this many model points (an even subsample);
     keep:             the best ``keep`` coarse fits then run ``iterations`` more against the
-                      whole model, and the best of those is the result.
+                      whole model (the best quarter of them after the first third), and the
+                      best of those is the result.
     trim_start, trim_end: correspondences farther than this are ignored; the cut shrinks
                       geometrically from the first to the second over the iterations.
     inlier_distance:  a scene point within this of the model counts as explained.
@@ -171,15 +172,28 @@ def start_rotations(count: int, seed: int = 0) -> np.ndarray:
 
 
 def _nearest(a: Float[Array, "N 3"], b: Float[Array, "M 3"], b_ok: Bool[Array, "M"]):
-    """Index of, and distance to, the nearest valid ``b`` for every ``a``.
+    """Index of, and distance to, the nearest valid ``b`` for every ``a`` (+inf where none is).
 
-    The squared distances are summed coordinate by coordinate, which XLA fuses into one pass
-    with the minimum (a third faster on CPU than ``|a|² − 2 a·b + |b|²`` through a K = 3
-    matmul, and free of its cancellation)."""
+    The squared distances are summed coordinate by coordinate (no cancellation, unlike
+    ``|a|² − 2 a·b + |b|²``) and the search is one integer minimum: a non-negative float's bits
+    order like the float, so with its lowest ⌈log₂ M⌉ mantissa bits replaced by the column,
+    the minimum carries its own index. XLA fuses that into one pass, about twice as fast on
+    CPU as an ``argmin``. Points nearer than the nearest by under 2⁻¹⁰ of its squared distance
+    (with M ≤ 8192) count as ties, broken by index; the distance is the chosen point's own.
+    """
+    m = b.shape[0]
     d2 = sum((a[:, j, None] - b[None, :, j]) ** 2 for j in range(3))
-    d2 = jnp.where(b_ok[None, :], d2, jnp.inf)
-    idx = jnp.argmin(d2, axis=1)
-    return idx, jnp.sqrt(jnp.min(d2, axis=1))
+    bits = max(int(m - 1).bit_length(), 1)
+    if bits > 16:  # too few mantissa bits would be left: a plain argmin
+        d2 = jnp.where(b_ok[None, :], d2, jnp.inf)
+        return jnp.argmin(d2, axis=1), jnp.sqrt(jnp.min(d2, axis=1))
+    low = (1 << bits) - 1
+    inf = jnp.int32(0x7F800000)  # +inf's bits: its low mantissa bits are 0
+    key = jnp.where(b_ok[None, :], jax.lax.bitcast_convert_type(d2, jnp.int32), inf)
+    best = jnp.min((key & ~low) | jnp.arange(m, dtype=jnp.int32)[None, :], axis=1)
+    idx = best & low
+    dist = jnp.sqrt(jnp.sum((a - b[idx]) ** 2, axis=1))
+    return idx, jnp.where((best & ~low) >= inf, jnp.inf, dist)
 
 
 def _facing(placed: Float[Array, "M 3"], normals: Float[Array, "M 3"], valid: Bool[Array, "M"]) -> Bool[Array, "M"]:
@@ -403,7 +417,17 @@ def register(
                         config.scene_points, r) for r in ([0.0, config.scale_range] if config.scale_range > 0 else [0.0])]
     rot, trans, log_scale, _, _, score = (jnp.concatenate(parts) for parts in zip(*coarse_fits))
     _, top = jax.lax.top_k(-score, min(config.keep, score.shape[0]))
-    stages = [(centred, config.iterations, mid, config.trim_end)]
+    # A third of the way through the refinement, only the best quarter of the fits go on: by
+    # then the fits that will not win are plain (fits of the same pose, or far behind).
+    n1, few = config.iterations // 3, max(top.shape[0] // 4, 1)
+    if n1 and few < top.shape[0]:
+        ratio = (config.trim_end / mid) ** (1.0 / max(config.iterations - 1, 1))
+        rot, trans, log_scale, _, _, score = fits([(centred, n1, mid, mid * ratio ** (n1 - 1))], rot[top], trans[top],
+                                                  log_scale[top], config.scene_points, config.scale_range)
+        _, top = jax.lax.top_k(-score, few)
+        stages = [(centred, config.iterations - n1, mid * ratio**n1, config.trim_end)]
+    else:
+        stages = [(centred, config.iterations, mid, config.trim_end)]
     rot, trans, log_scale, inliers, violation, score = fits(stages, rot[top], trans[top], log_scale[top],
                                                             config.scene_points, config.scale_range)
     best = jnp.argmin(score)
