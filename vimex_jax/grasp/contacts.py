@@ -104,16 +104,15 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
     (:func:`~vimex_jax.grasp.gripper.gripper_boxes`), and ``pivot`` (B, 3): the mean of both
     contact patches' centroids, camera frame (the grasp's origin where neither finger touches)."""
     m = surface.points.shape[0]
-    # Every grasp's gripper-frame sample coordinates and normal component along its closing
-    # axis, as one (M, 7) @ (7, 4B) product: [p, 1, n] against [Rᵀ, -Rᵀt, 0] and [0, 0, x̂].
-    rows = jnp.concatenate([surface.points, jnp.ones((m, 1), surface.points.dtype), surface.normals], 1)
-    rot_t = jnp.swapaxes(poses[:, :3, :3], 1, 2)  # (B, 3, 3): the gripper axes as rows
-    offset = -jnp.einsum("bij,bj->bi", rot_t, poses[:, :3, 3])
-    to_local = jnp.concatenate([rot_t, offset[..., None], jnp.zeros_like(rot_t)], 2)  # (B, 3, 7)
-    to_nx = jnp.concatenate([jnp.zeros((rot_t.shape[0], 1, 4), rot_t.dtype), rot_t[:, :1]], 2)  # (B, 1, 7)
-    local = jnp.einsum("mk,bck->bcm", rows, jnp.concatenate([to_local, to_nx], 1))  # (B, 4, M)
-    lx, ly, lz, n_x = local[:, 0], local[:, 1], local[:, 2], local[:, 3]
+    # Every grasp's gripper-frame sample coordinates Rᵀ(p − t) and normal component along its
+    # closing axis, coordinate by coordinate: XLA:CPU fuses these into the sweeps' passes over
+    # (B, M), three times faster than a (M, 7) @ (7, 4B) product and argmax.
+    rot, trans = poses[:, :3, :3], poses[:, :3, 3]
+    d = [surface.points[None, :, j] - trans[:, j, None] for j in range(3)]
+    lx, ly, lz = (sum(rot[:, j, a, None] * d[j] for j in range(3)) for a in range(3))
+    n_x = sum(rot[:, j, 0, None] * surface.normals[None, :, j] for j in range(3))
     along = surface.valid & (lz >= gripper.tip_extent - gripper.finger_length) & (lz <= gripper.tip_extent)
+    column = jnp.arange(m, dtype=jnp.int32)
 
     def pad_sweep(sign, travel):
         """One finger's pad: found, cos, index (B,)."""
@@ -121,13 +120,15 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
         reach = in_pad & (travel >= 0) & (travel <= widths[:, None])
         first = jnp.min(jnp.where(reach, travel, jnp.inf), axis=1)
         patch = reach & (travel <= first[:, None] + depth)
-        # Inward normal -n against the closing direction -sign·x̂: cos = sign · n_x.
+        # Inward normal -n against the closing direction -sign·x̂: cos = sign · n_x. The
+        # contact is the patch's best-facing sample, the first of equals.
         hit = jnp.isfinite(first)
         facing = jnp.where(patch, sign * n_x, -2.0)
-        share = patch / jnp.maximum(jnp.sum(patch, axis=1, keepdims=True), 1)
-        centroid = jnp.stack([jnp.sum(share * c, axis=1) for c in (lx, ly, lz)], 1)  # (B, 3), gripper frame
-        return (hit, jnp.where(hit, jnp.max(facing, axis=1), -1.0), jnp.where(hit, jnp.argmax(facing, axis=1), 0),
-                centroid)
+        best = jnp.max(facing, axis=1)
+        index = jnp.min(jnp.where(facing == best[:, None], column, m), axis=1)
+        count = jnp.maximum(jnp.sum(patch, axis=1), 1)[:, None]
+        centroid = jnp.stack([jnp.sum(jnp.where(patch, c, 0.0), axis=1) for c in (lx, ly, lz)], 1) / count
+        return hit, jnp.where(hit, best, -1.0), jnp.where(hit, index, 0), centroid  # centroid: gripper frame
 
     found, cos, index, centroids = [], [], [], []
     for sign in (-1.0, 1.0):
