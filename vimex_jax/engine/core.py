@@ -72,11 +72,16 @@ class Engine:
         # The built-in proposer is compiled apart, so scenes with and without given masks share
         # the one compiled recognition-to-grasps function (same keys as infer_arrays).
         self._propose = jax.jit(propose)
-        self._propose_batch = jax.jit(jax.vmap(propose))
+        # A batch maps the single-scene path over its scenes inside one compiled call, rather
+        # than vmapping it: every stage skips empty slots and unsolvable candidates by a
+        # lax.cond, which under vmap runs both branches (three times slower on CPU).
+        self._propose_batch = jax.jit(lambda *a: jax.lax.map(lambda s: propose(*s), a))
         # The featurizer's compiler options (DINOv2's faster CPU attention) for the whole scene.
         options = featurizer.compiler_options
         self._infer = jax.jit(traced, compiler_options=options)
-        self._infer_batch = jax.jit(jax.vmap(traced, in_axes=(None, None, 0, 0, 0, 0, 0)), compiler_options=options)
+        self._infer_batch = jax.jit(
+            lambda arrays, params, *scenes: jax.lax.map(lambda s: traced(arrays, params, *s), scenes),
+            compiler_options=options)
 
     def refresh(self) -> None:
         """Re-read the task (after edits) and the negative stores into :attr:`arrays`."""
@@ -159,7 +164,9 @@ class Engine:
         return build_result(self, self.infer_output(rgb, depth, intrinsics, masks, key))
 
     def infer_batch(self, rgbs, depths, intrinsics, masks=None, key=None) -> list[EngineResult]:
-        """:meth:`infer` for B scenes of one shape at once (``jax.vmap`` of the pure path).
+        """:meth:`infer` for B scenes of one shape in one compiled call, which maps the
+        single-scene path over them (``lax.map``, not ``vmap``: the path skips empty slots by
+        ``lax.cond``, whose both branches a vmap would run).
 
         rgbs (B, H, W, 3), depths (B, H, W); intrinsics one for all or a list of B; masks None or
         a list of B per-scene mask sets; key one key (split per scene) or None.
