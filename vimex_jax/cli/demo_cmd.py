@@ -29,7 +29,8 @@ negative), sceneN_<det>_<object>_<part>_field.png (part heatmaps), sceneN_grasps
 sceneN_grasps.json, sceneN_graspnet.npy (graspnetAPI rows), sceneN_scene.ply (point cloud and
 grippers), and summary.json.
 
-The first scene compiles the engine (about a minute); later scenes reuse it.
+The first scene compiles the engine (about 20 s on two cores, then cached on disk for the
+next run); later scenes reuse it.
 
 examples:
   vimex demo                          # 3 scenes at 640x480 into ./vimex_demo
