@@ -48,6 +48,30 @@ def test_point_to_plane_steps_recover_a_small_stretch():
     np.testing.assert_allclose(t_hat, t, atol=1e-5)
 
 
+@pytest.mark.parametrize("m", [1, 300, 8192, 70000])
+def test_nearest_is_the_brute_force_nearest_valid_point(m):
+    """The packed-integer search (M ≤ 2¹⁶) and the argmin fallback against float64 brute
+    force: the chosen point is valid, its distance is its own, and it is the nearest up to the
+    search's 2⁻¹⁰ relative resolution of the squared distance; no valid point gives +inf."""
+    rng = np.random.default_rng(m)
+    a = rng.normal(size=(64, 3)).astype(np.float32)
+    b = rng.normal(size=(m, 3)).astype(np.float32)
+    ok = rng.random(m) > 0.3
+    ok[0] = True
+    idx, dist = (np.asarray(x) for x in jax.jit(reg._nearest)(jnp.asarray(a), jnp.asarray(b), jnp.asarray(ok)))
+    assert ok[idx].all()
+    d2 = ((a[:, None, :].astype(np.float64) - b[None].astype(np.float64)) ** 2).sum(-1)
+    np.testing.assert_allclose(dist, np.sqrt(d2[np.arange(64), idx]), rtol=1e-5, atol=1e-6)
+    best = np.where(ok[None], d2, np.inf).min(1)
+    assert np.all(dist**2 <= best * (1 + 2.0**-9) + 1e-9)
+    if m > 1:  # exact duplicates of the nearest: the lower index wins
+        b2 = np.concatenate([b, b[idx[:1]]])
+        got, _ = reg._nearest(jnp.asarray(a[:1]), jnp.asarray(b2), jnp.asarray(np.append(ok, True)))
+        assert int(got[0]) == int(idx[0])
+    none_idx, none_dist = reg._nearest(jnp.asarray(a), jnp.asarray(b), jnp.zeros(m, bool))
+    assert np.all(np.isinf(np.asarray(none_dist)))
+
+
 def test_start_rotations_are_rotations_starting_at_the_identity():
     rots = reg.start_rotations(64)
     assert rots.shape == (64, 3, 3)
