@@ -8,12 +8,24 @@ program keeps whatever cache settings they chose (an already configured director
 
 Where it lives: ``$VIMEX_COMPILE_CACHE`` if set, else ``$XDG_CACHE_HOME/vimex_jax/xla`` (by
 default ``~/.cache/vimex_jax/xla``). ``VIMEX_COMPILE_CACHE=off`` (or ``0``, ``none``) turns it off.
+
+Finding a program in XLA's cache still means tracing and lowering it first (its key is the
+lowered program), about 3 s for the engine. :class:`ExportedProgram` also keeps the lowered
+program itself (``jax.export``) in the cache's ``exported/`` folder, keyed by this library's
+source, the JAX version, the platform, the static settings and the inputs' structure and
+shapes, so a second process skips the tracing as well.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
+import pickle
+import tempfile
+import warnings
 from pathlib import Path
+from typing import Callable
 
 import jax
 
@@ -37,6 +49,7 @@ def enable(path: str | os.PathLike | None = None) -> Path | None:
     so a caller's own choice is kept. Returns ``None`` when the cache is off. A folder that cannot
     be created leaves the cache off rather than failing the run (compiling is only slower).
     """
+    global _OURS
     current = jax.config.jax_compilation_cache_dir
     if current:
         return Path(current)
@@ -51,4 +64,113 @@ def enable(path: str | os.PathLike | None = None) -> Path | None:
     # Every program of the engine is worth keeping: a small one still costs a compile.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    _OURS = folder
     return folder
+
+
+_OURS: Path | None = None  # the folder enable() configured (a caller's own cache is not ours)
+
+
+def exported_dir() -> Path | None:
+    """Where :class:`ExportedProgram` keeps its programs: ``exported/`` in the cache folder
+    :func:`enable` configured, or ``None`` (cache off, or a cache the caller configured)."""
+    if _OURS is None or jax.config.jax_compilation_cache_dir != str(_OURS):
+        return None
+    return _OURS / "exported"
+
+
+@functools.cache
+def source_hash() -> str:
+    """A hash of every Python file of the vimex_jax package: a program exported by other code
+    is never reused."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+class ExportedProgram:
+    """``jax.jit(fn)`` whose lowered program is kept on disk (:func:`exported_dir`), so that a
+    later process loads it instead of tracing ``fn`` again; XLA's own cache then supplies the
+    compiled code. Results equal the jitted function's.
+
+    fn:       a pure function of array pytrees (PRNG key arrays allowed).
+    static:   a string naming everything ``fn`` closes over that changes its program (a
+              config's ``repr``, a featurizer's identity); it is part of the key.
+    compiler_options: XLA options for the compiled call.
+
+    Without an :func:`exported_dir` it is plain ``jax.jit``. A program that cannot be exported,
+    written or read back falls back to tracing (with a warning where exporting failed), so the
+    disk copy only ever saves time.
+    """
+
+    def __init__(self, fn: Callable, static: str, compiler_options: dict | None = None):
+        self._fn = fn
+        self._static = static
+        self._options = dict(compiler_options or {})
+        self._jit = jax.jit(fn, compiler_options=self._options or None)
+        self._calls: dict = {}
+
+    def cache_size(self) -> int:
+        """Input structures this object has a program for (1 after any number of same-shape calls)."""
+        return len(self._calls) if exported_dir() is not None else self._jit._cache_size()
+
+    def __call__(self, *args):
+        folder = exported_dir()
+        if folder is None:
+            return self._jit(*args)
+        flat, in_tree = jax.tree.flatten(args)
+        keys = [jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) for x in flat]
+        impls = [str(jax.random.key_impl(x)) if k else "" for x, k in zip(flat, keys)]
+        avals = tuple((tuple(x.shape), str(x.dtype), impl) for x, impl in zip(flat, impls))
+        entry = self._calls.get((in_tree, avals))
+        if entry is None:
+            entry = self._calls[(in_tree, avals)] = self._program(folder, flat, in_tree, keys, avals)
+        call, out_tree = entry
+        data = [jax.random.key_data(x) if k else x for x, k in zip(flat, keys)]
+        return jax.tree.unflatten(out_tree, call(*data))
+
+    def _program(self, folder: Path, flat, in_tree, keys, avals):
+        from jax import export
+
+        digest = hashlib.sha256(repr((source_hash(), jax.__version__, jax.lib.__version__, jax.default_backend(),
+                                      jax.devices()[0].device_kind, self._static, sorted(self._options.items()),
+                                      str(in_tree), avals)).encode()).hexdigest()[:32]
+        path = folder / f"{digest}.bin"
+        options = self._options or None
+        try:
+            blob, out_tree = pickle.loads(path.read_bytes())
+            return jax.jit(export.deserialize(blob).call, compiler_options=options), out_tree
+        except Exception:  # noqa: BLE001 - absent, damaged or unreadable: export anew
+            pass
+        impls = [jax.random.key_impl(x) if k else None for x, k in zip(flat, keys)]
+        box = {}
+
+        def flat_fn(*xs):
+            xs = [jax.random.wrap_key_data(x, impl=impl) if k else x for x, k, impl in zip(xs, keys, impls)]
+            leaves, box["out_tree"] = jax.tree.flatten(self._fn(*jax.tree.unflatten(in_tree, xs)))
+            return leaves
+
+        data = [jax.random.key_data(x) if k else x for x, k in zip(flat, keys)]
+        try:
+            exp = export.export(jax.jit(flat_fn))(*data)
+            blob = exp.serialize()
+        except Exception as err:  # noqa: BLE001 - an unexportable program still runs, traced
+            warnings.warn(f"vimex_jax: could not export the program ({type(err).__name__}: {err}); "
+                          "it is traced in every process", stacklevel=3)
+            jitted = jax.jit(flat_fn, compiler_options=options)
+            jitted.lower(*data)  # fills box["out_tree"]
+            return jitted, box["out_tree"]
+        tmp = None
+        try:  # written whole or not at all: a reader never sees half a program
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=folder, delete=False, suffix=".tmp") as f:
+                tmp = f.name
+                f.write(pickle.dumps((bytes(blob), box["out_tree"])))
+            os.replace(tmp, path)
+        except OSError:  # a read-only or full cache: the program still runs
+            if tmp is not None and os.path.exists(tmp):
+                os.unlink(tmp)
+        return jax.jit(exp.call, compiler_options=options), box["out_tree"]

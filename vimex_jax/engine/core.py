@@ -79,6 +79,9 @@ class Engine:
         # The featurizer's compiler options (DINOv2's faster CPU attention) for the whole scene.
         options = featurizer.compiler_options
         self._infer = jax.jit(traced, compiler_options=options)
+        # The same program kept on disk once lowered: a second process skips tracing it.
+        static = repr((self.config, type(featurizer).__module__, type(featurizer).__qualname__, featurizer.identity()))
+        self._program = compile_cache_module.ExportedProgram(traced, static, options) if compile_cache else None
         self._infer_batch = jax.jit(
             lambda arrays, params, *scenes: jax.lax.map(lambda s: traced(arrays, params, *s), scenes),
             compiler_options=options)
@@ -148,7 +151,8 @@ class Engine:
         rgb, depth, intr = self._check_scene(rgb, depth, intrinsics)
         key = self._key(key)
         props = self._propose(rgb, depth, intr, key) if masks is None else self._proposals(masks)
-        return self._infer(self.arrays, self.featurizer.params, rgb, depth, intr, key, props)
+        run = self._infer if self._program is None else self._program
+        return run(self.arrays, self.featurizer.params, rgb, depth, intr, key, props)
 
     def infer(self, rgb, depth, intrinsics, masks=None, key=None) -> EngineResult:
         """Detections of the task's objects in one RGB-D scene, with fields and grasps.
@@ -195,4 +199,4 @@ class Engine:
 
     def cache_size(self) -> int:
         """Compiled variants of the single-scene function (1 after any number of same-shape scenes)."""
-        return self._infer._cache_size()
+        return self._infer._cache_size() if self._program is None else self._program.cache_size()
