@@ -182,15 +182,17 @@ def _nearest(a: Float[Array, "N 3"], b: Float[Array, "M 3"], b_ok: Bool[Array, "
     (with M ≤ 8192) count as ties, broken by index; the distance is the chosen point's own.
     """
     m = b.shape[0]
-    d2 = sum((a[:, j, None] - b[None, :, j]) ** 2 for j in range(3))
+    # (M, N): the minimum runs down the columns, element-wise across rows (faster on CPU than
+    # a minimum along each row).
+    d2 = sum((b[:, j, None] - a[None, :, j]) ** 2 for j in range(3))
     bits = max(int(m - 1).bit_length(), 1)
     if bits > 16:  # too few mantissa bits would be left: a plain argmin
-        d2 = jnp.where(b_ok[None, :], d2, jnp.inf)
-        return jnp.argmin(d2, axis=1), jnp.sqrt(jnp.min(d2, axis=1))
+        d2 = jnp.where(b_ok[:, None], d2, jnp.inf)
+        return jnp.argmin(d2, axis=0), jnp.sqrt(jnp.min(d2, axis=0))
     low = (1 << bits) - 1
     inf = jnp.int32(0x7F800000)  # +inf's bits: its low mantissa bits are 0
-    key = jnp.where(b_ok[None, :], jax.lax.bitcast_convert_type(d2, jnp.int32), inf)
-    best = jnp.min((key & ~low) | jnp.arange(m, dtype=jnp.int32)[None, :], axis=1)
+    key = jnp.where(b_ok[:, None], jax.lax.bitcast_convert_type(d2, jnp.int32), inf)
+    best = jnp.min((key & ~low) | jnp.arange(m, dtype=jnp.int32)[:, None], axis=0)
     idx = best & low
     dist = jnp.sqrt(jnp.sum((a - b[idx]) ** 2, axis=1))
     return idx, jnp.where((best & ~low) >= inf, jnp.inf, dist)
