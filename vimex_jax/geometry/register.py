@@ -77,7 +77,8 @@ class RegisterConfig:
     screen:           when fewer than ``starts``, every start first runs the coarse iterations
                       rigidly against half the coarse points and half the scene points, and only
                       the ``screen`` best rotations start the coarse fits (a quarter of the work
-                      per start; the fits it keeps are the ones the full search finds).
+                      per start). A start that only a stretch makes good can drop out;
+                      ``screen = starts`` searches from every start.
     scene_points:     scene points drawn from the object's mask (with replacement).
     coarse_points, coarse_iterations: every start first runs this many ICP iterations against
                       about this many model points (an even subsample);
@@ -178,8 +179,9 @@ def _nearest(a: Float[Array, "N 3"], b: Float[Array, "M 3"], b_ok: Bool[Array, "
     ``|a|² − 2 a·b + |b|²``) and the search is one integer minimum: a non-negative float's bits
     order like the float, so with its lowest ⌈log₂ M⌉ mantissa bits replaced by the column,
     the minimum carries its own index. XLA fuses that into one pass, about twice as fast on
-    CPU as an ``argmin``. Points nearer than the nearest by under 2⁻¹⁰ of its squared distance
-    (with M ≤ 8192) count as ties, broken by index; the distance is the chosen point's own.
+    CPU as an ``argmin``. Points within a relative 2^(⌈log₂ M⌉ − 23) of the nearest's squared
+    distance (2⁻¹⁰ for M ≤ 8192) count as ties, broken by index; the distance is the chosen
+    point's own.
     """
     m = b.shape[0]
     # (M, N): the minimum runs down the columns, element-wise across rows (faster on CPU than
@@ -385,6 +387,7 @@ def register(
         for m, iterations, trim_start, trim_end in stages:  # (model, iterations, trims) in turn
             rot, trans, log_scale = _icp(m, scene, scene_ok, rot, trans, log_scale, iterations, trim_start, trim_end,
                                          scale_range, plane, config.support_points, support_weight)
+        m = stages[-1][0]  # scored against the last stage's model
         scale = jnp.exp(log_scale) if scale_range > 0 else None
         inliers, violation = fit_scores(m, se3.pose(rot, trans), scene, scene_ok, nearest, intr, config, scale)
         score = (1.0 - inliers) + config.violation_weight * violation
@@ -403,8 +406,8 @@ def register(
     trans0 = jnp.broadcast_to(c_scene + 0.5 * radius * ray, (config.starts, 3))
     log0 = jnp.zeros((config.starts, 3))
     if config.screen < config.starts:
-        # Screening: every start runs a few rigid iterations on half the points, and only the
-        # rotations of the ``screen`` best start the coarse fits.
+        # Screening: every start runs the coarse iterations rigidly on half the points, and only
+        # the rotations of the ``screen`` best start the coarse fits.
         half = max(config.coarse_points // 2, 1)
         *_, score = fits([(subsample(centred, half), config.coarse_iterations, config.trim_start, mid)], rots, trans0,
                          log0, max(config.scene_points // 2, 1), 0.0)
