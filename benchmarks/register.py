@@ -107,7 +107,6 @@ def main(argv=None) -> int:
     from vimex_jax.engine import EngineConfig
     from vimex_jax.geometry import register as reg
     from vimex_jax.memory import shape_model
-    from vimex_jax.sim.families import make_instance
     from vimex_jax.sim.protocol import annotated_instance
 
     config = EngineConfig.sim_benchmark().shape.register

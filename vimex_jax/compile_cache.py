@@ -122,17 +122,19 @@ class ExportedProgram:
         if folder is None:
             return self._jit(*args)
         flat, in_tree = jax.tree.flatten(args)
-        keys = [jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) for x in flat]
-        impls = [str(jax.random.key_impl(x)) if k else "" for x, k in zip(flat, keys)]
-        avals = tuple((tuple(x.shape), str(x.dtype), impl) for x, impl in zip(flat, impls))
+        # PRNG keys travel as their raw data (an exported program's inputs are plain arrays).
+        impls = [jax.random.key_impl(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else None
+                 for x in flat]
+        data = [x if impl is None else jax.random.key_data(x) for x, impl in zip(flat, impls)]
+        avals = tuple((tuple(x.shape), str(x.dtype), str(impl)) for x, impl in zip(flat, impls))
         entry = self._calls.get((in_tree, avals))
         if entry is None:
-            entry = self._calls[(in_tree, avals)] = self._program(folder, flat, in_tree, keys, avals)
+            entry = self._calls[(in_tree, avals)] = self._program(folder, data, in_tree, impls, avals)
         call, out_tree = entry
-        data = [jax.random.key_data(x) if k else x for x, k in zip(flat, keys)]
         return jax.tree.unflatten(out_tree, call(*data))
 
-    def _program(self, folder: Path, flat, in_tree, keys, avals):
+    def _program(self, folder: Path, data, in_tree, impls, avals):
+        """(jitted call on the flat data, output treedef): read from ``folder`` or exported."""
         from jax import export
 
         digest = hashlib.sha256(repr((source_hash(), jax.__version__, jax.lib.__version__, jax.default_backend(),
@@ -145,15 +147,13 @@ class ExportedProgram:
             return jax.jit(export.deserialize(blob).call, compiler_options=options), out_tree
         except Exception:  # noqa: BLE001 - absent, damaged or unreadable: export anew
             pass
-        impls = [jax.random.key_impl(x) if k else None for x, k in zip(flat, keys)]
         box = {}
 
         def flat_fn(*xs):
-            xs = [jax.random.wrap_key_data(x, impl=impl) if k else x for x, k, impl in zip(xs, keys, impls)]
+            xs = [x if impl is None else jax.random.wrap_key_data(x, impl=impl) for x, impl in zip(xs, impls)]
             leaves, box["out_tree"] = jax.tree.flatten(self._fn(*jax.tree.unflatten(in_tree, xs)))
             return leaves
 
-        data = [jax.random.key_data(x) if k else x for x, k in zip(flat, keys)]
         try:
             exp = export.export(jax.jit(flat_fn))(*data)
             blob = exp.serialize()

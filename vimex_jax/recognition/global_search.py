@@ -125,7 +125,7 @@ def global_topk(
 
 # -- device path -------------------------------------------------------------------------------
 #
-# Blocks of ``chunk`` rows: one matmul gives a block's (Q, chunk) scores, their maxima over
+# Blocks of ``chunk`` rows: one matmul gives a block's (chunk, Q) scores, their maxima over
 # groups of ``group`` consecutive rows are taken, and the block's top-k rows are found among
 # the rows of its k best groups. Only k·group scores per query reach ``lax.top_k``, whose
 # XLA:CPU form costs tens of nanoseconds per element at k = 100 (more than the matmul does
