@@ -87,7 +87,7 @@ def setup():
     config = E.EngineConfig.for_featurizer(
         f, image_size=(240, 320), max_proposals=4,
         capacity=TaskCapacity(objects=2, positives=3, negatives=8, excluded=64, parts=3, memory=512, metadata_dim=1,
-                              shape=1024),
+                              shape=1024, grasps=256),
         recognition=E.SearchBudget(max_k=4, working_set=6, negative_solves=4, positive_solves=3, sinkhorn=SINKHORN),
         fields=FieldConfig(voxels=VoxelConfig(shape=(16, 16, 16)), metadata_scale=100.0),
         # A lighter registration than the default (96 starts, the best 2 refined): the scanned

@@ -205,7 +205,7 @@ def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
     t.save(tmp_path / "cup.task")
     manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
     assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True, "metadata": False,
-                                                  "part_labels": None}
+                                                  "part_labels": None, "grasps": 0}
     assert manifest["objects"][1]["shape"] is None
     del manifest["objects"][0]["shape"]["descriptors"]
     write_older_manifest(tmp_path / "cup.task", manifest)
@@ -354,10 +354,12 @@ def test_a_task_saved_in_the_layout_before_the_scan_pytree_loads_equal(tmp_path)
     scan_keys = {k for k in manifest["arrays"] if k.startswith("objects.0.shape")}
     assert scan_keys == {"objects.0.shape.points", "objects.0.shape.normals", "objects.0.shape.areas",
                          "objects.0.shape.valid", "objects.0.shape_descriptors", "objects.0.shape_seen",
-                         "objects.0.shape_metadata", "objects.0.shape_part_prob"}
+                         "objects.0.shape_metadata", "objects.0.shape_part_prob"} | {
+                         f"objects.0.shape_grasps.{f}" for f in ("contacts", "approach", "depth", "valid")}
     assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True, "metadata": True,
-                                                  "part_labels": ["handle", "rim"]}
+                                                  "part_labels": ["handle", "rim"], "grasps": 0}
     assert manifest["format_version"] == 1
+    del manifest["objects"][0]["shape"]["grasps"]  # candidates came later: they are sampled on load
     # Rewrite the arrays from the old layout's names alone: the loader reads nothing else.
     old = {
         "objects.0.shape.points": np.asarray(cup.scan.points), "objects.0.shape.normals": np.asarray(cup.scan.normals),

@@ -404,7 +404,7 @@ def engine_config(featurizer, config: DemoConfig, num_objects: int, max_parts: i
     base = EngineConfig.sim_benchmark()
     capacity = TaskCapacity(objects=num_objects, positives=positives_per_object(config), negatives=1, excluded=1,
                             parts=max_parts, memory=max_memory, metadata_dim=MEMORY_METADATA_DIM,
-                            shape=base.capacity.shape)
+                            shape=base.capacity.shape, grasps=base.capacity.grasps)
     kw = dict(image_size=config.image_size, max_proposals=config.max_proposals, capacity=capacity,
               recognition=dataclasses.replace(base.recognition, max_k=max(config.k, 4)),
               fields=dataclasses.replace(base.fields, voxels=VoxelConfig(shape=config.voxels)),

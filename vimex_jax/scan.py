@@ -39,6 +39,9 @@ class Scan(NamedTuple):
                  host ``parts is not None``.
     metadata:    (S, R) each sample's own metadata row (a zero row: none); None on the host
                  when the scan came without it.
+    grasps:      antipodal grasp candidates on the scan, in its frame
+                 (:class:`~vimex_jax.grasp.carried.CarriedGrasps`, G rows), which the engine
+                 poses with a fit; None on the host before they are sampled.
     """
 
     points: Float[Array, "S 3"]
@@ -50,6 +53,7 @@ class Scan(NamedTuple):
     parts: Any = None
     labelled: Any = False
     metadata: Float[Array, "S R"] | None = None
+    grasps: Any = None
 
     @property
     def model(self) -> ShapeModel:
@@ -60,4 +64,4 @@ class Scan(NamedTuple):
     @classmethod
     def of(cls, model: ShapeModel, descriptors=None, seen=None, metadata=None) -> "Scan":
         """A scan of ``model``'s surface with the given optional per-sample arrays, unlabelled."""
-        return cls(model.points, model.normals, model.areas, model.valid, descriptors, seen, None, False, metadata)
+        return cls(model.points, model.normals, model.areas, model.valid, descriptors, seen, None, False, metadata, None)

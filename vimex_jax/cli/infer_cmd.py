@@ -103,6 +103,7 @@ def capacity_config(task, featurizer, image_size, **overrides):
         memory=max([len(m.valid) for m in mems] + [1]),
         metadata_dim=max([int(m.metadata.shape[1]) for m in mems] + [1]),
         shape=max([len(s.valid) for s in scans] + [1]),
+        grasps=max([len(s.grasps.valid) for s in scans if s.grasps is not None] + [1]),
     )
     base = EngineConfig()
     kw = dict(image_size=tuple(image_size), capacity=capacity,

@@ -23,7 +23,7 @@ from vimex_jax.task import TaskCapacity
 
 #: The padded task sizes of a default engine.
 DEFAULT_CAPACITY = TaskCapacity(objects=4, positives=16, negatives=8, excluded=64, parts=4, memory=4096,
-                                metadata_dim=1, shape=8192)
+                                metadata_dim=1, shape=8192, grasps=2048)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +41,11 @@ class ShapeCompletion:
                    scan's part labels (``set_shape_parts``) to be read on it; a fit stretched
                    further is of another instance, whose part borders the labels miss, and reads
                    the samples' descriptors instead. A rigid fit always reads them.
+    scan_grasps:   a fitted detection is grasped with its scan's own antipodal candidates
+                   (``TaskDescription.set_shape``; :mod:`vimex_jax.grasp.carried`), posed by the
+                   fit; the particle filter runs where no fit passes or none of them is
+                   admissible. False: the particle filter everywhere, its weights reading the
+                   posed scan's contacts.
     tie_margin:    a proposal whose second-nearest accepting object's best positive lies within
                    this of the nearest one's has both objects' scans fitted, and the better fit
                    takes it (a fit that passes beats one that fails; of two that pass the lower
@@ -52,6 +57,7 @@ class ShapeCompletion:
     part_weight: float = 1.0
     part_radius: float = 0.005
     label_stretch: float = 0.05
+    scan_grasps: bool = True
     tie_margin: float = 0.05
 
     def __post_init__(self):

@@ -37,7 +37,14 @@ from vimex_jax.features import preprocess
 from vimex_jax.fields import ObjectField, complete_field, object_field, scan_parts
 from vimex_jax.geometry import camera, voxels
 from vimex_jax.geometry.register import RegisterConfig, Registration, register, subsample
-from vimex_jax.grasp import GraspParticles, infer_grasps_all_parts, posed_surface
+from vimex_jax.grasp import (
+    GraspParticles,
+    carried_grasps_all_parts,
+    infer_grasps_all_parts,
+    posed_grasps,
+    posed_surface,
+    take_candidates,
+)
 from vimex_jax.proposals import Proposals, fit_plane, propose_masks
 from vimex_jax.recognition.device import Recognition, recognise
 
@@ -322,8 +329,28 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
             # The scan's parts ride with the fit: each finger's contact says which part it is on.
             surface = posed_surface(model.points, model.normals, model.valid, fit.pose, fit.ok, fit.scale,
                                     scan_sample_parts_of(config, arrays, o, fit), model.areas)
-        g = _only_where(slots.valid[slot], lambda: infer_grasps_all_parts(field, scene_pts, scene_ok, keys[slot],
-                                                                          config.grasp, support, surface))
+
+        def particle_filter():
+            return infer_grasps_all_parts(field, scene_pts, scene_ok, keys[slot], config.grasp, support, surface)
+
+        search = particle_filter
+        if surface is not None and config.shape.scan_grasps:
+            k_take = jax.random.fold_in(keys[slot], 7)
+            candidates = take_candidates(take(arrays.task.scan.grasps, o), k_take, config.grasp.num_particles)
+
+            def carried():
+                samples, real = posed_grasps(candidates, fit.pose, fit.scale, fit.ok, config.grasp)
+                return carried_grasps_all_parts(field, scene_pts, scene_ok, samples, real, config.grasp, support,
+                                                surface)
+
+            def scan_first():
+                g = carried()
+                usable = jnp.any(jnp.isfinite(g.log_weight) & part_valid[slot][:, None])
+                return jax.lax.cond(usable, lambda: g, particle_filter)
+
+            # A passing fit is grasped with its scan's candidates, the particle filter elsewhere.
+            search = lambda: jax.lax.cond(fit.ok & jnp.any(candidates.valid), scan_first, particle_filter)  # noqa: E731
+        g = _only_where(slots.valid[slot], search)
         return g._replace(log_weight=jnp.where(part_valid[slot][:, None], g.log_weight, -jnp.inf))
 
     return jax.lax.map(grasps_of, jnp.arange(dn)), part_valid

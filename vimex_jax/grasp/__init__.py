@@ -27,6 +27,7 @@ from vimex_jax.grasp.config import (
     ScanContactConfig,
     VisibleGraspConfig,
 )
+from vimex_jax.grasp.carried import CarriedGrasps, antipodal_candidates, posed_grasps, take_candidates, weigh_carried
 from vimex_jax.grasp.contacts import (
     lever_term,
     posed_surface,
@@ -37,12 +38,14 @@ from vimex_jax.grasp.contacts import (
 )
 from vimex_jax.grasp.gripper import GripperConfig, gripper_mesh, gripper_points
 from vimex_jax.grasp.occluded import OCCLUDED_GRASP, occluded_geometry, occluded_part_score
-from vimex_jax.grasp.particles import OCCLUDED, VISIBLE, GraspParticles, mix
+from vimex_jax.grasp.particles import CARRIED, OCCLUDED, VISIBLE, GraspParticles, mix
 from vimex_jax.grasp.terms import ContactSurface, GraspContext, GraspSample, SceneCollision
 from vimex_jax.grasp.visible import VISIBLE_GRASP, surface_sums, visible_geometry, visible_part_score
 
 __all__ = [
     "Affordance",
+    "CARRIED",
+    "CarriedGrasps",
     "CollisionConfig",
     "ContactSurface",
     "GraspConfig",
@@ -60,16 +63,20 @@ __all__ = [
     "VISIBLE",
     "VISIBLE_GRASP",
     "VisibleGraspConfig",
+    "antipodal_candidates",
+    "carried_grasps_all_parts",
     "gripper_mesh",
     "gripper_points",
     "infer_grasps",
     "infer_grasps_all_parts",
     "lever_term",
+    "posed_grasps",
     "posed_surface",
     "run_affordance",
     "scan_contact_term",
     "scan_part_term",
     "solid_center",
+    "take_candidates",
 ]
 
 
@@ -240,3 +247,39 @@ def _infer_grasps(field, scene, part, key, config):
             samples = draw(aff, field, context, k, n)
             sets[routine] = (samples, _weigh(aff, field, context, samples))
     return mix(sets, part, config.top_k)
+
+
+def carried_grasps_all_parts(
+    field: ObjectField,
+    scene_points: Float[Array, "S 3"],
+    scene_valid: Bool[Array, "S"],
+    samples: GraspSample,
+    real: Bool[Array, "P"],
+    config: GraspConfig = GraspConfig(),
+    support_plane: Float[Array, "4"] | None = None,
+    surface: ContactSurface | None = None,
+) -> GraspParticles:
+    """The scan's own grasp candidates, posed by its registration (:func:`posed_grasps`: P
+    ``samples``, ``real`` marking those that exist), weighed for every part of ``field`` like
+    :func:`infer_grasps_all_parts`'s particles: a :class:`GraspParticles` with a leading part
+    axis N, every particle of routine ``CARRIED``. The weight is the candidate's geometry
+    (:func:`~vimex_jax.grasp.carried.carried_geometry`: ``-inf`` where the gripper collides or
+    cannot open that far) plus, on the posed scan ``surface``, both pads' friction cones, the
+    scan passing through the gripper, gravity's lever and the part under both pads. Without a
+    surface only the geometry ranks them. Arguments and errors otherwise as
+    :func:`infer_grasps_all_parts`."""
+    scene = _checked_scene(field, scene_points, scene_valid, config, support_plane, surface)
+    return _carried_all_parts(field, scene, samples, real, config)
+
+
+@jax.jit
+def _carried_all_parts(field, scene, samples, real, config):
+    n_parts = field.part_prob.shape[0]
+    context = GraspContext(scene, jnp.int32(0), config)
+    geo = weigh_carried(field, context, samples, real)
+    contacts = None
+    if scene.surface is not None:
+        contacts = scan_contacts(scene.surface, samples.pose, samples.width, config)
+        geo = geo + contacts.term + lever_term(scene.surface, contacts, samples.pose, scene.support, config)
+    parts = jnp.arange(n_parts, dtype=jnp.int32)
+    return jax.vmap(lambda a: mix({CARRIED: (samples, geo + _scan_part(context, contacts, a))}, a, config.top_k))(parts)

@@ -16,6 +16,7 @@ from vimex_jax.grasp.terms import GraspSample
 
 VISIBLE = 0
 OCCLUDED = 1
+CARRIED = 2  # the registered scan's own candidates (grasp.carried)
 
 
 class GraspParticles(NamedTuple):
@@ -26,7 +27,8 @@ class GraspParticles(NamedTuple):
     contact:    (P, 3) sampled surface point, metres.
     log_weight: (P,) normalised log-weights; ``-inf`` marks violated constraints; all ``-inf``
                 when no grasp is admissible (never NaN).
-    routine:    (P,) int32, ``VISIBLE`` (0) or ``OCCLUDED`` (1).
+    routine:    (P,) int32, ``VISIBLE`` (0), ``OCCLUDED`` (1) or ``CARRIED`` (2: the
+                registered scan's own grasps, :mod:`vimex_jax.grasp.carried`).
     part:       (P,) int32, the targeted part.
     best:       (K,) indices into P sorted by weight, heaviest first.
     """

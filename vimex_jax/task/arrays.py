@@ -12,6 +12,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from vimex_jax.errors import InputError
 from vimex_jax.fields import PartSet
+from vimex_jax.grasp.carried import CarriedGrasps
 from vimex_jax.memory import Memory
 from vimex_jax.scan import Scan
 
@@ -25,7 +26,8 @@ class TaskCapacity:
     """Padded sizes of :class:`TaskArrays` (static: they fix the engine's shapes).
 
     ``None`` means the largest count in this task (at least 1). A count above a capacity raises
-    InputError.
+    InputError, except for ``grasps``: a scan with more grasp candidates than that keeps its
+    first ``grasps`` (they are in random order, so these are a sample of all of them).
     """
 
     objects: int | None = None
@@ -36,6 +38,7 @@ class TaskCapacity:
     memory: int | None = None
     metadata_dim: int | None = None
     shape: int | None = None
+    grasps: int | None = None
 
 
 class TaskArrays(NamedTuple):
@@ -60,7 +63,8 @@ class TaskArrays(NamedTuple):
     memory: Memory  # descriptors (O, M, D), metadata (O, M, R), valid (O, M)
     # points/normals (O, S, 3), areas/valid/seen (O, S), descriptors (O, S, D) zero where unseen,
     # parts (O, N, S) labelled part probabilities in the parts' order, labelled (O,), metadata
-    # (O, S, R) zero rows where none; an object without a scan has every sample invalid.
+    # (O, S, R) zero rows where none; grasps (O, G, ...) the scan's grasp candidates; an object
+    # without a scan has every sample and candidate invalid.
     scan: Scan
 
 
@@ -91,13 +95,15 @@ def _metadata_dims(objs: list[ObjectDescription]) -> set[int]:
     return rs
 
 
-def _padded_scan(o: ObjectDescription | None, s_n: int, n_n: int, d: int, r_n: int) -> Scan:
-    """One object's scan padded to S = ``s_n`` samples and N = ``n_n`` parts (all invalid: none)."""
+def _padded_scan(o: ObjectDescription | None, s_n: int, n_n: int, d: int, r_n: int, g_n: int) -> Scan:
+    """One object's scan padded to S = ``s_n`` samples, N = ``n_n`` parts and G = ``g_n`` grasp
+    candidates (all invalid: none)."""
     scan = None if o is None else o.scan
     if scan is None:
         return Scan(np.zeros((s_n, 3), np.float32), np.zeros((s_n, 3), np.float32), np.zeros(s_n, np.float32),
                     np.zeros(s_n, bool), np.zeros((s_n, d), np.float32), np.zeros(s_n, bool),
-                    np.zeros((n_n, s_n), np.float32), np.asarray(False), np.zeros((s_n, r_n), np.float32))
+                    np.zeros((n_n, s_n), np.float32), np.asarray(False), np.zeros((s_n, r_n), np.float32),
+                    CarriedGrasps.empty(g_n))
     count = len(scan.valid)
     labels = np.zeros((n_n, s_n), np.float32)
     if scan.parts is not None:
@@ -113,6 +119,7 @@ def _padded_scan(o: ObjectDescription | None, s_n: int, n_n: int, d: int, r_n: i
         seen=_pad(np.zeros(0, bool) if scan.seen is None else scan.seen, s_n, bool),
         parts=labels, labelled=np.asarray(scan.parts is not None),
         metadata=_pad(np.zeros((0, r_n), np.float32) if scan.metadata is None else scan.metadata, s_n),
+        grasps=(CarriedGrasps.empty(0) if scan.grasps is None else scan.grasps).padded(g_n),
     )
 
 
@@ -144,6 +151,8 @@ def task_arrays(task: TaskDescription, capacity: TaskCapacity = TaskCapacity()) 
     m_n = size("memory", [len(m.valid) for m in mems])
     r_n = size("metadata_dim", list(rs))
     s_n = size("shape", [len(o.scan.valid) for o in objs if o.scan is not None])
+    g_n = capacity.grasps or max([len(o.scan.grasps.valid) for o in objs if o.scan is not None
+                                  and o.scan.grasps is not None] + [1])
     d, p = task.dim, task.num_patches
 
     rows = []
@@ -168,7 +177,7 @@ def task_arrays(task: TaskDescription, capacity: TaskCapacity = TaskCapacity()) 
                           valid=_valid(len(parts), n_n)),
             memory=Memory(descriptors=_pad(mem.descriptors, m_n), metadata=_pad(mem.metadata, m_n),
                           valid=_pad(mem.valid, m_n, bool)),
-            scan=_padded_scan(o, s_n, n_n, d, r_n),
+            scan=_padded_scan(o, s_n, n_n, d, r_n, g_n),
         ))
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *rows)
     return stacked._replace(c_mean=np.float32(task.c_mean))

@@ -16,6 +16,7 @@ import numpy as np
 from vimex_jax.errors import InputError, MismatchError
 from vimex_jax.geometry.register import ShapeModel
 from vimex_jax.memory import Memory
+from vimex_jax.grasp.carried import DEFAULT_CANDIDATES, antipodal_candidates
 from vimex_jax.scan import Scan
 from vimex_jax.scribbles import Part
 from vimex_jax.task import persist
@@ -226,7 +227,8 @@ class TaskDescription:
             )
         obj.memory = Memory(d, m, v)
 
-    def set_shape(self, name: str, shape: ShapeModel | None, descriptors=None, metadata=None) -> None:
+    def set_shape(self, name: str, shape: ShapeModel | None, descriptors=None, metadata=None,
+                  grasp_candidates: int = DEFAULT_CANDIDATES) -> None:
         """The object's scanned surface (``memory.shape_model``): points (S, 3) and outward unit
         normals (S, 3) in the scan's frame, metres, the area each point stands for (S,) m², and
         valid (S,), kept as the object's :attr:`~vimex_jax.task.ObjectDescription.scan` (a
@@ -243,7 +245,11 @@ class TaskDescription:
         ``metadata`` (optional, (S, R)) are the samples' own metadata rows measured on the scan
         (``memory.shape_metadata``, laid out as the memory's records; a zero row: none). They
         travel with the scan into :attr:`TaskArrays.scan <vimex_jax.task.TaskArrays>` for tools
-        that read the scanned instance's own antipodal distances."""
+        that read the scanned instance's own antipodal distances.
+
+        ``grasp_candidates`` antipodal grasps are sampled on the scan and kept with it
+        (``grasp.antipodal_candidates``; :meth:`set_shape_parts` samples them again, a share per
+        part): the engine grasps a fitted detection with them."""
         obj = self._object(name)
         if shape is None:
             obj.scan = None
@@ -270,7 +276,8 @@ class TaskDescription:
             desc, seen = self._shape_descriptors(name, descriptors, len(pts))
         meta = None if metadata is None else self._shape_metadata(name, metadata, len(pts))
         # Unlabelled: the previous scan's labels were of its own samples.
-        obj.scan = Scan.of(ShapeModel(pts, nrm, areas, ok), desc, seen, meta)
+        grasps = antipodal_candidates(pts, nrm, ok, grasp_candidates)
+        obj.scan = Scan.of(ShapeModel(pts, nrm, areas, ok), desc, seen, meta)._replace(grasps=grasps)
 
     def set_shape_parts(self, name: str, part_prob: dict[str, Any] | None) -> None:
         """Part labels of the object's scan samples (after :meth:`set_shape`): ``{part name:
@@ -285,7 +292,10 @@ class TaskDescription:
         obj = self._object(name)
         if part_prob is None:
             if obj.scan is not None:
-                obj.scan = obj.scan._replace(parts=None, labelled=False)
+                scan = obj.scan
+                count = DEFAULT_CANDIDATES if scan.grasps is None else len(scan.grasps.valid) or DEFAULT_CANDIDATES
+                obj.scan = scan._replace(parts=None, labelled=False,
+                                         grasps=antipodal_candidates(scan.points, scan.normals, scan.valid, count))
             return
         if obj.scan is None:
             raise InputError(f"object {name!r} has no scan: call set_shape before set_shape_parts")
@@ -314,7 +324,11 @@ class TaskDescription:
         if np.any(total > 1 + 1e-4):
             i = int(np.argmax(total))
             raise InputError(f"object {name!r} scan part labels sum to {total[i]:.4f} > 1 over the parts at sample {i}")
-        obj.scan = obj.scan._replace(parts=rows, labelled=True)
+        scan = obj.scan
+        count = DEFAULT_CANDIDATES if scan.grasps is None else len(scan.grasps.valid) or DEFAULT_CANDIDATES
+        grasps = antipodal_candidates(scan.points, scan.normals, scan.valid, count,
+                                      part_prob=np.stack([rows[p] for p in obj.parts]) if rows else None)
+        obj.scan = scan._replace(parts=rows, labelled=True, grasps=grasps)
 
     @staticmethod
     def _shape_metadata(name: str, metadata, count: int) -> np.ndarray:

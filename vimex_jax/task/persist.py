@@ -4,7 +4,8 @@ The array names on disk are the flat keys of :func:`array_tree` (``objects.0.glb
 ``objects.0.shape.points``, ``objects.0.shape_descriptors``, ...); a scan's arrays keep the
 names they have had since scans were first saved, so every task saved at this format version
 loads, including those saved before a scan's descriptors, metadata or part labels were kept
-(their manifest entries are absent and the scan loads without them).
+(their manifest entries are absent and the scan loads without them) and before its grasp
+candidates were (they are sampled on load, as ``set_shape`` samples them).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 from vimex_jax import storage
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.geometry.register import ShapeModel
+from vimex_jax.grasp.carried import CarriedGrasps, antipodal_candidates
 from vimex_jax.memory import Memory
 from vimex_jax.scan import Scan
 from vimex_jax.scribbles import Part
@@ -56,6 +58,9 @@ def array_tree(task: TaskDescription) -> dict[str, np.ndarray]:
                 flat[f"{pre}.shape_metadata"] = scan.metadata
             if scan.parts:
                 flat[f"{pre}.shape_part_prob"] = np.stack(list(scan.parts.values()))
+            if scan.grasps is not None:
+                for field in CarriedGrasps._fields:
+                    flat[f"{pre}.shape_grasps.{field}"] = np.asarray(getattr(scan.grasps, field))
     return {k: np.ascontiguousarray(v) for k, v in flat.items()}
 
 
@@ -63,7 +68,8 @@ def _scan_entry(scan: Scan | None) -> dict | None:
     if scan is None:
         return None
     return {"points": int(len(scan.valid)), "descriptors": scan.descriptors is not None,
-            "metadata": scan.metadata is not None, "part_labels": None if scan.parts is None else list(scan.parts)}
+            "metadata": scan.metadata is not None, "part_labels": None if scan.parts is None else list(scan.parts),
+            "grasps": None if scan.grasps is None else int(len(scan.grasps.valid))}
 
 
 def manifest_of(task: TaskDescription, arrays: dict[str, np.ndarray]) -> dict:
@@ -133,6 +139,15 @@ def _load_scan(mpath: Path, name: str, entry: dict, flat: dict[str, np.ndarray],
             raise FileFormatError(f"{mpath}: object {name!r} names {len(labels)} scan part "
                                   f"label row(s) but holds {len(rows)}")
         scan = scan._replace(parts={str(p): rows[j] for j, p in enumerate(labels)}, labelled=True)
+    if entry.get("grasps"):
+        grasps = CarriedGrasps(*(flat[f"{pre}.shape_grasps.{f}"] for f in CarriedGrasps._fields))
+        if len(grasps.valid) != entry["grasps"]:
+            raise FileFormatError(f"{mpath}: object {name!r} names {entry['grasps']} grasp candidate(s) "
+                                  f"but holds {len(grasps.valid)}")
+        scan = scan._replace(grasps=grasps._replace(valid=grasps.valid.astype(bool)))
+    else:  # a task saved before scans kept their grasps: sample them as set_shape(_parts) would
+        parts = None if not scan.parts else np.stack(list(scan.parts.values()))
+        scan = scan._replace(grasps=antipodal_candidates(scan.points, scan.normals, scan.valid, part_prob=parts))
     return scan
 
 

@@ -1,0 +1,231 @@
+"""Grasps carried by a registered scan: antipodal pairs sampled on the scan, posed by the fit.
+
+When the task holds an object's scan, its grasps can be planned on the scan itself instead of
+on one view: at describe time :func:`antipodal_candidates` samples pairs of surface points
+whose normals oppose within the pads' friction cone (a ray from each sample along its inward
+normal, to where it leaves the solid), each with an approach direction about the closing axis
+and a depth along the pads. They are kept with the scan (:attr:`vimex_jax.scan.Scan.grasps`),
+gripper-agnostic: contacts, approach, and the share of the pad where the contacts sit.
+
+At run time :func:`posed_grasps` moves them with the detection's registration (the stretch
+included, :func:`~vimex_jax.geometry.register.place`) and builds each one's gripper pose and
+opening for the engine's gripper; :func:`carried_geometry` drops those the gripper cannot
+take (a gripper point in the completed field's occupied voxels, near a scene point or below
+the support plane, an opening past the gripper's), and the scan's terms rank the rest: both
+pads' friction cones on the posed scan, the scan passing through the gripper, gravity's lever
+about the closing axis and the part under both pads (:mod:`vimex_jax.grasp.contacts`). This is
+the memory of section 4 holding grasps instead of distances: a fitted instance is grasped as
+well as it is fitted.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from vimex_jax.errors import InputError
+from vimex_jax.fields import ObjectField
+from vimex_jax.geometry import voxels
+from vimex_jax.grasp.affordance import flat_voxel_index
+from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
+from vimex_jax.grasp.terms import GraspContext, GraspSample, below_support
+
+NEG_INF = -jnp.inf
+#: Grasp candidates kept with a scan (``TaskDescription.set_shape``).
+DEFAULT_CANDIDATES = 2048
+# A grasp keeps at least this share of GraspConfig.clearance (as the visible routine does).
+_MIN_CLEARANCE_SHARE = 0.25
+# The contacts' midpoint sits between these shares of the pad's length behind the fingertips.
+_DEPTH_RANGE = (0.15, 0.85)
+
+
+class CarriedGrasps(NamedTuple):
+    """G antipodal grasp candidates on a scan, in the scan's frame (metres).
+
+    contacts: (G, 2, 3) the two contact points; the closing axis runs from the first to the
+              second.
+    approach: (G, 3) unit approach direction (palm → object), perpendicular to the closing axis.
+    depth:    (G,) where the contacts' midpoint sits along the pads: 0 at the fingertips, 1 at
+              the palm (between the shares ``_DEPTH_RANGE``).
+    valid:    (G,) False for padding.
+    """
+
+    contacts: Float[Array, "G 2 3"]
+    approach: Float[Array, "G 3"]
+    depth: Float[Array, "G"]
+    valid: Bool[Array, "G"]
+
+    @classmethod
+    def empty(cls, count: int) -> "CarriedGrasps":
+        """``count`` padding rows (no candidate)."""
+        return cls(np.zeros((count, 2, 3), np.float32), np.zeros((count, 3), np.float32),
+                   np.zeros(count, np.float32), np.zeros(count, bool))
+
+    def padded(self, count: int) -> "CarriedGrasps":
+        """These candidates padded (or, past ``count``, cut) to ``count`` rows (host arrays)."""
+        out = CarriedGrasps.empty(count)
+        n = min(count, len(self.valid))
+        for a, b in zip(out, self):
+            a[:n] = np.asarray(b)[:n]
+        return out
+
+
+def antipodal_pairs(
+    points: np.ndarray, normals: np.ndarray, valid: np.ndarray, friction: float, max_width: float,
+    radius: float | None = None, chunk: int = 256,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every valid sample's antipodal partner: the ray from sample i along its inward normal
+    ``-n_i`` leaves the solid at the nearest sample j within ``radius`` of the ray whose outward
+    normal faces along it; the pair is kept when both contacts lie inside the friction cone of
+    the closing axis ``p_j - p_i`` (``atan(friction)``) and ``|p_j - p_i| <= max_width``.
+
+    ``radius`` defaults to the samples' spacing, ``sqrt(area / count)`` of their bounding box's
+    surface (an over-estimate on a curved object, which only widens the ray). Returns the pairs'
+    sample indices ``i``, ``j`` (K,) each, into the full arrays."""
+    idx = np.flatnonzero(valid)
+    p = np.asarray(points, np.float64)[idx]
+    n = np.asarray(normals, np.float64)[idx]
+    if len(p) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if radius is None:
+        ext = np.ptp(p, axis=0)
+        area = 2.0 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[0] * ext[2])
+        radius = float(np.sqrt(area / len(p)))
+    cos_cone = np.cos(np.arctan(friction))
+    first, second = [], []
+    for s in range(0, len(p), chunk):
+        d = -n[s:s + chunk]  # (c, 3) inward rays
+        v = p[None, :, :] - p[s:s + chunk, None, :]  # (c, S, 3)
+        t = np.einsum("csk,ck->cs", v, d)
+        perp2 = np.einsum("csk,csk->cs", v, v) - t * t
+        exits = np.einsum("sk,ck->cs", n, d) > 0.0
+        hit = exits & (perp2 <= radius * radius) & (t > 0.5 * radius) & (t <= max_width)
+        t = np.where(hit, t, np.inf)
+        j = np.argmin(t, axis=1)
+        found = np.isfinite(t[np.arange(len(j)), j])
+        i = np.arange(s, s + len(j))[found]
+        j = j[found]
+        axis = p[j] - p[i]
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        # The first finger presses along +axis onto inward normal -n_i, the second along -axis
+        # onto -n_j.
+        inside = (np.sum(axis * -n[i], 1) >= cos_cone) & (np.sum(axis * n[j], 1) >= cos_cone)
+        first.append(i[inside])
+        second.append(j[inside])
+    i, j = np.concatenate(first), np.concatenate(second)
+    return idx[i], idx[j]
+
+
+def antipodal_candidates(
+    points, normals, valid, count: int = DEFAULT_CANDIDATES, friction: float = 0.4, max_width: float = 0.12,
+    part_prob: np.ndarray | None = None, seed: int = 0,
+) -> CarriedGrasps:
+    """``count`` grasp candidates on a scan (:class:`CarriedGrasps`; none when it has no
+    antipodal pair): the antipodal pairs of :func:`antipodal_pairs`, each with
+    an approach direction uniform about its closing axis and a depth uniform along the pads.
+
+    ``part_prob`` (N, S), optional: the samples' part labels. Each part whose samples hold both
+    contacts of some pair (probability ≥ 0.5 at both) then gets an equal share of the
+    candidates drawn among those pairs, and the last share is drawn among all pairs, so a small
+    part (a mug's handle) has as many candidates as the body. Deterministic for a ``seed``.
+    Raises InputError for non-finite samples or a count below 1."""
+    points, normals = np.asarray(points, np.float32), np.asarray(normals, np.float32)
+    valid = np.asarray(valid, bool)
+    if count < 1 or int(count) != count:
+        raise InputError(f"grasp candidate count must be a positive integer, got {count}")
+    if not (np.all(np.isfinite(points[valid])) and np.all(np.isfinite(normals[valid]))):
+        raise InputError("scan points and normals must be finite to sample grasp candidates on them")
+    i, j = antipodal_pairs(points, normals, valid, friction, max_width)
+    if len(i) == 0:
+        return CarriedGrasps.empty(0)
+    rng = np.random.default_rng(seed)
+    pools = []
+    if part_prob is not None:
+        probs = np.asarray(part_prob, np.float32)
+        pools = [np.flatnonzero((row[i] >= 0.5) & (row[j] >= 0.5)) for row in probs]
+        pools = [pool for pool in pools if len(pool)]
+    pools.append(np.arange(len(i)))
+    shares = np.full(len(pools), count // len(pools))
+    shares[-1] += count - shares.sum()
+    chosen = np.concatenate([rng.choice(pool, share, replace=share > len(pool)) for pool, share in zip(pools, shares)])
+    chosen = rng.permutation(chosen)  # any leading rows are a sample of all of them (TaskCapacity.grasps)
+    a, b = points[i[chosen]], points[j[chosen]]
+    axis = (b - a) / np.linalg.norm(b - a, axis=1, keepdims=True)
+    ref = np.where(np.abs(axis[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    u = ref - np.sum(ref * axis, 1, keepdims=True) * axis
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    w = np.cross(axis, u)
+    angle = rng.uniform(0.0, 2.0 * np.pi, len(chosen))[:, None]
+    approach = np.cos(angle) * u + np.sin(angle) * w
+    depth = rng.uniform(*_DEPTH_RANGE, len(chosen))
+    return CarriedGrasps(np.stack([a, b], 1).astype(np.float32), approach.astype(np.float32),
+                         depth.astype(np.float32), np.ones(len(chosen), bool))
+
+
+def take_candidates(grasps: CarriedGrasps, key, count: int) -> CarriedGrasps:
+    """``count`` of the G candidates (static), drawn without replacement, real ones first; when
+    G < ``count`` all of them, padded with invalid rows."""
+    g = grasps.valid.shape[0]
+    if g < count:
+        pad = count - g
+        return jax.tree.map(lambda a: jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)]), grasps)
+    order = jnp.argsort(jnp.where(grasps.valid, jax.random.uniform(key, (g,)), 2.0))[:count]
+    return jax.tree.map(lambda a: a[order], grasps)
+
+
+def posed_grasps(
+    grasps: CarriedGrasps, pose: Float[Array, "4 4"], scale: Float[Array, "3"] | None, ok: Bool[Array, ""],
+    config,
+) -> tuple[GraspSample, Bool[Array, "G"]]:
+    """The candidates moved by a registration (scan → camera: stretched by ``scale`` along the
+    scan's axes, then ``pose``), as gripper poses for ``config.gripper`` (a
+    :class:`~vimex_jax.grasp.GraspConfig`): x along the posed contacts, z the posed approach
+    made perpendicular to it, the contacts' midpoint at the candidate's depth along the pads;
+    opening the posed contact width plus ``config.clearance``, up to the gripper's. Returns the
+    samples (``contact`` the first contact) and which are real (``ok`` False: none)."""
+    rot, trans = pose[:3, :3], pose[:3, 3]
+    s = jnp.ones(3) if scale is None else scale
+    c = jnp.einsum("ij,gkj->gki", rot, grasps.contacts * s) + trans
+    axis = c[:, 1] - c[:, 0]
+    span = jnp.linalg.norm(axis, axis=1)
+    axis = axis / jnp.maximum(span, 1e-9)[:, None]
+    z = jnp.einsum("ij,gj->gi", rot, grasps.approach * s)
+    z = z - jnp.sum(z * axis, 1, keepdims=True) * axis
+    z = z / jnp.maximum(jnp.linalg.norm(z, axis=1, keepdims=True), 1e-9)
+    grip = config.gripper
+    along = grip.tip_extent - grasps.depth * grip.finger_length  # the midpoint's gripper-frame z
+    origin = 0.5 * (c[:, 0] + c[:, 1]) - along[:, None] * z
+    rot_g = jnp.stack([axis, jnp.cross(z, axis), z], axis=2)
+    pose_g = jnp.concatenate([jnp.concatenate([rot_g, origin[:, :, None]], 2),
+                              jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0]), (axis.shape[0], 1, 4))], 1)
+    width = jnp.minimum(span + config.clearance, grip.max_opening)
+    real = grasps.valid & ok & (span + _MIN_CLEARANCE_SHARE * config.clearance <= grip.max_opening)
+    return GraspSample(pose_g, width, c[:, 0]), real
+
+
+def carried_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
+    """0 for a posed candidate the gripper can take, ``-inf`` otherwise: no gripper point in an
+    occupied voxel of the (completed) field, none within ``collision.radius`` of a valid scene
+    point, every one ``collision.support_clearance`` above the support plane. The scan's own
+    terms (:func:`~vimex_jax.grasp.contacts.scan_contacts`) rank the candidates that pass."""
+    cfg = context.config
+    grip = cfg.gripper
+    points = transform_by_axis(particle.pose, gripper_points_by_axis(grip, particle.width))
+    flat, inside = flat_voxel_index(field, points)
+    states = jnp.take(field.state.reshape(-1), flat, mode="clip")
+    empty = jnp.all(~inside | (states == voxels.NULL))
+    hits_scene = collides_with_points(grip, particle.pose, particle.width, context.scene.points, context.scene.valid,
+                                      cfg.collision.radius)
+    ok = empty & ~hits_scene & ~below_support(context.scene, points, cfg.collision.support_clearance)
+    return jnp.where(ok, 0.0, NEG_INF)
+
+
+def weigh_carried(field: ObjectField, context: GraspContext, samples: GraspSample, real: Bool[Array, "G"]):
+    """:func:`carried_geometry` of every posed candidate, ``-inf`` where not ``real`` or the
+    field is not valid."""
+    logw = jax.vmap(carried_geometry, in_axes=(None, None, 0))(field, context, samples)
+    return jnp.where(real & field.valid, logw, NEG_INF)
