@@ -27,7 +27,13 @@ from vimex_jax.grasp.config import (
     ScanContactConfig,
     VisibleGraspConfig,
 )
-from vimex_jax.grasp.carried import CarriedGrasps, antipodal_candidates, posed_grasps, take_candidates, weigh_carried
+from vimex_jax.grasp.carried import (
+    CarriedGrasps,
+    antipodal_candidates,
+    posed_grasps,
+    take_candidates,
+    weigh_carried,
+)
 from vimex_jax.grasp.contacts import (
     lever_term,
     posed_surface,

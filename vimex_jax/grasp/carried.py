@@ -39,6 +39,8 @@ NEG_INF = -jnp.inf
 DEFAULT_CANDIDATES = 2048
 # A grasp keeps at least this share of GraspConfig.clearance (as the visible routine does).
 _MIN_CLEARANCE_SHARE = 0.25
+# The approach is checked at these shares of a finger's length back from the grasp.
+_APPROACH_SHARES = (0.0, 0.5, 1.0)
 # The contacts' midpoint sits between these shares of the pad's length behind the fingertips.
 _DEPTH_RANGE = (0.15, 0.85)
 
@@ -208,18 +210,24 @@ def posed_grasps(
 
 
 def carried_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
-    """0 for a posed candidate the gripper can take, ``-inf`` otherwise: no gripper point in an
-    occupied voxel of the (completed) field, none within ``collision.radius`` of a valid scene
-    point, every one ``collision.support_clearance`` above the support plane. The scan's own
+    """0 for a posed candidate the gripper can take, ``-inf`` otherwise: at the grasp and coming
+    in along its approach from a finger's length back, no gripper point in an occupied voxel of
+    the (completed) field, none within ``collision.radius`` of a valid scene point, every one
+    ``collision.support_clearance`` above the support plane. The scan's own
     terms (:func:`~vimex_jax.grasp.contacts.scan_contacts`) rank the candidates that pass."""
     cfg = context.config
     grip = cfg.gripper
-    points = transform_by_axis(particle.pose, gripper_points_by_axis(grip, particle.width))
+    local = gripper_points_by_axis(grip, particle.width)
+    # The open gripper at the grasp and coming in along its approach, from a finger's length
+    # back (half way and the start): the pads slide onto the object from outside.
+    back = jnp.stack([jnp.zeros_like(local[0]), jnp.zeros_like(local[0]), jnp.full_like(local[0], -1.0)])
+    points = jnp.concatenate([local + f * grip.finger_length * back for f in _APPROACH_SHARES], axis=1)
+    points = transform_by_axis(particle.pose, points)
     flat, inside = flat_voxel_index(field, points)
     states = jnp.take(field.state.reshape(-1), flat, mode="clip")
     empty = jnp.all(~inside | (states == voxels.NULL))
     hits_scene = collides_with_points(grip, particle.pose, particle.width, context.scene.points, context.scene.valid,
-                                      cfg.collision.radius)
+                                      cfg.collision.radius, sweep=grip.finger_length)
     ok = empty & ~hits_scene & ~below_support(context.scene, points, cfg.collision.support_clearance)
     return jnp.where(ok, 0.0, NEG_INF)
 
@@ -229,3 +237,4 @@ def weigh_carried(field: ObjectField, context: GraspContext, samples: GraspSampl
     field is not valid."""
     logw = jax.vmap(carried_geometry, in_axes=(None, None, 0))(field, context, samples)
     return jnp.where(real & field.valid, logw, NEG_INF)
+

@@ -45,7 +45,7 @@ from jaxtyping import Array, Bool, Float, Int
 from vimex_jax.geometry.register import ShapeModel, place
 from vimex_jax.grasp.config import GraspConfig
 from vimex_jax.grasp.gripper import GripperConfig, gripper_boxes
-from vimex_jax.grasp.terms import ContactSurface, log_spread
+from vimex_jax.grasp.terms import PROB_FLOOR, ContactSurface, log_spread
 
 
 _BLOCK = 64  # grasps per step of scan_contacts
@@ -93,7 +93,7 @@ def pad_contacts(
     ``width``): ``found`` (2,) whether the pad's sweep meets a sample, and ``cos`` (2,) the cosine
     between the finger's closing direction and the inward normal at its contact (-1 where none).
     Finger 0 is the -x finger (closing along +x), finger 1 the +x finger."""
-    found, cos, _, _, _ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth)
+    found, cos, *_ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth)
     return found[0], cos[0]
 
 
@@ -101,8 +101,12 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
     """:func:`pad_contacts` of B grasps, each pad widened by ``margin`` on each side: found,
     cos (B, 2), the index of each finger's contact sample (B, 2; 0 where none), ``pierced``
     (B,): whether a valid sample lies inside a finger or the palm
-    (:func:`~vimex_jax.grasp.gripper.gripper_boxes`), and ``pivot`` (B, 3): the mean of both
-    contact patches' centroids, camera frame (the grasp's origin where neither finger touches)."""
+    (:func:`~vimex_jax.grasp.gripper.gripper_boxes`), ``pivot`` (B, 3): the mean of both
+    contact patches' centroids, camera frame (the grasp's origin where neither finger touches),
+    ``span`` (B, 2, 2): each patch's extent along the gripper's y and z, ``gap`` (B,): the
+    distance between the patches' centroids along the closing axis, and ``least`` (B, 2, N):
+    each part's least probability over each patch (N = 0 without part probabilities; 0 where
+    the pad meets nothing)."""
     m = surface.points.shape[0]
     # Every grasp's gripper-frame sample coordinates Rᵀ(p − t) and normal component along its
     # closing axis, coordinate by coordinate: XLA:CPU fuses these into the sweeps' passes over
@@ -128,18 +132,31 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
         index = jnp.min(jnp.where(facing == best[:, None], column, m), axis=1)
         count = jnp.maximum(jnp.sum(patch, axis=1), 1)[:, None]
         centroid = jnp.stack([jnp.sum(jnp.where(patch, c, 0.0), axis=1) for c in (lx, ly, lz)], 1) / count
-        return hit, jnp.where(hit, best, -1.0), jnp.where(hit, index, 0), centroid  # centroid: gripper frame
+        # The patch's extent along y and z (0 where the pad meets nothing).
+        span = jnp.stack([jnp.max(jnp.where(patch, c, -jnp.inf), axis=1) - jnp.min(jnp.where(patch, c, jnp.inf), axis=1)
+                          for c in (ly, lz)], 1)
+        span = jnp.where(hit[:, None], span, 0.0)
+        # Each part's least probability over the patch: whether the whole pad presses on it.
+        least = jnp.zeros((hit.shape[0], 0))
+        if surface.part_prob is not None:
+            least = jnp.stack([jnp.where(hit, jnp.min(jnp.where(patch, row[None], 1.0), axis=1), 0.0)
+                               for row in surface.part_prob], 1)
+        return hit, jnp.where(hit, best, -1.0), jnp.where(hit, index, 0), centroid, span, least  # gripper frame
 
-    found, cos, index, centroids = [], [], [], []
+    found, cos, index, centroids, spans, leasts = [], [], [], [], [], []
     for sign in (-1.0, 1.0):
         # Travel of the finger at x = sign·width/2 to each sample, towards the other finger.
         travel = 0.5 * widths[:, None] - sign * lx
-        hit, c, i, centroid = pad_sweep(sign, travel)
+        hit, c, i, centroid, span, least = pad_sweep(sign, travel)
         found.append(hit)
         cos.append(c)
         index.append(i)
         centroids.append(centroid)
+        spans.append(span)
+        leasts.append(least)
     pivot_local = 0.5 * (centroids[0] + centroids[1])
+    # The gap between the patches along the closing axis.
+    gap = jnp.maximum(centroids[1][:, 0] - centroids[0][:, 0], 0.0)
     pivot = jnp.einsum("bij,bj->bi", poses[:, :3, :3], pivot_local) + poses[:, :3, 3]
     boxes = jax.vmap(lambda w: gripper_boxes(gripper, w))(widths)  # lo, hi: (B, 3 boxes, 3 axes)
     pierced = jnp.zeros(lx.shape, bool)
@@ -148,7 +165,8 @@ def _block_contacts(surface, poses, widths, gripper, depth, margin=0.0):
         for axis, coord in enumerate((lx, ly, lz)):
             inside = inside & (coord > boxes.lo[:, b, axis, None]) & (coord < boxes.hi[:, b, axis, None])
         pierced = pierced | inside
-    return jnp.stack(found, 1), jnp.stack(cos, 1), jnp.stack(index, 1), jnp.any(pierced, axis=1), pivot
+    return (jnp.stack(found, 1), jnp.stack(cos, 1), jnp.stack(index, 1), jnp.any(pierced, axis=1), pivot,
+            jnp.stack(spans, 1), gap, jnp.stack(leasts, 1))
 
 
 class ScanContacts(NamedTuple):
@@ -160,8 +178,12 @@ class ScanContacts(NamedTuple):
     found:   (P, 2) whether the finger meets the surface at all.
     pierced: (P,) whether the scan passes through the gripper: a valid sample inside a finger
              or the palm.
-    pivot:   (P, 3) the midpoint of both contact patches' centroids, camera frame: a point of
-             the line the object would turn about in the grasp (:func:`lever_term`).
+    pivot:   (P, 3) the midpoint of both contact patches' centroids, camera frame: the point
+             gravity's torque is taken about (:func:`lever_term`).
+    span:    (P, 2, 2) each finger's contact patch extent along the gripper's y and z, metres.
+    gap:     (P,) the distance between the two patches' centroids along the closing axis.
+    least:   (P, 2, N) each part's least probability over each finger's contact patch (N = 0
+             when the surface has no part probabilities; 0 where the finger meets nothing).
     """
 
     term: Float[Array, "P"]
@@ -169,6 +191,9 @@ class ScanContacts(NamedTuple):
     found: Bool[Array, "P 2"]
     pierced: Bool[Array, "P"]
     pivot: Float[Array, "P 3"]
+    span: Float[Array, "P 2 2"]
+    gap: Float[Array, "P"]
+    least: Float[Array, "P 2 N"]
 
 
 def scan_contacts(
@@ -186,20 +211,24 @@ def scan_contacts(
         poses_b = jnp.concatenate([poses, jnp.broadcast_to(jnp.eye(4, dtype=poses.dtype), (pad, 4, 4))])
         widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
         # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
-        found, cos, index, pierced, pivot = jax.lax.map(
+        found, cos, index, pierced, pivot, span, gap, least = jax.lax.map(
             lambda a: _block_contacts(surface, a[0], a[1], config.gripper, scan.contact_depth, scan.pad_margin),
             (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
         )  # a finger that meets nothing has cos = -1, the worst angle
         found, cos, index = (a.reshape(-1, 2)[:n] for a in (found, cos, index))
         pierced, pivot = pierced.reshape(-1)[:n], pivot.reshape(-1, 3)[:n]
+        span, gap = span.reshape(-1, 2, 2)[:n], gap.reshape(-1)[:n]
+        least = least.reshape(-1, 2, least.shape[-1])[:n]
         limit = jnp.cos(jnp.maximum(jnp.arctan(scan.friction) - scan.cone_margin, 0.0))
         term = -scan.contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
         term = term - jnp.where(pierced, scan.collision_weight, 0.0)
-        return ScanContacts(term, index, found, pierced, pivot)
+        return ScanContacts(term, index, found, pierced, pivot, span, gap, least)
 
     def none():
+        parts = 0 if surface.part_prob is None else surface.part_prob.shape[0]
         return ScanContacts(jnp.zeros((n,), poses.dtype), jnp.zeros((n, 2), jnp.int32), jnp.zeros((n, 2), bool),
-                            jnp.zeros((n,), bool), poses[:, :3, 3])
+                            jnp.zeros((n,), bool), poses[:, :3, 3], jnp.zeros((n, 2, 2), poses.dtype),
+                            jnp.zeros((n,), poses.dtype), jnp.zeros((n, 2, parts), poses.dtype))
 
     # A refused registration (no valid sample) skips the work (under vmap both sides run).
     return jax.lax.cond(jnp.any(surface.valid), sweep, none)
@@ -224,21 +253,40 @@ def lever_term(
     support: Float[Array, "4"] | None,
     config: GraspConfig,
 ) -> Float[Array, "P"]:
-    """Log-weight term per grasp, ``-w d / finger_width`` with w = ``config.scan.lever_weight``
-    and ``d`` gravity's lever arm about the grasp's closing axis: the distance, across both the
-    axis and the vertical, from the line through the contact patches' midpoint
-    (``ScanContacts.pivot``) along the closing axis to the object's centre of mass
-    (``surface.center``). The weight's torque about that line is
-    ``m g d``, which only the pads' torsional friction resists; a pad's width is the lever such
-    friction reaches. "Up" is ``support``'s normal. 0 for a grasp without both contacts (the cone
-    term charges it), and for every grasp without a centre, a support plane or a valid sample."""
+    """Log-weight term per grasp, ``-w D`` with w = ``config.scan.lever_weight`` and ``D`` how
+    far gravity's torque on the held object exceeds what the two pads resist, per unit of the
+    weight over the grip force. With ``t = up × (c − pivot)`` (the torque of a unit weight at the
+    centre of mass ``c`` about the patches' midpoint, "up" ``support``'s normal) in the gripper
+    frame, x the closing axis::
+
+        D = |t_x| / (4/3 μ a) + |t_y| / (e_z + μ g) + |t_z| / (e_y + μ g)
+
+    - about the closing axis only the patches' torsional friction resists, ``2 · 2/3 μ N a`` for
+      two discs of radius ``a`` (here ``a = ½ √(e_y e_z)`` of the patches' mean extents, and at
+      least ``pad_margin``);
+    - about y and z the pads resist by shifting their pressure along their patches (``N e``,
+      ``e`` the patches' mean extent along z or y) and by opposite friction across their gap
+      ``g`` (``μ N g``).
+
+    A pinch far out along a pan's handle twists out about the closing axis; one on a thin rim,
+    its patches short, tips about the pad's other axes. 0 for a grasp without both contacts (the
+    cone term charges it), and for every grasp without a centre, a support plane or a valid
+    sample."""
     n = poses.shape[0]
     if surface.center is None or support is None:
         return jnp.zeros((n,), poses.dtype)
+    scan = config.scan
     up = support[:3] / jnp.maximum(jnp.linalg.norm(support[:3]), 1e-12)  # a zero normal: no plane
-    lever = jnp.abs(jnp.sum(poses[:, :3, 0] * jnp.cross(surface.center - contacts.pivot, up), axis=1))
-    term = -config.scan.lever_weight * lever / config.gripper.finger_width
-    return jnp.where(jnp.all(contacts.found, axis=1), term, 0.0)
+    torque = jnp.cross(up, surface.center - contacts.pivot)
+    t = jnp.einsum("pji,pj->pi", poses[:, :3, :3], torque)  # in the gripper frame
+    e = jnp.mean(contacts.span, axis=1)  # (P, 2): mean extent along y, z
+    mu = scan.friction
+    a = jnp.maximum(0.5 * jnp.sqrt(e[:, 0] * e[:, 1]), scan.pad_margin)
+    resist_g = mu * contacts.gap
+    demand = (jnp.abs(t[:, 0]) / (4.0 / 3.0 * mu * a)
+              + jnp.abs(t[:, 1]) / (e[:, 1] + resist_g + scan.pad_margin)
+              + jnp.abs(t[:, 2]) / (e[:, 0] + resist_g + scan.pad_margin))
+    return jnp.where(jnp.all(contacts.found, axis=1), -scan.lever_weight * demand, 0.0)
 
 
 def scan_part_term(
@@ -246,7 +294,8 @@ def scan_part_term(
 ) -> Float[Array, "P"]:
     """Log-weight term per grasp: whether both fingers touch ``part`` on the scan,
     ``w/2 Σ_fingers clip((log p_f − log p_hi) / (log p_hi − log p_lo), −1, 0)`` with ``p_f`` the
-    part's probability at finger f's contact sample, ``p_hi`` / ``p_lo`` the largest / smallest
+    part's least probability over finger f's contact patch (``ScanContacts.least``: the whole
+    pad on the part), ``p_hi`` / ``p_lo`` the largest / smallest
     over the valid samples and w = ``config.scan.part_weight``; a finger that meets nothing
     counts as the worst sample. 0 for every grasp when the surface has no valid sample, no part
     probabilities, or no spread in them (no evidence), as the field's part mass term
@@ -260,6 +309,7 @@ def scan_part_term(
         return jnp.zeros((n,), contacts.term.dtype)
     # No valid sample (a refused fit) gives a negative spread: no evidence, as a flat scan.
     log_p, hi, spread = log_spread(surface.part_prob[part], surface.valid)
-    scaled = jnp.where(contacts.found, (log_p[contacts.index] - hi) / jnp.maximum(spread, 1e-6), -1.0)
+    least = jnp.log(jnp.maximum(jnp.take(contacts.least, part, axis=2), PROB_FLOOR))
+    scaled = jnp.where(contacts.found, (least - hi) / jnp.maximum(spread, 1e-6), -1.0)
     term = 0.5 * config.scan.part_weight * jnp.sum(jnp.clip(scaled, -1.0, 0.0), axis=1)
     return jnp.where(spread > 1e-6, term, 0.0)

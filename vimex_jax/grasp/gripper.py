@@ -211,8 +211,11 @@ def collides_with_points(
     points: Float[Array, "S 3"],
     valid: Bool[Array, "S"],
     radius: Float[Array, ""] | float,
+    sweep: Float[Array, ""] | float = 0.0,
 ) -> Bool[Array, ""]:
-    """Whether any valid camera-frame point lies within ``radius`` metres of the gripper solid.
+    """Whether any valid camera-frame point lies within ``radius`` metres of the gripper solid,
+    or, with ``sweep`` > 0, of the volume it sweeps coming in along its approach (+z) from
+    ``sweep`` metres back (each box extended by that much along -z).
 
     Exact against the three boxes (not their sample points), O(S) per pose. This is the hot
     loop of the grasp weights (S scene points for every particle), so it compares squared gaps
@@ -225,6 +228,7 @@ def collides_with_points(
     rel = points.T - origin[:, None]
     lx, ly, lz = (rot[0, a] * rel[0] + rot[1, a] * rel[1] + rot[2, a] * rel[2] for a in range(3))
     boxes = gripper_boxes(config, width)
+    boxes = boxes._replace(lo=boxes.lo.at[:, 2].add(-jnp.asarray(sweep, jnp.float32)))
     radius = jnp.asarray(radius, jnp.float32)
     # A negative radius reaches nothing, not even points inside a box (as ``distance <= r``).
     r2 = jnp.where(radius >= 0, radius * radius, -1.0)
