@@ -379,10 +379,13 @@ def test_the_solid_center_is_the_volume_centroid_and_moves_with_the_fit():
     assert posed_surface(args[0], args[1], args[3], jnp.asarray(pose), jnp.bool_(True)).center is None
 
 
-def test_the_lever_term_charges_gravity_s_arm_about_the_closing_axis():
-    """A 30 cm bar along y, 2 cm square, standing on the plane z = -1 cm: pinched across x at
-    its middle there is no lever; 10 cm out along it the lever is 10 cm; closed along the
-    vertical there, gravity has no arm about the axis. No plane or no weight: no charge."""
+def test_the_lever_term_weighs_gravity_s_torque_against_what_the_pads_resist():
+    """A 30 cm bar along y, 2 cm square, standing on the plane z = -1 cm. Pinched across x at
+    its middle gravity has no torque. 10 cm out along it the weight's 10 cm lever twists the
+    bar about the closing axis, which only the patches' torsion resists: ``0.1 / (4/3 μ a)``.
+    Closed along the vertical there, the torque is about the approach's normal (the pad's y),
+    which the pads resist by pressure along their 2 cm patches and friction across the 2 cm
+    gap: ``0.1 / (e_y + μ g + pad_margin)``, a smaller charge. No plane or no weight: none."""
     from vimex_jax.grasp.contacts import lever_term, scan_contacts
 
     box = o3d.geometry.TriangleMesh.create_box(0.02, 0.30, 0.02).translate((-0.01, -0.15, -0.01))
@@ -397,12 +400,23 @@ def test_the_lever_term_charges_gravity_s_arm_about_the_closing_axis():
     config = replace_path(BARE, "scan.lever_weight", 2.0)
     contacts = scan_contacts(bar, poses, widths, config)
     assert np.asarray(contacts.found).all()
+    # The patches: the pad's width (and margins) across, the bar's 2 cm along the other axis.
+    span = np.asarray(contacts.span)
+    np.testing.assert_allclose(span[:2, :, 0], 0.02 + 2 * config.scan.pad_margin, atol=0.003)
+    np.testing.assert_allclose(span[:2, :, 1], 0.02, atol=0.003)
+    np.testing.assert_allclose(np.asarray(contacts.gap), 0.02, atol=0.002)
     plane = jnp.asarray([0.0, 0.0, 1.0, 0.01])
     term = np.asarray(lever_term(bar, contacts, poses, plane, config))
-    w = config.gripper.finger_width
-    np.testing.assert_allclose(term, [0.0, -2.0 * 0.1 / w, 0.0], atol=2.0 * 0.004 / w)
-    # "Up" is the plane's normal whatever its length; the sign of the arm does not matter.
-    np.testing.assert_allclose(np.asarray(lever_term(bar, contacts, poses, 3 * plane, config)), term, atol=1e-5)
+    mu, margin = config.scan.friction, config.scan.pad_margin
+    e = span.mean(axis=1)
+    a = 0.5 * np.sqrt(e[1, 0] * e[1, 1])
+    twist = -2.0 * 0.1 / (4.0 / 3.0 * mu * a)
+    tip = -2.0 * 0.1 / (e[2, 0] + mu * float(contacts.gap[2]) + margin)
+    np.testing.assert_allclose(term, [0.0, twist, tip], rtol=0.05, atol=0.3)
+    assert twist < 4 * tip < 0  # twisting about the closing axis costs far more
+    # "Up" is the plane's normal whatever its length; the sign of the torque does not matter.
+    np.testing.assert_allclose(np.asarray(lever_term(bar, contacts, poses, 3 * plane, config)), term, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(lever_term(bar, contacts, poses, -plane, config)), term, rtol=1e-5)
     assert not np.asarray(lever_term(bar, contacts, poses, None, config)).any()
     assert not np.asarray(lever_term(bar, contacts, poses, plane, replace_path(config, "scan.lever_weight", 0.0))).any()
     assert not np.asarray(lever_term(bar._replace(center=None), contacts, poses, plane, config)).any()

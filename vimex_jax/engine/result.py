@@ -34,7 +34,8 @@ class Neighbour:
 @dataclasses.dataclass(frozen=True)
 class Grasp:
     """One grasp: ``pose`` (4, 4) gripper → camera, ``width`` metres, ``log_weight`` (normalised
-    over the part's particles), ``part`` name, ``routine`` "visible" / "occluded"."""
+    over the part's particles), ``part`` name, ``routine`` "visible" / "occluded" (the particle filter) or "scan" (the fitted
+    scan's own candidates, :mod:`vimex_jax.grasp.carried`)."""
 
     pose: np.ndarray
     width: float
@@ -98,7 +99,7 @@ def build_result(engine, out: EngineOutput) -> EngineResult:
     names = task.object_names()
     rec = out.recognition
     detections = []
-    routines = {0: "visible", 1: "occluded"}
+    routines = {0: "visible", 1: "occluded", 2: "scan"}
     for slot in range(out.slot_proposal.shape[0]):
         if not out.slot_valid[slot]:
             continue

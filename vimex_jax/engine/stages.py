@@ -101,6 +101,21 @@ def _collision_points(config: EngineConfig, points: camera.PointImage, mask, gri
     return pts[idx], (-neg_gap) <= config.obstacles.reach
 
 
+def _object_points(config: EngineConfig, points: camera.PointImage, mask):
+    """Up to ``config.obstacles.points`` of the object's own seen points (inside its mask, on
+    the obstacles' pixel stride): (S, 3) and valid (S,)."""
+    s = config.obstacles.stride
+    pts = points.points[::s, ::s].reshape(-1, 3)
+    ok = (points.valid & mask)[::s, ::s].reshape(-1)
+    n = min(config.obstacles.points, ok.shape[0])
+    # Spread over the mask: every k-th of its pixels, k from the mask's size.
+    rank = jnp.cumsum(ok) - 1
+    step = jnp.maximum(jnp.sum(ok) // n, 1)
+    keep = ok & (rank % step == 0) & (rank // step < n)
+    idx = jnp.argsort(~keep, stable=True)[:n]
+    return pts[idx], keep[idx]
+
+
 def support_plane(config: EngineConfig, points: camera.PointImage, masks, key) -> Float[Array, "4"]:
     """The plane the objects stand on, as ``(n, offset)`` (``grasp.SceneCollision.support``):
     RANSAC (``proposals.fit_plane``) on the scene points outside every proposal mask, on the
@@ -340,8 +355,11 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
 
             def carried():
                 samples, real = posed_grasps(candidates, fit.pose, fit.scale, fit.ok, config.grasp)
-                return carried_grasps_all_parts(field, scene_pts, scene_ok, samples, real, config.grasp, support,
-                                                surface)
+                # The object's own seen points too: the posed scan stands for it, but not exactly.
+                own_pts, own_ok = _object_points(config, points, masks[slots.proposal[slot]])
+                return carried_grasps_all_parts(field, jnp.concatenate([scene_pts, own_pts]),
+                                                jnp.concatenate([scene_ok, own_ok]), samples, real, config.grasp,
+                                                support, surface)
 
             def scan_first():
                 g = carried()

@@ -269,11 +269,12 @@ def carried_grasps_all_parts(
     ``samples``, ``real`` marking those that exist), weighed for every part of ``field`` like
     :func:`infer_grasps_all_parts`'s particles: a :class:`GraspParticles` with a leading part
     axis N, every particle of routine ``CARRIED``. The weight is the candidate's geometry
-    (:func:`~vimex_jax.grasp.carried.carried_geometry`: ``-inf`` where the gripper collides or
-    cannot open that far) plus, on the posed scan ``surface``, both pads' friction cones, the
-    scan passing through the gripper, gravity's lever and the part under both pads. Without a
-    surface only the geometry ranks them. Arguments and errors otherwise as
-    :func:`infer_grasps_all_parts`."""
+    (:func:`~vimex_jax.grasp.carried.carried_geometry`: ``-inf`` where the gripper meets a
+    ``scene_points`` point, which should include the object's own seen points, or the support
+    plane, or cannot open that far) plus, on the posed scan ``surface``, both pads' friction
+    cones, gravity's torque against what the pads resist and the part under both pads; ``-inf``
+    where the scan passes through the gripper. Without a surface only the geometry ranks them.
+    Arguments and errors otherwise as :func:`infer_grasps_all_parts`."""
     scene = _checked_scene(field, scene_points, scene_valid, config, support_plane, surface)
     return _carried_all_parts(field, scene, samples, real, config)
 
@@ -287,5 +288,6 @@ def _carried_all_parts(field, scene, samples, real, config):
     if scene.surface is not None:
         contacts = scan_contacts(scene.surface, samples.pose, samples.width, config)
         geo = geo + contacts.term + lever_term(scene.surface, contacts, samples.pose, scene.support, config)
+        geo = jnp.where(contacts.pierced, -jnp.inf, geo)  # the scan is the object's solid here
     parts = jnp.arange(n_parts, dtype=jnp.int32)
     return jax.vmap(lambda a: mix({CARRIED: (samples, geo + _scan_part(context, contacts, a))}, a, config.top_k))(parts)

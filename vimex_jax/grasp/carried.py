@@ -29,8 +29,6 @@ from jaxtyping import Array, Bool, Float
 
 from vimex_jax.errors import InputError
 from vimex_jax.fields import ObjectField
-from vimex_jax.geometry import voxels
-from vimex_jax.grasp.affordance import flat_voxel_index
 from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
 from vimex_jax.grasp.terms import GraspContext, GraspSample, below_support
 
@@ -78,11 +76,11 @@ class CarriedGrasps(NamedTuple):
 
 def antipodal_pairs(
     points: np.ndarray, normals: np.ndarray, valid: np.ndarray, friction: float, max_width: float,
-    radius: float | None = None, chunk: int = 256,
+    radius: float | None = None, chunk: int = 512, seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Every valid sample's antipodal partner: the ray from sample i along its inward normal
-    ``-n_i`` leaves the solid at the nearest sample j within ``radius`` of the ray whose outward
-    normal faces along it; the pair is kept when both contacts lie inside the friction cone of
+    """Every valid sample's antipodal partner: the ray from sample i into the solid (its inward
+    normal ``-n_i`` leaning by up to half the friction cone, at random for a ``seed``) leaves
+    it at the nearest sample j within ``radius`` of the ray whose outward normal faces along it; the pair is kept when both contacts lie inside the friction cone of
     the closing axis ``p_j - p_i`` (``atan(friction)``) and ``|p_j - p_i| <= max_width``.
 
     ``radius`` defaults to the samples' spacing, ``sqrt(area / count)`` of their bounding box's
@@ -98,13 +96,24 @@ def antipodal_pairs(
         area = 2.0 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[0] * ext[2])
         radius = float(np.sqrt(area / len(p)))
     cos_cone = np.cos(np.arctan(friction))
+    sq = np.sum(p * p, axis=1)
+    # Each ray leans off the inward normal by up to half the cone, so that a round body gives
+    # chords as well as diameters (a ray along the normal of a cylinder crosses its axis).
+    rng = np.random.default_rng(seed)
+    tilt = rng.normal(size=(len(p), 3))
+    tilt -= np.sum(tilt * n, 1, keepdims=True) * n
+    tilt /= np.maximum(np.linalg.norm(tilt, axis=1, keepdims=True), 1e-12)
+    lean = np.tan(0.5 * np.arctan(friction)) * np.sqrt(rng.uniform(size=(len(p), 1)))
+    rays = -n + lean * tilt
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     first, second = [], []
     for s in range(0, len(p), chunk):
-        d = -n[s:s + chunk]  # (c, 3) inward rays
-        v = p[None, :, :] - p[s:s + chunk, None, :]  # (c, S, 3)
-        t = np.einsum("csk,ck->cs", v, d)
-        perp2 = np.einsum("csk,csk->cs", v, v) - t * t
-        exits = np.einsum("sk,ck->cs", n, d) > 0.0
+        d = rays[s:s + chunk]  # (c, 3) inward rays
+        q = p[s:s + chunk]
+        # Along the ray t = (p_j - p_i)·d and across it |p_j - p_i|² - t², as products.
+        t = d @ p.T - np.sum(q * d, axis=1, keepdims=True)
+        perp2 = sq[None, :] + sq[s:s + chunk, None] - 2.0 * (q @ p.T) - t * t
+        exits = d @ n.T > 0.0
         hit = exits & (perp2 <= radius * radius) & (t > 0.5 * radius) & (t <= max_width)
         t = np.where(hit, t, np.inf)
         j = np.argmin(t, axis=1)
@@ -141,7 +150,7 @@ def antipodal_candidates(
         raise InputError(f"grasp candidate count must be a positive integer, got {count}")
     if not (np.all(np.isfinite(points[valid])) and np.all(np.isfinite(normals[valid]))):
         raise InputError("scan points and normals must be finite to sample grasp candidates on them")
-    i, j = antipodal_pairs(points, normals, valid, friction, max_width)
+    i, j = antipodal_pairs(points, normals, valid, friction, max_width, seed=seed)
     if len(i) == 0:
         return CarriedGrasps.empty(0)
     rng = np.random.default_rng(seed)
@@ -211,10 +220,14 @@ def posed_grasps(
 
 def carried_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
     """0 for a posed candidate the gripper can take, ``-inf`` otherwise: at the grasp and coming
-    in along its approach from a finger's length back, no gripper point in an occupied voxel of
-    the (completed) field, none within ``collision.radius`` of a valid scene point, every one
-    ``collision.support_clearance`` above the support plane. The scan's own
-    terms (:func:`~vimex_jax.grasp.contacts.scan_contacts`) rank the candidates that pass."""
+    in along its approach from a finger's length back, no gripper point within
+    ``collision.radius`` of a valid scene point (the caller includes the object's own seen
+    points: the scan stands for the object, but a fit is not exact) and every one
+    ``collision.support_clearance`` above the support plane. ``field`` is not read: the posed
+    scan, not the field's voxels, is the object's solid (:func:`~vimex_jax.grasp.contacts.
+    scan_contacts` refuses a grasp it passes through), and the scan's terms rank the candidates
+    that pass."""
+    del field
     cfg = context.config
     grip = cfg.gripper
     local = gripper_points_by_axis(grip, particle.width)
@@ -223,12 +236,9 @@ def carried_geometry(field: ObjectField, context: GraspContext, particle: GraspS
     back = jnp.stack([jnp.zeros_like(local[0]), jnp.zeros_like(local[0]), jnp.full_like(local[0], -1.0)])
     points = jnp.concatenate([local + f * grip.finger_length * back for f in _APPROACH_SHARES], axis=1)
     points = transform_by_axis(particle.pose, points)
-    flat, inside = flat_voxel_index(field, points)
-    states = jnp.take(field.state.reshape(-1), flat, mode="clip")
-    empty = jnp.all(~inside | (states == voxels.NULL))
     hits_scene = collides_with_points(grip, particle.pose, particle.width, context.scene.points, context.scene.valid,
                                       cfg.collision.radius, sweep=grip.finger_length)
-    ok = empty & ~hits_scene & ~below_support(context.scene, points, cfg.collision.support_clearance)
+    ok = ~hits_scene & ~below_support(context.scene, points, cfg.collision.support_clearance)
     return jnp.where(ok, 0.0, NEG_INF)
 
 

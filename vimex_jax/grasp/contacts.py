@@ -218,7 +218,7 @@ def scan_contacts(
         found, cos, index = (a.reshape(-1, 2)[:n] for a in (found, cos, index))
         pierced, pivot = pierced.reshape(-1)[:n], pivot.reshape(-1, 3)[:n]
         span, gap = span.reshape(-1, 2, 2)[:n], gap.reshape(-1)[:n]
-        least = least.reshape(-1, 2, least.shape[-1])[:n]
+        least = least.reshape(blocks * _BLOCK, 2, least.shape[-1])[:n]
         limit = jnp.cos(jnp.maximum(jnp.arctan(scan.friction) - scan.cone_margin, 0.0))
         term = -scan.contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
         term = term - jnp.where(pierced, scan.collision_weight, 0.0)

@@ -1,0 +1,133 @@
+"""Grasps carried by a registered scan (vimex_jax.grasp.carried): sampled on the scan, posed by the fit."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import open3d as o3d
+import pytest
+
+from vimex_jax.errors import InputError
+from vimex_jax.geometry import se3
+from vimex_jax.grasp import GraspConfig
+from vimex_jax.grasp.carried import (
+    CarriedGrasps,
+    antipodal_candidates,
+    antipodal_pairs,
+    posed_grasps,
+    take_candidates,
+)
+from vimex_jax.memory import shape_model
+
+
+@pytest.fixture(scope="module")
+def box():
+    """A 4 × 6 × 10 cm box's surface, 8192 samples."""
+    return shape_model(o3d.geometry.TriangleMesh.create_box(0.04, 0.06, 0.10), 8192)
+
+
+def test_antipodal_pairs_join_opposite_faces_within_the_width(box):
+    i, j = antipodal_pairs(box.points, box.normals, box.valid, 0.4, 0.12)
+    assert len(i) > 0.9 * len(box.valid)  # nearly every sample has its partner across the box
+    widths = np.linalg.norm(box.points[j] - box.points[i], axis=1)
+    np.testing.assert_allclose(np.unique(np.round(widths.astype(np.float64), 3)), [0.04, 0.06, 0.10])
+    np.testing.assert_allclose(np.sum(box.normals[i] * box.normals[j], 1), -1.0, atol=1e-5)
+    axis = (box.points[j] - box.points[i]) / widths[:, None]
+    assert np.all(np.sum(axis * -box.normals[i], 1) >= np.cos(np.arctan(0.4)))
+    # Too narrow a gripper keeps only the thinner spans; a cone of 0 keeps only exact pairs.
+    i7, j7 = antipodal_pairs(box.points, box.normals, box.valid, 0.4, 0.07)
+    assert np.linalg.norm(box.points[j7] - box.points[i7], axis=1).max() < 0.07 and len(i7) < len(i)
+    # A sample the mask drops is never a contact.
+    valid = box.valid.copy()
+    valid[::2] = False
+    ih, jh = antipodal_pairs(box.points, box.normals, valid, 0.4, 0.12)
+    assert valid[ih].all() and valid[jh].all()
+
+
+def test_candidates_have_a_share_per_labelled_part_and_are_reproducible(box):
+    # "tip": the top 2 cm of the box, about a fifth of its surface.
+    tip = (box.points[:, 2] > 0.08).astype(np.float32)
+    c = antipodal_candidates(box.points, box.normals, box.valid, 600, part_prob=tip[None])
+    assert c.contacts.shape == (600, 2, 3) and c.valid.all()
+    on_tip = np.all(c.contacts[:, :, 2] > 0.08 - 1e-6, axis=1)
+    assert on_tip.sum() >= 300  # half are drawn among the tip's pairs, some more by chance
+    plain = antipodal_candidates(box.points, box.normals, box.valid, 600)
+    assert np.all(plain.contacts[:, :, 2] > 0.08 - 1e-6, axis=1).sum() < 250
+    axis = c.contacts[:, 1] - c.contacts[:, 0]
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.linalg.norm(c.approach, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.sum(c.approach * axis, 1), 0.0, atol=1e-5)
+    assert c.depth.min() >= 0.15 and c.depth.max() <= 0.85
+    again = antipodal_candidates(box.points, box.normals, box.valid, 600, part_prob=tip[None])
+    for a, b in zip(c, again):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(InputError, match="count"):
+        antipodal_candidates(box.points, box.normals, box.valid, 0)
+    # A scan without antipodal pairs (a single sample) has no candidate.
+    assert len(antipodal_candidates(box.points[:1], box.normals[:1], box.valid[:1]).valid) == 0
+
+
+def test_posed_grasps_follow_the_stretched_fit(box):
+    c = antipodal_candidates(box.points, box.normals, box.valid, 64, seed=3)
+    config = GraspConfig()
+    grip = config.gripper
+    rot = np.asarray(se3.rotation_about_axis(jnp.asarray([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]), 1.1))
+    pose = np.eye(4, dtype=np.float32)
+    pose[:3, :3], pose[:3, 3] = rot, (0.1, -0.05, 0.7)
+    scale = np.asarray([1.1, 0.9, 1.05], np.float32)
+    samples, real = posed_grasps(jax.tree.map(jnp.asarray, c), jnp.asarray(pose), jnp.asarray(scale), jnp.bool_(True),
+                                 config)
+    g = np.asarray(samples.pose)
+    placed = np.einsum("ij,gkj->gki", rot, c.contacts * scale) + pose[:3, 3]
+    np.testing.assert_allclose(np.asarray(samples.contact), placed[:, 0], atol=1e-5)
+    span = np.linalg.norm(placed[:, 1] - placed[:, 0], axis=1)
+    np.testing.assert_allclose(g[:, :3, 0], (placed[:, 1] - placed[:, 0]) / span[:, None], atol=1e-5)
+    np.testing.assert_allclose(np.einsum("gij,gik->gjk", g[:, :3, :3], g[:, :3, :3]), np.broadcast_to(np.eye(3), (64, 3, 3)),
+                               atol=1e-5)
+    assert np.all(np.linalg.det(g[:, :3, :3]) > 0.99)
+    # The contacts' midpoint lies on the gripper's z axis at the candidate's depth along the pads.
+    mid = 0.5 * (placed[:, 0] + placed[:, 1])
+    local = np.einsum("gji,gj->gi", g[:, :3, :3], mid - g[:, :3, 3])
+    np.testing.assert_allclose(local[:, :2], 0.0, atol=1e-5)
+    np.testing.assert_allclose(local[:, 2], grip.tip_extent - c.depth * grip.finger_length, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(samples.width), np.minimum(span + config.clearance, grip.max_opening), atol=1e-6)
+    # Spans the gripper cannot open around are not real; a refused fit has none.
+    fits = span + 0.25 * config.clearance <= grip.max_opening
+    assert 0 < fits.sum() < 64
+    np.testing.assert_array_equal(np.asarray(real), fits)
+    _, none = posed_grasps(jax.tree.map(jnp.asarray, c), jnp.asarray(pose), jnp.asarray(scale), jnp.bool_(False), config)
+    assert not np.asarray(none).any()
+
+
+def test_take_candidates_draws_real_ones_first_and_pads_a_short_list():
+    valid = np.zeros(10, bool)
+    valid[[1, 4, 5, 8]] = True
+    c = CarriedGrasps(np.arange(60, dtype=np.float32).reshape(10, 2, 3), np.zeros((10, 3), np.float32),
+                      np.arange(10, dtype=np.float32), valid)
+    c = jax.tree.map(jnp.asarray, c)
+    taken = take_candidates(c, jax.random.key(0), 6)
+    depth = np.asarray(taken.depth)
+    assert set(depth[:4]) == {1.0, 4.0, 5.0, 8.0} and not np.asarray(taken.valid)[4:].any()
+    assert len(set(depth)) == 6  # without replacement
+    other = take_candidates(c, jax.random.key(1), 6)
+    assert set(np.asarray(other.depth)[:4]) == {1.0, 4.0, 5.0, 8.0}
+    longer = take_candidates(c, jax.random.key(0), 13)
+    assert np.asarray(longer.valid).sum() == 4 and longer.depth.shape == (13,)
+    np.testing.assert_array_equal(np.asarray(longer.depth)[:10], np.arange(10))
+
+
+def test_a_scans_candidates_are_saved_with_it_and_follow_its_labels(tmp_path, box):
+    from vimex_jax.task import TaskCapacity, TaskDescription
+
+    t = TaskDescription({"name": "test", "dim": 8, "grid": [2, 2]})
+    t.add_object("box")
+    t.set_shape("box", box, grasp_candidates=128)
+    grasps = t.objects["box"].scan.grasps
+    assert len(grasps.valid) == 128 and grasps.valid.all()
+    back = TaskDescription.load(t.save(tmp_path / "box.task"))
+    for a, b in zip(grasps, back.objects["box"].scan.grasps):
+        np.testing.assert_array_equal(a, b)
+    # Padded for the engine; a smaller capacity keeps the leading ones (a random sample).
+    padded = t.arrays(TaskCapacity(grasps=200)).scan.grasps
+    assert padded.valid.shape == (1, 200) and padded.valid[0, :128].all() and not padded.valid[0, 128:].any()
+    cut = t.arrays(TaskCapacity(grasps=32)).scan.grasps
+    np.testing.assert_array_equal(cut.contacts[0], grasps.contacts[:32])
