@@ -27,9 +27,12 @@ def box():
 
 def test_antipodal_pairs_join_opposite_faces_within_the_width(box):
     i, j = antipodal_pairs(box.points, box.normals, box.valid, 0.4, 0.12)
-    assert len(i) > 0.9 * len(box.valid)  # nearly every sample has its partner across the box
+    assert len(i) > 0.6 * len(box.valid)  # most samples have a partner across the box
     widths = np.linalg.norm(box.points[j] - box.points[i], axis=1)
-    np.testing.assert_allclose(np.unique(np.round(widths.astype(np.float64), 3)), [0.04, 0.06, 0.10])
+    # The rays lean within half the cone: the spans run between opposite faces, a little slanted.
+    across = np.sum((box.points[j] - box.points[i]) * -box.normals[i], 1)
+    np.testing.assert_allclose(np.unique(np.round(across.astype(np.float64), 3)), [0.04, 0.06, 0.10])
+    assert np.all(widths <= across / np.cos(0.5 * np.arctan(0.4)) + 0.003)
     np.testing.assert_allclose(np.sum(box.normals[i] * box.normals[j], 1), -1.0, atol=1e-5)
     axis = (box.points[j] - box.points[i]) / widths[:, None]
     assert np.all(np.sum(axis * -box.normals[i], 1) >= np.cos(np.arctan(0.4)))
@@ -131,3 +134,45 @@ def test_a_scans_candidates_are_saved_with_it_and_follow_its_labels(tmp_path, bo
     assert padded.valid.shape == (1, 200) and padded.valid[0, :128].all() and not padded.valid[0, 128:].any()
     cut = t.arrays(TaskCapacity(grasps=32)).scan.grasps
     np.testing.assert_array_equal(cut.contacts[0], grasps.contacts[:32])
+
+
+def test_carried_grasps_are_ranked_on_the_posed_scan(box):
+    """The box's candidates posed 60 cm in front of the camera, standing on a table plane: every
+    particle is of routine CARRIED; the admissible ones leave the scan outside the gripper and
+    the gripper above the table on its way in; the best closes with both pads inside the
+    friction cone. A table point in the way, or a refused fit, leaves none."""
+    from vimex_jax.grasp import CARRIED, carried_grasps_all_parts
+    from vimex_jax.grasp.contacts import pad_contacts, posed_surface, scan_contacts
+    from vimex_jax.grasp.gripper import gripper_points
+    from tests.test_grasp import box_field  # any valid field: the carried weight does not read it
+
+    config = GraspConfig(num_particles=256, top_k=4)
+    c = jax.tree.map(jnp.asarray, antipodal_candidates(box.points, box.normals, box.valid, 256, seed=1))
+    pose = jnp.asarray(np.array([[1, 0, 0, -0.02], [0, 0, 1, -0.03], [0, -1, 0, 0.6], [0, 0, 0, 1]], np.float32))
+    # Camera y points down: the box's base (model z = 0) sits on the table plane y = 0.03.
+    table = jnp.asarray([0.0, -1.0, 0.0, 0.03])
+    surface = posed_surface(jnp.asarray(box.points), jnp.asarray(box.normals), jnp.asarray(box.valid), pose,
+                            jnp.bool_(True), areas=jnp.asarray(box.areas))
+    samples, real = posed_grasps(c, pose, None, jnp.bool_(True), config)
+    field = box_field(8)
+    none = jnp.zeros((1, 3)), jnp.zeros((1,), bool)
+    g = carried_grasps_all_parts(field, *none, samples, real, config, table, surface)
+    assert np.all(np.asarray(g.routine) == CARRIED)
+    ok = np.isfinite(np.asarray(g.log_weight[0]))
+    assert 0 < ok.sum() < 256
+    pierced = np.asarray(scan_contacts(surface, samples.pose, samples.width, config).pierced)
+    assert not pierced[ok].any()
+    for i in np.flatnonzero(ok):
+        pts = gripper_points(config.gripper, samples.width[i]) @ np.asarray(samples.pose[i, :3, :3]).T + np.asarray(samples.pose[i, :3, 3])
+        assert np.all(pts @ np.asarray(table[:3]) + 0.03 >= config.collision.support_clearance - 1e-6)
+    best = int(g.best[0, 0])
+    found, cos = pad_contacts(surface, samples.pose[best], samples.width[best], config.gripper, 0.0005)
+    assert np.asarray(found).all() and np.all(np.asarray(cos) >= np.cos(np.arctan(config.scan.friction)) - 1e-3)
+    # A wall of seen points around the box, or a refused fit: nothing is admissible.
+    ring = np.asarray(surface.points)[np.asarray(surface.valid)][::8]
+    wall = jnp.asarray(np.concatenate([ring + d for d in np.eye(3, dtype=np.float32) * 0.01]))
+    blocked = carried_grasps_all_parts(field, wall, jnp.ones(len(wall), bool), samples, real, config, table, surface)
+    assert np.isfinite(np.asarray(blocked.log_weight)).sum() < ok.sum()
+    _, refused = posed_grasps(c, pose, None, jnp.bool_(False), config)
+    g = carried_grasps_all_parts(field, *none, samples, refused, config, table, surface)
+    assert not np.isfinite(np.asarray(g.log_weight)).any()

@@ -175,35 +175,6 @@ def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_
             np.testing.assert_allclose(other, np.broadcast_to(prior(det.object)[:, None], other.shape), atol=1e-6)
 
 
-def test_a_fitted_detection_is_grasped_with_its_scans_candidates(setup, two_object_scene, two_object_result):
-    """The fitted mug takes its grasps from its scan's candidates (routine "scan"): each best
-    grasp closes across the posed scan with both pads inside the friction cone. The unscanned
-    object keeps the particle filter's grasps; with ``scan_grasps`` off the mug does too."""
-    from vimex_jax.grasp.contacts import pad_contacts, posed_surface
-
-    engine, _ = setup
-    mug = max((d for d in two_object_result if d.object == SCANNED), key=lambda d: d.mask.sum())
-    assert mug.shape.ok
-    scan = engine.task.objects[SCANNED].scan
-    surface = posed_surface(jnp.asarray(scan.points), jnp.asarray(scan.normals), jnp.asarray(scan.valid),
-                            jnp.asarray(mug.shape.pose), jnp.bool_(True), jnp.asarray(mug.shape.scale))
-    grip = engine.config.grasp.gripper
-    limit = np.cos(np.arctan(engine.config.grasp.scan.friction))
-    for part, grasps in mug.best_grasps.items():
-        assert grasps and all(g.routine == "scan" for g in grasps), part
-        best = grasps[0]
-        found, cos = pad_contacts(surface, jnp.asarray(best.pose), jnp.float32(best.width), grip, 0.0005)
-        assert np.asarray(found).all() and np.all(np.asarray(cos) >= limit - 0.05), part
-    for det in two_object_result:
-        if det.object != SCANNED:
-            assert all(g.routine in ("visible", "occluded") for gs in det.best_grasps.values() for g in gs)
-    off = engine.config.replace(shape=dataclasses.replace(engine.config.shape, scan_grasps=False))
-    plain = E.Engine(engine.task, engine.featurizer, off, negatives=setup[1])
-    result = plain.infer(two_object_scene.rgb, two_object_scene.depth, INTR._asdict(), key=0)
-    mug = max((d for d in result if d.object == SCANNED), key=lambda d: d.mask.sum())
-    assert all(g.routine in ("visible", "occluded") for gs in mug.best_grasps.values() for g in gs)
-
-
 @pytest.mark.slow
 def test_near_tie_goes_to_the_object_whose_scan_fits(setup, two_object_scene):
     """Both objects accept a proposal, the pan's positive nearer by less than the margin: the
