@@ -144,7 +144,7 @@ def test_carried_grasps_are_ranked_on_the_posed_scan(box):
     from vimex_jax.grasp import CARRIED, carried_grasps_all_parts
     from vimex_jax.grasp.contacts import pad_contacts, posed_surface, scan_contacts
     from vimex_jax.grasp.gripper import gripper_points
-    from tests.test_grasp import box_field  # any valid field: the carried weight does not read it
+    from test_grasp import box_field  # any valid field: the carried weight does not read it
 
     config = GraspConfig(num_particles=256, top_k=4)
     c = jax.tree.map(jnp.asarray, antipodal_candidates(box.points, box.normals, box.valid, 256, seed=1))
