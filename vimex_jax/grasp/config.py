@@ -124,8 +124,9 @@ class ScanContactConfig:
                      (:func:`~vimex_jax.grasp.contacts.scan_part_term`); 0 turns it off.
     collision_weight: log-weight charged to a grasp the scan passes through (a valid sample
                      inside a finger or the palm, ``ScanContacts.pierced``); 0 turns it off.
-    lever_weight:    log-weight per finger width of gravity's lever arm about the closing axis
-                     (:func:`~vimex_jax.grasp.contacts.lever_term`); 0 turns it off.
+    lever_weight:    log-weight per unit of gravity's torque over what the two pads resist, at
+                     a grip force equal to the weight (:func:`~vimex_jax.grasp.contacts.
+                     lever_term`); 0 turns it off.
     """
 
     friction: float = 0.4

@@ -31,7 +31,9 @@ A parallel gripper holds an object against its weight by the friction of two pad
 line through both contacts (the closing axis) only the pads' small torsional friction resists,
 so a pinch far from the centre of mass, out along a pan's handle, twists out as the object is
 lifted. The scan bounds a solid whose centre of mass (:func:`solid_center`) moves with the fit,
-and :func:`lever_term` charges a grasp by gravity's lever arm about its closing axis.
+and :func:`lever_term` charges a grasp by gravity's torque about its contact patches against
+what the two pads resist: their torsional friction about the closing axis, and about the pad's
+other axes the pressure along their patches and the friction across the gap between them.
 """
 
 from __future__ import annotations
