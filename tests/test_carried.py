@@ -59,7 +59,6 @@ def test_candidates_have_a_share_per_labelled_part_and_are_reproducible(box):
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
     np.testing.assert_allclose(np.linalg.norm(c.approach, axis=1), 1.0, atol=1e-5)
     np.testing.assert_allclose(np.sum(c.approach * axis, 1), 0.0, atol=1e-5)
-    assert c.depth.min() >= 0.15 and c.depth.max() <= 0.85
     again = antipodal_candidates(box.points, box.normals, box.valid, 600, part_prob=tip[None])
     for a, b in zip(c, again):
         np.testing.assert_array_equal(a, b)
@@ -87,11 +86,11 @@ def test_posed_grasps_follow_the_stretched_fit(box):
     np.testing.assert_allclose(np.einsum("gij,gik->gjk", g[:, :3, :3], g[:, :3, :3]), np.broadcast_to(np.eye(3), (64, 3, 3)),
                                atol=1e-5)
     assert np.all(np.linalg.det(g[:, :3, :3]) > 0.99)
-    # The contacts' midpoint lies on the gripper's z axis at the candidate's depth along the pads.
+    # The contacts' midpoint lies on the gripper's z axis near the fingertips.
     mid = 0.5 * (placed[:, 0] + placed[:, 1])
     local = np.einsum("gji,gj->gi", g[:, :3, :3], mid - g[:, :3, 3])
     np.testing.assert_allclose(local[:, :2], 0.0, atol=1e-5)
-    np.testing.assert_allclose(local[:, 2], grip.tip_extent - c.depth * grip.finger_length, atol=1e-5)
+    np.testing.assert_allclose(local[:, 2], grip.tip_extent - 0.1 * grip.finger_length, atol=1e-5)
     np.testing.assert_allclose(np.asarray(samples.width), np.minimum(span + config.clearance, grip.max_opening), atol=1e-6)
     # Spans the gripper cannot open around are not real; a refused fit has none.
     fits = span + 0.25 * config.clearance <= grip.max_opening
@@ -104,18 +103,18 @@ def test_posed_grasps_follow_the_stretched_fit(box):
 def test_take_candidates_draws_real_ones_first_and_pads_a_short_list():
     valid = np.zeros(10, bool)
     valid[[1, 4, 5, 8]] = True
-    c = CarriedGrasps(np.arange(60, dtype=np.float32).reshape(10, 2, 3), np.zeros((10, 3), np.float32),
-                      np.arange(10, dtype=np.float32), valid)
+    c = CarriedGrasps(np.arange(60, dtype=np.float32).reshape(10, 2, 3),
+                      np.repeat(np.arange(10, dtype=np.float32)[:, None], 3, 1), valid)
     c = jax.tree.map(jnp.asarray, c)
     taken = take_candidates(c, jax.random.key(0), 6)
-    depth = np.asarray(taken.depth)
-    assert set(depth[:4]) == {1.0, 4.0, 5.0, 8.0} and not np.asarray(taken.valid)[4:].any()
-    assert len(set(depth)) == 6  # without replacement
+    ids = np.asarray(taken.approach[:, 0])
+    assert set(ids[:4]) == {1.0, 4.0, 5.0, 8.0} and not np.asarray(taken.valid)[4:].any()
+    assert len(set(ids)) == 6  # without replacement
     other = take_candidates(c, jax.random.key(1), 6)
-    assert set(np.asarray(other.depth)[:4]) == {1.0, 4.0, 5.0, 8.0}
+    assert set(np.asarray(other.approach[:, 0])[:4]) == {1.0, 4.0, 5.0, 8.0}
     longer = take_candidates(c, jax.random.key(0), 13)
-    assert np.asarray(longer.valid).sum() == 4 and longer.depth.shape == (13,)
-    np.testing.assert_array_equal(np.asarray(longer.depth)[:10], np.arange(10))
+    assert np.asarray(longer.valid).sum() == 4 and longer.approach[:, 0].shape == (13,)
+    np.testing.assert_array_equal(np.asarray(longer.approach[:, 0])[:10], np.arange(10))
 
 
 def test_a_scans_candidates_are_saved_with_it_and_follow_its_labels(tmp_path, box):

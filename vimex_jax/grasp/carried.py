@@ -4,8 +4,8 @@ When the task holds an object's scan, its grasps can be planned on the scan itse
 on one view: at describe time :func:`antipodal_candidates` samples pairs of surface points
 whose normals oppose within the pads' friction cone (a ray from each sample along its inward
 normal, to where it leaves the solid), each with an approach direction about the closing axis
-and a depth along the pads. They are kept with the scan (:attr:`vimex_jax.scan.Scan.grasps`),
-gripper-agnostic: contacts, approach, and the share of the pad where the contacts sit.
+They are kept with the scan (:attr:`vimex_jax.scan.Scan.grasps`), gripper-agnostic: two
+contacts and an approach.
 
 At run time :func:`posed_grasps` moves them with the detection's registration (the stretch
 included, :func:`~vimex_jax.geometry.register.place`) and builds each one's gripper pose and
@@ -40,7 +40,12 @@ _MIN_CLEARANCE_SHARE = 0.25
 # The approach is checked at these shares of a finger's length back from the grasp.
 _APPROACH_SHARES = (0.0, 0.5, 1.0)
 # The contacts' midpoint sits between these shares of the pad's length behind the fingertips.
-_DEPTH_RANGE = (0.15, 0.85)
+_DEPTH_RANGE = (0.1, 0.85)
+_BLOCK = 64  # grasps per step of seat_grasps
+# Approach directions tried about each closing axis, and the half-width of the slab behind the
+# contacts they are judged in (about a finger's and a palm's reach), metres.
+_APPROACHES = 8
+_SLAB = 0.015
 
 
 class CarriedGrasps(NamedTuple):
@@ -49,21 +54,17 @@ class CarriedGrasps(NamedTuple):
     contacts: (G, 2, 3) the two contact points; the closing axis runs from the first to the
               second.
     approach: (G, 3) unit approach direction (palm → object), perpendicular to the closing axis.
-    depth:    (G,) where the contacts' midpoint sits along the pads: 0 at the fingertips, 1 at
-              the palm (between the shares ``_DEPTH_RANGE``).
     valid:    (G,) False for padding.
     """
 
     contacts: Float[Array, "G 2 3"]
     approach: Float[Array, "G 3"]
-    depth: Float[Array, "G"]
     valid: Bool[Array, "G"]
 
     @classmethod
     def empty(cls, count: int) -> "CarriedGrasps":
         """``count`` padding rows (no candidate)."""
-        return cls(np.zeros((count, 2, 3), np.float32), np.zeros((count, 3), np.float32),
-                   np.zeros(count, np.float32), np.zeros(count, bool))
+        return cls(np.zeros((count, 2, 3), np.float32), np.zeros((count, 3), np.float32), np.zeros(count, bool))
 
     def padded(self, count: int) -> "CarriedGrasps":
         """These candidates padded (or, past ``count``, cut) to ``count`` rows (host arrays)."""
@@ -137,7 +138,7 @@ def antipodal_candidates(
 ) -> CarriedGrasps:
     """``count`` grasp candidates on a scan (:class:`CarriedGrasps`; none when it has no
     antipodal pair): the antipodal pairs of :func:`antipodal_pairs`, each with
-    an approach direction uniform about its closing axis and a depth uniform along the pads.
+    an approach direction uniform about its closing axis.
 
     ``part_prob`` (N, S), optional: the samples' part labels. Each part whose samples hold both
     contacts of some pair (probability ≥ 0.5 at both) then gets an equal share of the
@@ -170,11 +171,16 @@ def antipodal_candidates(
     u = ref - np.sum(ref * axis, 1, keepdims=True) * axis
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     w = np.cross(axis, u)
-    angle = rng.uniform(0.0, 2.0 * np.pi, len(chosen))[:, None]
+    # Of _APPROACHES directions about the closing axis (a random offset each), the one along
+    # which the object reaches least far back behind the contacts, towards where a palm would
+    # be: a pinch on a rim is approached over the rim, not through the body.
+    offset = rng.uniform(0.0, 2.0 * np.pi, (len(chosen), 1))
+    angles = offset + np.linspace(0.0, 2.0 * np.pi, _APPROACHES, endpoint=False)[None]
+    reach = _reach_behind(points[valid], 0.5 * (a + b), axis, u, w, angles, 0.5 * np.linalg.norm(b - a, axis=1))
+    angle = np.take_along_axis(angles, np.argmin(reach, axis=1)[:, None], 1)
     approach = np.cos(angle) * u + np.sin(angle) * w
-    depth = rng.uniform(*_DEPTH_RANGE, len(chosen))
     return CarriedGrasps(np.stack([a, b], 1).astype(np.float32), approach.astype(np.float32),
-                         depth.astype(np.float32), np.ones(len(chosen), bool))
+                         np.ones(len(chosen), bool))
 
 
 def take_candidates(grasps: CarriedGrasps, key, count: int) -> CarriedGrasps:
@@ -188,6 +194,27 @@ def take_candidates(grasps: CarriedGrasps, key, count: int) -> CarriedGrasps:
     return jax.tree.map(lambda a: a[order], grasps)
 
 
+def _reach_behind(points, mid, axis, u, w, angles, half_span, chunk: int = 128) -> np.ndarray:
+    """(G, K) how far the samples reach back behind each grasp's contacts' midpoint (against its
+    approach ``cos θ u + sin θ w``, θ = ``angles``) within the slab a gripper's fingers and
+    palm cover: ``_SLAB`` either side of the closing plane, and ``_SLAB`` past either contact
+    along the closing axis."""
+    out = np.zeros(angles.shape, np.float32)
+    for s in range(0, len(mid), chunk):
+        rel = points[None, :, :] - mid[s:s + chunk, None, :]  # (c, S, 3)
+        lx = np.einsum("csk,ck->cs", rel, axis[s:s + chunk])
+        ru = np.einsum("csk,ck->cs", rel, u[s:s + chunk])
+        rw = np.einsum("csk,ck->cs", rel, w[s:s + chunk])
+        across = np.abs(lx) <= half_span[s:s + chunk, None] + _SLAB
+        for k in range(angles.shape[1]):
+            c, sn = np.cos(angles[s:s + chunk, k])[:, None], np.sin(angles[s:s + chunk, k])[:, None]
+            along = c * ru + sn * rw  # along the approach
+            side = np.abs(c * rw - sn * ru)  # across it, in the closing plane's normal
+            back = np.where(across & (side <= _SLAB), -along, 0.0)
+            out[s:s + chunk, k] = back.max(axis=1)
+    return out
+
+
 def posed_grasps(
     grasps: CarriedGrasps, pose: Float[Array, "4 4"], scale: Float[Array, "3"] | None, ok: Bool[Array, ""],
     config,
@@ -195,8 +222,8 @@ def posed_grasps(
     """The candidates moved by a registration (scan → camera: stretched by ``scale`` along the
     scan's axes, then ``pose``), as gripper poses for ``config.gripper`` (a
     :class:`~vimex_jax.grasp.GraspConfig`): x along the posed contacts, z the posed approach
-    made perpendicular to it, the contacts' midpoint at the candidate's depth along the pads;
-    opening the posed contact width plus ``config.clearance``, up to the gripper's. Returns the
+    made perpendicular to it, the contacts' midpoint near the fingertips (:func:`seat_grasps`
+    then moves them in as far as the object lets the palm come); opening the posed contact width plus ``config.clearance``, up to the gripper's. Returns the
     samples (``contact`` the first contact) and which are real (``ok`` False: none)."""
     rot, trans = pose[:3, :3], pose[:3, 3]
     s = jnp.ones(3) if scale is None else scale
@@ -208,14 +235,43 @@ def posed_grasps(
     z = z - jnp.sum(z * axis, 1, keepdims=True) * axis
     z = z / jnp.maximum(jnp.linalg.norm(z, axis=1, keepdims=True), 1e-9)
     grip = config.gripper
-    along = grip.tip_extent - grasps.depth * grip.finger_length  # the midpoint's gripper-frame z
-    origin = 0.5 * (c[:, 0] + c[:, 1]) - along[:, None] * z
+    along = grip.tip_extent - _DEPTH_RANGE[0] * grip.finger_length  # the midpoint's gripper-frame z
+    origin = 0.5 * (c[:, 0] + c[:, 1]) - along * z
     rot_g = jnp.stack([axis, jnp.cross(z, axis), z], axis=2)
     pose_g = jnp.concatenate([jnp.concatenate([rot_g, origin[:, :, None]], 2),
                               jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0]), (axis.shape[0], 1, 4))], 1)
     width = jnp.minimum(span + config.clearance, grip.max_opening)
     real = grasps.valid & ok & (span + _MIN_CLEARANCE_SHARE * config.clearance <= grip.max_opening)
     return GraspSample(pose_g, width, c[:, 0]), real
+
+
+def seat_grasps(surface, samples: GraspSample, config) -> GraspSample:
+    """Each posed grasp moved along its approach as deep as the posed scan ``surface`` lets the
+    palm come: the contacts' midpoint as far from the fingertips as it can sit, down to
+    ``_DEPTH_RANGE[1]`` of the pad's length, with the palm ``collision.radius`` short of the
+    nearest scan sample in its footprint; no nearer the tips than ``_DEPTH_RANGE[0]`` (a palm
+    that still meets the scan there is a pierced grasp). More of the pads on the object is a
+    firmer hold."""
+    grip = config.gripper
+    n = samples.pose.shape[0]
+    shallow = grip.tip_extent - _DEPTH_RANGE[0] * grip.finger_length
+    deep = grip.tip_extent - _DEPTH_RANGE[1] * grip.finger_length
+    palm_face = grip.tip_extent - grip.finger_length
+
+    def block(poses):
+        rot, org = poses[:, :3, :3], poses[:, :3, 3]
+        d = [surface.points[None, :, j] - org[:, j, None] for j in range(3)]
+        lx, ly, lz = (sum(rot[:, j, a, None] * d[j] for j in range(3)) for a in range(3))
+        under = surface.valid & (jnp.abs(lx) <= 0.5 * grip.palm_width) & (jnp.abs(ly) <= 0.5 * grip.palm_height)
+        return jnp.min(jnp.where(under, lz, jnp.inf), axis=1)  # the sample nearest the palm
+
+    blocks = -(-n // _BLOCK)
+    pad = blocks * _BLOCK - n
+    poses = jnp.concatenate([samples.pose, jnp.broadcast_to(jnp.eye(4, dtype=samples.pose.dtype), (pad, 4, 4))])
+    nearest = jax.lax.map(block, poses.reshape(blocks, _BLOCK, 4, 4)).reshape(-1)[:n]
+    # Moving in by δ along the approach brings that sample δ nearer the palm's face.
+    delta = jnp.clip(nearest - config.collision.radius - palm_face, 0.0, shallow - deep)
+    return samples._replace(pose=samples.pose.at[:, :3, 3].add(delta[:, None] * samples.pose[:, :3, 2]))
 
 
 def carried_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
