@@ -1,21 +1,23 @@
 """Grasps carried by a registered scan: antipodal pairs sampled on the scan, posed by the fit.
 
 When the task holds an object's scan, its grasps can be planned on the scan itself instead of
-on one view: at describe time :func:`antipodal_candidates` samples pairs of surface points
-whose normals oppose within the pads' friction cone (a ray from each sample along its inward
-normal, to where it leaves the solid), each with an approach direction about the closing axis
-They are kept with the scan (:attr:`vimex_jax.scan.Scan.grasps`), gripper-agnostic: two
-contacts and an approach.
+on one view. At describe time :func:`antipodal_candidates` samples pairs of surface points
+whose normals oppose within the pads' friction cone (a ray from each sample into the solid,
+leaning off its inward normal within half the cone, to where it leaves), each approached along
+the direction about its closing axis in which the object reaches least far back behind the
+contacts. They are kept with the scan (:attr:`vimex_jax.scan.Scan.grasps`), gripper-agnostic:
+two contacts and an approach.
 
 At run time :func:`posed_grasps` moves them with the detection's registration (the stretch
 included, :func:`~vimex_jax.geometry.register.place`) and builds each one's gripper pose and
-opening for the engine's gripper; :func:`carried_geometry` drops those the gripper cannot
-take (a gripper point in the completed field's occupied voxels, near a scene point or below
-the support plane, an opening past the gripper's), and the scan's terms rank the rest: both
-pads' friction cones on the posed scan, the scan passing through the gripper, gravity's lever
-about the closing axis and the part under both pads (:mod:`vimex_jax.grasp.contacts`). This is
-the memory of section 4 holding grasps instead of distances: a fitted instance is grasped as
-well as it is fitted.
+opening for the engine's gripper, and :func:`seat_grasps` moves each in as deep as the posed
+scan lets the palm come. :func:`carried_geometry` drops those the gripper cannot take (near a
+seen point or below the support plane at the grasp or on its way in, an opening past the
+gripper's), as does a posed scan passing through the gripper, and the scan's terms rank the
+rest: both pads' friction cones on the posed scan, gravity's torque against what the pads
+resist and the part under both pads (:mod:`vimex_jax.grasp.contacts`). This is the memory of
+section 4 holding grasps instead of distances: a fitted instance is grasped as well as it is
+fitted.
 """
 
 from __future__ import annotations
@@ -81,8 +83,9 @@ def antipodal_pairs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Every valid sample's antipodal partner: the ray from sample i into the solid (its inward
     normal ``-n_i`` leaning by up to half the friction cone, at random for a ``seed``) leaves
-    it at the nearest sample j within ``radius`` of the ray whose outward normal faces along it; the pair is kept when both contacts lie inside the friction cone of
-    the closing axis ``p_j - p_i`` (``atan(friction)``) and ``|p_j - p_i| <= max_width``.
+    it at the nearest sample j within ``radius`` of the ray whose outward normal faces along
+    it. The pair is kept when both contacts lie inside the friction cone of the closing axis
+    ``p_j - p_i`` (``atan(friction)``) and ``|p_j - p_i| <= max_width``.
 
     ``radius`` defaults to the samples' spacing, ``sqrt(area / count)`` of their bounding box's
     surface (an over-estimate on a curved object, which only widens the ray). Returns the pairs'
@@ -137,8 +140,10 @@ def antipodal_candidates(
     part_prob: np.ndarray | None = None, seed: int = 0,
 ) -> CarriedGrasps:
     """``count`` grasp candidates on a scan (:class:`CarriedGrasps`; none when it has no
-    antipodal pair): the antipodal pairs of :func:`antipodal_pairs`, each with
-    an approach direction uniform about its closing axis.
+    antipodal pair): the antipodal pairs of :func:`antipodal_pairs`, each approached along the
+    one of ``_APPROACHES`` directions about its closing axis (at a random offset) along which
+    the object reaches least far back behind the contacts (:func:`_reach_behind`), where a
+    gripper's palm would be.
 
     ``part_prob`` (N, S), optional: the samples' part labels. Each part whose samples hold both
     contacts of some pair (probability ≥ 0.5 at both) then gets an equal share of the
