@@ -31,7 +31,6 @@ from vimex_jax.grasp.carried import (
     CarriedGrasps,
     antipodal_candidates,
     posed_grasps,
-    seat_grasps,
     take_candidates,
     weigh_carried,
 )
@@ -284,8 +283,6 @@ def carried_grasps_all_parts(
 def _carried_all_parts(field, scene, samples, real, config):
     n_parts = field.part_prob.shape[0]
     context = GraspContext(scene, jnp.int32(0), config)
-    if scene.surface is not None:
-        samples = seat_grasps(scene.surface, samples, config)
     geo = weigh_carried(field, context, samples, real)
     contacts = None
     if scene.surface is not None:

@@ -10,11 +10,10 @@ two contacts and an approach.
 
 At run time :func:`posed_grasps` moves them with the detection's registration (the stretch
 included, :func:`~vimex_jax.geometry.register.place`) and builds each one's gripper pose and
-opening for the engine's gripper, and :func:`seat_grasps` moves each in as deep as the posed
-scan lets the palm come. :func:`carried_geometry` drops those the gripper cannot take (near a
-seen point or below the support plane at the grasp or on its way in, an opening past the
-gripper's), as does a posed scan passing through the gripper, and the scan's terms rank the
-rest: both pads' friction cones on the posed scan, gravity's torque against what the pads
+opening for the engine's gripper, the contacts near the fingertips. :func:`carried_geometry`
+drops those the gripper cannot take (near a seen point or below the support plane at the grasp
+or on its way in, an opening past the gripper's), as does a posed scan passing through the
+gripper, and the scan's terms rank the rest: both pads' friction cones on the posed scan, gravity's torque against what the pads
 resist and the part under both pads (:mod:`vimex_jax.grasp.contacts`). This is the memory of
 section 4 holding grasps instead of distances: a fitted instance is grasped as well as it is
 fitted.
@@ -41,9 +40,9 @@ DEFAULT_CANDIDATES = 2048
 _MIN_CLEARANCE_SHARE = 0.25
 # The approach is checked at these shares of a finger's length back from the grasp.
 _APPROACH_SHARES = (0.0, 0.5, 1.0)
-# The contacts' midpoint sits between these shares of the pad's length behind the fingertips.
-_DEPTH_RANGE = (0.1, 0.85)
-_BLOCK = 64  # grasps per step of seat_grasps
+# The contacts' midpoint sits this share of the finger's length behind the fingertips: a pinch
+# near the pads' tips touches the least of a neighbouring part (docs/presets.md).
+_TIP_SHARE = 0.1
 # Approach directions tried about each closing axis, and the half-width of the slab behind the
 # contacts they are judged in (about a finger's and a palm's reach), metres.
 _APPROACHES = 8
@@ -227,8 +226,7 @@ def posed_grasps(
     """The candidates moved by a registration (scan → camera: stretched by ``scale`` along the
     scan's axes, then ``pose``), as gripper poses for ``config.gripper`` (a
     :class:`~vimex_jax.grasp.GraspConfig`): x along the posed contacts, z the posed approach
-    made perpendicular to it, the contacts' midpoint near the fingertips (:func:`seat_grasps`
-    then moves them in as far as the object lets the palm come); opening the posed contact width plus ``config.clearance``, up to the gripper's. Returns the
+    made perpendicular to it, the contacts' midpoint near the fingertips; opening the posed contact width plus ``config.clearance``, up to the gripper's. Returns the
     samples (``contact`` the first contact) and which are real (``ok`` False: none)."""
     rot, trans = pose[:3, :3], pose[:3, 3]
     s = jnp.ones(3) if scale is None else scale
@@ -240,7 +238,7 @@ def posed_grasps(
     z = z - jnp.sum(z * axis, 1, keepdims=True) * axis
     z = z / jnp.maximum(jnp.linalg.norm(z, axis=1, keepdims=True), 1e-9)
     grip = config.gripper
-    along = grip.tip_extent - _DEPTH_RANGE[0] * grip.finger_length  # the midpoint's gripper-frame z
+    along = grip.tip_extent - _TIP_SHARE * grip.finger_length  # the midpoint's gripper-frame z
     origin = 0.5 * (c[:, 0] + c[:, 1]) - along * z
     rot_g = jnp.stack([axis, jnp.cross(z, axis), z], axis=2)
     pose_g = jnp.concatenate([jnp.concatenate([rot_g, origin[:, :, None]], 2),
@@ -248,35 +246,6 @@ def posed_grasps(
     width = jnp.minimum(span + config.clearance, grip.max_opening)
     real = grasps.valid & ok & (span + _MIN_CLEARANCE_SHARE * config.clearance <= grip.max_opening)
     return GraspSample(pose_g, width, c[:, 0]), real
-
-
-def seat_grasps(surface, samples: GraspSample, config) -> GraspSample:
-    """Each posed grasp moved along its approach as deep as the posed scan ``surface`` lets the
-    palm come: the contacts' midpoint as far from the fingertips as it can sit, down to
-    ``_DEPTH_RANGE[1]`` of the pad's length, with the palm ``collision.radius`` short of the
-    nearest scan sample in its footprint; no nearer the tips than ``_DEPTH_RANGE[0]`` (a palm
-    that still meets the scan there is a pierced grasp). More of the pads on the object is a
-    firmer hold."""
-    grip = config.gripper
-    n = samples.pose.shape[0]
-    shallow = grip.tip_extent - _DEPTH_RANGE[0] * grip.finger_length
-    deep = grip.tip_extent - _DEPTH_RANGE[1] * grip.finger_length
-    palm_face = grip.tip_extent - grip.finger_length
-
-    def block(poses):
-        rot, org = poses[:, :3, :3], poses[:, :3, 3]
-        d = [surface.points[None, :, j] - org[:, j, None] for j in range(3)]
-        lx, ly, lz = (sum(rot[:, j, a, None] * d[j] for j in range(3)) for a in range(3))
-        under = surface.valid & (jnp.abs(lx) <= 0.5 * grip.palm_width) & (jnp.abs(ly) <= 0.5 * grip.palm_height)
-        return jnp.min(jnp.where(under, lz, jnp.inf), axis=1)  # the sample nearest the palm
-
-    blocks = -(-n // _BLOCK)
-    pad = blocks * _BLOCK - n
-    poses = jnp.concatenate([samples.pose, jnp.broadcast_to(jnp.eye(4, dtype=samples.pose.dtype), (pad, 4, 4))])
-    nearest = jax.lax.map(block, poses.reshape(blocks, _BLOCK, 4, 4)).reshape(-1)[:n]
-    # Moving in by δ along the approach brings that sample δ nearer the palm's face.
-    delta = jnp.clip(nearest - config.collision.radius - palm_face, 0.0, shallow - deep)
-    return samples._replace(pose=samples.pose.at[:, :3, 3].add(delta[:, None] * samples.pose[:, :3, 2]))
 
 
 def carried_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:

@@ -136,7 +136,7 @@ class ScanContactConfig:
     cone_margin: float = 0.087
     part_weight: float = 6.0
     collision_weight: float = 4.0
-    lever_weight: float = 0.05
+    lever_weight: float = 0.1
 
     def __post_init__(self):
         check_numbers(self, "GraspConfig.scan")
