@@ -100,7 +100,7 @@ def test_posed_grasps_follow_the_stretched_fit(box):
     assert not np.asarray(none).any()
 
 
-def test_take_candidates_draws_real_ones_first_and_pads_a_short_list():
+def test_take_candidates_draws_real_ones_first_and_keeps_a_short_list():
     valid = np.zeros(10, bool)
     valid[[1, 4, 5, 8]] = True
     c = CarriedGrasps(np.arange(60, dtype=np.float32).reshape(10, 2, 3),
@@ -112,9 +112,8 @@ def test_take_candidates_draws_real_ones_first_and_pads_a_short_list():
     assert len(set(ids)) == 6  # without replacement
     other = take_candidates(c, jax.random.key(1), 6)
     assert set(np.asarray(other.approach[:, 0])[:4]) == {1.0, 4.0, 5.0, 8.0}
-    longer = take_candidates(c, jax.random.key(0), 13)
-    assert np.asarray(longer.valid).sum() == 4 and longer.approach[:, 0].shape == (13,)
-    np.testing.assert_array_equal(np.asarray(longer.approach[:, 0])[:10], np.arange(10))
+    every = take_candidates(c, jax.random.key(0), 13)  # fewer than asked: all of them, as they are
+    np.testing.assert_array_equal(np.asarray(every.approach[:, 0]), np.arange(10))
 
 
 def test_a_scans_candidates_are_saved_with_it_and_follow_its_labels(tmp_path, box):
@@ -175,3 +174,20 @@ def test_carried_grasps_are_ranked_on_the_posed_scan(box):
     _, refused = posed_grasps(c, pose, None, jnp.bool_(False), config)
     g = carried_grasps_all_parts(field, *none, samples, refused, config, table, surface)
     assert not np.isfinite(np.asarray(g.log_weight)).any()
+
+
+def test_padded_particles_keep_the_scans_grasps_and_weigh_the_rest_minus_inf():
+    from vimex_jax.engine.stages import pad_particles
+    from vimex_jax.grasp import CARRIED, GraspParticles
+
+    n, parts = 5, 2
+    g = GraspParticles(jnp.broadcast_to(2 * jnp.eye(4), (parts, n, 4, 4)), jnp.ones((parts, n)),
+                       jnp.ones((parts, n, 3)), jnp.log(jnp.full((parts, n), 0.2)), jnp.full((parts, n), CARRIED),
+                       jnp.broadcast_to(jnp.arange(parts)[:, None], (parts, n)), jnp.zeros((parts, 3), jnp.int32))
+    p = pad_particles(g, 8)
+    assert p.log_weight.shape == (parts, 8) and p.pose.shape == (parts, 8, 4, 4)
+    np.testing.assert_array_equal(np.asarray(p.log_weight[:, :n]), np.asarray(g.log_weight))
+    assert np.all(np.isneginf(np.asarray(p.log_weight[:, n:])))
+    np.testing.assert_array_equal(np.asarray(p.part), [[0] * 8, [1] * 8])
+    assert np.all(np.asarray(p.routine) == CARRIED) and np.array_equal(np.asarray(p.best), np.asarray(g.best))
+    assert pad_particles(g, n) is g

@@ -101,6 +101,22 @@ def _collision_points(config: EngineConfig, points: camera.PointImage, mask, gri
     return pts[idx], (-neg_gap) <= config.obstacles.reach
 
 
+def pad_particles(g: GraspParticles, count: int) -> GraspParticles:
+    """Particles with a leading part axis padded to ``count`` per part with ``-inf``-weighted
+    identity grasps (the scan's candidates may be fewer than the particle filter's)."""
+    n = g.log_weight.shape[1]
+    if n == count:
+        return g
+    pad = count - n
+
+    def grow(a, fill):
+        return jnp.concatenate([a, jnp.broadcast_to(jnp.asarray(fill, a.dtype), a.shape[:1] + (pad,) + a.shape[2:])], 1)
+
+    return g._replace(pose=grow(g.pose, jnp.eye(4)), width=grow(g.width, 0.0), contact=grow(g.contact, 0.0),
+                      log_weight=grow(g.log_weight, -jnp.inf), routine=grow(g.routine, g.routine[0, 0]),
+                      part=jnp.broadcast_to(g.part[:, :1], (g.part.shape[0], count)))
+
+
 def _object_points(config: EngineConfig, points: camera.PointImage, mask):
     """Up to ``config.obstacles.points`` of the object's own seen points (inside its mask, on
     the obstacles' pixel stride): (S, 3) and valid (S,)."""
@@ -349,7 +365,8 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
             return infer_grasps_all_parts(field, scene_pts, scene_ok, keys[slot], config.grasp, support, surface)
 
         search = particle_filter
-        if surface is not None and config.shape.scan_grasps:
+        # (A task with fewer candidates than top_k grasps keeps the particle filter.)
+        if surface is not None and config.shape.scan_grasps and config.capacity.grasps >= config.grasp.top_k:
             k_take = jax.random.fold_in(keys[slot], 7)
             candidates = take_candidates(take(arrays.task.scan.grasps, o), k_take, config.grasp.num_particles)
 
@@ -362,7 +379,7 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
                                                 support, surface)
 
             def scan_first():
-                g = carried()
+                g = pad_particles(carried(), config.grasp.num_particles)
                 usable = jnp.any(jnp.isfinite(g.log_weight) & part_valid[slot][:, None])
                 return jax.lax.cond(usable, lambda: g, particle_filter)
 

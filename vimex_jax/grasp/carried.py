@@ -188,12 +188,11 @@ def antipodal_candidates(
 
 
 def take_candidates(grasps: CarriedGrasps, key, count: int) -> CarriedGrasps:
-    """``count`` of the G candidates (static), drawn without replacement, real ones first; when
-    G < ``count`` all of them, padded with invalid rows."""
+    """``min(count, G)`` of the G candidates (static), drawn without replacement, real ones
+    first; all of them when G ≤ ``count``."""
     g = grasps.valid.shape[0]
-    if g < count:
-        pad = count - g
-        return jax.tree.map(lambda a: jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)]), grasps)
+    if g <= count:
+        return grasps
     order = jnp.argsort(jnp.where(grasps.valid, jax.random.uniform(key, (g,)), 2.0))[:count]
     return jax.tree.map(lambda a: a[order], grasps)
 
