@@ -355,7 +355,7 @@ def test_a_task_saved_in_the_layout_before_the_scan_pytree_loads_equal(tmp_path)
     assert scan_keys == {"objects.0.shape.points", "objects.0.shape.normals", "objects.0.shape.areas",
                          "objects.0.shape.valid", "objects.0.shape_descriptors", "objects.0.shape_seen",
                          "objects.0.shape_metadata", "objects.0.shape_part_prob"} | {
-                         f"objects.0.shape_grasps.{f}" for f in ("contacts", "approach", "depth", "valid")}
+                         f"objects.0.shape_grasps.{f}" for f in ("contacts", "approach", "valid")}
     assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True, "metadata": True,
                                                   "part_labels": ["handle", "rim"], "grasps": 0}
     assert manifest["format_version"] == 1
