@@ -54,7 +54,7 @@ class GraspRecord(NamedTuple):
 
     pose: (4, 4) gripper → camera (the gripper frame of docs/design.md, "Conventions"), metres; width: opening, metres;
     log_weight: normalised log-weight over the part's particles; part: part name; routine:
-    "visible" / "occluded"; object: the task object's name; detection: index of the detection
+    "visible" / "occluded" / "scan"; object: the task object's name; detection: index of the detection
     in its scene's result.
     """
 
