@@ -247,16 +247,14 @@ def posed_grasps(
     return GraspSample(pose_g, width, c[:, 0]), real
 
 
-def carried_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
+def carried_geometry(context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
     """0 for a posed candidate the gripper can take, ``-inf`` otherwise: at the grasp and coming
     in along its approach from a finger's length back, no gripper point within
     ``collision.radius`` of a valid scene point (the caller includes the object's own seen
     points: the scan stands for the object, but a fit is not exact) and every one
-    ``collision.support_clearance`` above the support plane. ``field`` is not read: the posed
-    scan, not the field's voxels, is the object's solid (:func:`~vimex_jax.grasp.contacts.
-    scan_contacts` refuses a grasp it passes through), and the scan's terms rank the candidates
-    that pass."""
-    del field
+    ``collision.support_clearance`` above the support plane. The field's voxels are not read:
+    the posed scan is the object's solid (a grasp it passes through is refused where the scan's
+    contacts are weighed), and the scan's terms rank the candidates that pass."""
     cfg = context.config
     grip = cfg.gripper
     local = gripper_points_by_axis(grip, particle.width)
@@ -274,6 +272,6 @@ def carried_geometry(field: ObjectField, context: GraspContext, particle: GraspS
 def weigh_carried(field: ObjectField, context: GraspContext, samples: GraspSample, real: Bool[Array, "G"]):
     """:func:`carried_geometry` of every posed candidate, ``-inf`` where not ``real`` or the
     field is not valid."""
-    logw = jax.vmap(carried_geometry, in_axes=(None, None, 0))(field, context, samples)
+    logw = jax.vmap(carried_geometry, in_axes=(None, 0))(context, samples)
     return jnp.where(real & field.valid, logw, NEG_INF)
 

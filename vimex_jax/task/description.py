@@ -24,6 +24,12 @@ from vimex_jax.task.arrays import TaskArrays, TaskCapacity, task_arrays
 from vimex_jax.task.objects import DECISIONS, DEFAULT_K, NegativeRef, ObjectDescription, describe_identity, identity_diff
 
 
+def _candidate_count(scan: Scan) -> int:
+    """How many grasp candidates to sample on ``scan`` again: as many as it holds (the default
+    when it holds none)."""
+    return len(scan.grasps.valid) if scan.grasps is not None and len(scan.grasps.valid) else DEFAULT_CANDIDATES
+
+
 def _as_batch(x, trailing: int, what: str) -> np.ndarray:
     """Float32 array with ``trailing`` non-batch axes; a single example gains a batch axis."""
     arr = np.asarray(x, dtype=np.float32)
@@ -293,9 +299,8 @@ class TaskDescription:
         if part_prob is None:
             if obj.scan is not None:
                 scan = obj.scan
-                count = DEFAULT_CANDIDATES if scan.grasps is None else len(scan.grasps.valid) or DEFAULT_CANDIDATES
-                obj.scan = scan._replace(parts=None, labelled=False,
-                                         grasps=antipodal_candidates(scan.points, scan.normals, scan.valid, count))
+                obj.scan = scan._replace(parts=None, labelled=False, grasps=antipodal_candidates(
+                    scan.points, scan.normals, scan.valid, _candidate_count(scan)))
             return
         if obj.scan is None:
             raise InputError(f"object {name!r} has no scan: call set_shape before set_shape_parts")
@@ -325,8 +330,7 @@ class TaskDescription:
             i = int(np.argmax(total))
             raise InputError(f"object {name!r} scan part labels sum to {total[i]:.4f} > 1 over the parts at sample {i}")
         scan = obj.scan
-        count = DEFAULT_CANDIDATES if scan.grasps is None else len(scan.grasps.valid) or DEFAULT_CANDIDATES
-        grasps = antipodal_candidates(scan.points, scan.normals, scan.valid, count,
+        grasps = antipodal_candidates(scan.points, scan.normals, scan.valid, _candidate_count(scan),
                                       part_prob=np.stack([rows[p] for p in obj.parts]) if rows else None)
         obj.scan = scan._replace(parts=rows, labelled=True, grasps=grasps)
 
