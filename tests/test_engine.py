@@ -175,6 +175,36 @@ def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_
             np.testing.assert_allclose(other, np.broadcast_to(prior(det.object)[:, None], other.shape), atol=1e-6)
 
 
+def test_a_fitted_detection_is_grasped_with_its_scans_candidates(setup, two_object_scene, two_object_result):
+    """The fitted mug takes its grasps from its scan's candidates (routine "scan"), the best of
+    each part closing with both pads inside the friction cone on the posed scan; a detection
+    without a fit keeps the particle filter's, and with ``scan_grasps`` off so does the mug."""
+    from vimex_jax.grasp.contacts import pad_contacts, posed_surface
+
+    engine, negatives = setup
+    fitted = [d for d in two_object_result if d.shape.ok]
+    assert fitted and all(d.object == SCANNED for d in fitted)
+    scan = engine.task.objects[SCANNED].scan
+    limit = np.cos(np.arctan(engine.config.grasp.scan.friction))
+    for det in fitted:
+        surface = posed_surface(jnp.asarray(scan.points), jnp.asarray(scan.normals), jnp.asarray(scan.valid),
+                                jnp.asarray(det.shape.pose), jnp.bool_(True), jnp.asarray(det.shape.scale))
+        for part, grasps in det.best_grasps.items():
+            assert grasps and all(g.routine == "scan" for g in grasps), part
+            best = grasps[0]
+            found, cos = pad_contacts(surface, jnp.asarray(best.pose), jnp.float32(best.width),
+                                      engine.config.grasp.gripper, engine.config.grasp.scan.contact_depth)
+            assert np.asarray(found).all() and np.all(np.asarray(cos) >= limit - 0.05), part
+    for det in two_object_result:
+        if not det.shape.ok:
+            assert all(g.routine in ("visible", "occluded") for gs in det.best_grasps.values() for g in gs)
+    off = engine.config.replace(shape=dataclasses.replace(engine.config.shape, scan_grasps=False))
+    result = E.Engine(engine.task, engine.featurizer, off, negatives=negatives).infer(
+        two_object_scene.rgb, two_object_scene.depth, INTR._asdict(), key=0)
+    routines = {g.routine for d in result for gs in d.best_grasps.values() for g in gs}
+    assert routines and routines <= {"visible", "occluded"}
+
+
 @pytest.mark.slow
 def test_near_tie_goes_to_the_object_whose_scan_fits(setup, two_object_scene):
     """Both objects accept a proposal, the pan's positive nearer by less than the margin: the
