@@ -5,7 +5,8 @@ Two routines propose and weigh grasps on an :class:`~vimex_jax.fields.ObjectFiel
 an antipodal distance inside) and ``occluded`` (top-down: fingers straddle the unseen body).
 :func:`infer_grasps` runs both, mixes them and returns :class:`GraspParticles`. Both routines
 are :class:`~vimex_jax.grasp.affordance.Affordance` instances, the generic interface a new task
-is written in.
+is written in. Where a scan is registered to the object, :func:`carried_grasps_all_parts`
+weighs the scan's own antipodal grasps instead, posed by the fit (:mod:`vimex_jax.grasp.carried`).
 """
 
 from __future__ import annotations
