@@ -32,6 +32,7 @@ from vimex_jax.errors import InputError
 from vimex_jax.fields import ObjectField
 from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
 from vimex_jax.grasp.terms import GraspContext, GraspSample, below_support
+from vimex_jax.grasp.visible import frame_pose
 
 NEG_INF = -jnp.inf
 #: Grasp candidates kept with a scan (``TaskDescription.set_shape``).
@@ -170,7 +171,8 @@ def antipodal_candidates(
     chosen = np.concatenate([rng.choice(pool, share, replace=share > len(pool)) for pool, share in zip(pools, shares)])
     chosen = rng.permutation(chosen)  # any leading rows are a sample of all of them (TaskCapacity.grasps)
     a, b = points[i[chosen]], points[j[chosen]]
-    axis = (b - a) / np.linalg.norm(b - a, axis=1, keepdims=True)
+    span = np.linalg.norm(b - a, axis=1)
+    axis = (b - a) / span[:, None]
     ref = np.where(np.abs(axis[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     u = ref - np.sum(ref * axis, 1, keepdims=True) * axis
     u /= np.linalg.norm(u, axis=1, keepdims=True)
@@ -180,7 +182,7 @@ def antipodal_candidates(
     # be: a pinch on a rim is approached over the rim, not through the body.
     offset = rng.uniform(0.0, 2.0 * np.pi, (len(chosen), 1))
     angles = offset + np.linspace(0.0, 2.0 * np.pi, _APPROACHES, endpoint=False)[None]
-    reach = _reach_behind(points[valid], 0.5 * (a + b), axis, u, w, angles, 0.5 * np.linalg.norm(b - a, axis=1))
+    reach = _reach_behind(points[valid], 0.5 * (a + b), axis, u, w, angles, 0.5 * span)
     angle = np.take_along_axis(angles, np.argmin(reach, axis=1)[:, None], 1)
     approach = np.cos(angle) * u + np.sin(angle) * w
     return CarriedGrasps(np.stack([a, b], 1).astype(np.float32), approach.astype(np.float32),
@@ -239,9 +241,7 @@ def posed_grasps(
     grip = config.gripper
     along = grip.tip_extent - _TIP_SHARE * grip.finger_length  # the midpoint's gripper-frame z
     origin = 0.5 * (c[:, 0] + c[:, 1]) - along * z
-    rot_g = jnp.stack([axis, jnp.cross(z, axis), z], axis=2)
-    pose_g = jnp.concatenate([jnp.concatenate([rot_g, origin[:, :, None]], 2),
-                              jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0]), (axis.shape[0], 1, 4))], 1)
+    pose_g = jax.vmap(frame_pose)(axis, z, origin)
     width = jnp.minimum(span + config.clearance, grip.max_opening)
     real = grasps.valid & ok & (span + _MIN_CLEARANCE_SHARE * config.clearance <= grip.max_opening)
     return GraspSample(pose_g, width, c[:, 0]), real

@@ -1,7 +1,7 @@
 """What both grasp routines and the scan contacts share: the scene, one particle, shared terms.
 
 The modules of ``vimex_jax.grasp`` import this one and :mod:`~vimex_jax.grasp.config`, never
-each other in a circle: ``terms`` ← ``contacts``, ``visible`` ← ``occluded``, ``particles``.
+each other in a circle: ``terms`` ← ``contacts``, ``visible`` ← ``occluded``, ``carried``, ``particles``.
 """
 
 from __future__ import annotations
