@@ -91,8 +91,8 @@ def antipodal_pairs(
     surface (an over-estimate on a curved object, which only widens the ray). Returns the pairs'
     sample indices ``i``, ``j`` (K,) each, into the full arrays."""
     idx = np.flatnonzero(valid)
-    p = np.asarray(points, np.float64)[idx]
-    n = np.asarray(normals, np.float64)[idx]
+    p = np.asarray(points, np.float32)[idx]
+    n = np.asarray(normals, np.float32)[idx]
     if len(p) < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     if radius is None:
@@ -100,7 +100,6 @@ def antipodal_pairs(
         area = 2.0 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[0] * ext[2])
         radius = float(np.sqrt(area / len(p)))
     cos_cone = np.cos(np.arctan(friction))
-    sq = np.sum(p * p, axis=1)
     # Each ray leans off the inward normal by up to half the cone, so that a round body gives
     # chords as well as diameters (a ray along the normal of a cylinder crosses its axis).
     rng = np.random.default_rng(seed)
@@ -109,30 +108,43 @@ def antipodal_pairs(
     tilt /= np.maximum(np.linalg.norm(tilt, axis=1, keepdims=True), 1e-12)
     lean = np.tan(0.5 * np.arctan(friction)) * np.sqrt(rng.uniform(size=(len(p), 1)))
     rays = -n + lean * tilt
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    first, second = [], []
-    for s in range(0, len(p), chunk):
-        d = rays[s:s + chunk]  # (c, 3) inward rays
-        q = p[s:s + chunk]
-        # Along the ray t = (p_j - p_i)·d and across it |p_j - p_i|² - t², as products.
-        t = d @ p.T - np.sum(q * d, axis=1, keepdims=True)
-        perp2 = sq[None, :] + sq[s:s + chunk, None] - 2.0 * (q @ p.T) - t * t
-        exits = d @ n.T > 0.0
-        hit = exits & (perp2 <= radius * radius) & (t > 0.5 * radius) & (t <= max_width)
-        t = np.where(hit, t, np.inf)
-        j = np.argmin(t, axis=1)
-        found = np.isfinite(t[np.arange(len(j)), j])
-        i = np.arange(s, s + len(j))[found]
-        j = j[found]
-        axis = p[j] - p[i]
-        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-        # The first finger presses along +axis onto inward normal -n_i, the second along -axis
-        # onto -n_j.
-        inside = (np.sum(axis * -n[i], 1) >= cos_cone) & (np.sum(axis * n[j], 1) >= cos_cone)
-        first.append(i[inside])
-        second.append(j[inside])
-    i, j = np.concatenate(first), np.concatenate(second)
-    return idx[i], idx[j]
+    rays = (rays / np.linalg.norm(rays, axis=1, keepdims=True)).astype(np.float32)
+    j, found = (np.asarray(a) for a in _ray_exits(_chunked(rays, chunk), _chunked(p, chunk), p, n,
+                                                   radius, max_width))
+    i = np.flatnonzero(found[: len(p)])
+    j = j[: len(p)][i]
+    axis = p[j] - p[i]
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    # The first finger presses along +axis onto inward normal -n_i, the second along -axis
+    # onto -n_j.
+    inside = (np.sum(axis * -n[i], 1) >= cos_cone) & (np.sum(axis * n[j], 1) >= cos_cone)
+    return idx[i[inside]], idx[j[inside]]
+
+
+def _chunked(x: np.ndarray, chunk: int) -> np.ndarray:
+    """``x`` (N, ...) as (ceil(N / chunk), chunk, ...), the last chunk padded with its first row."""
+    pad = -len(x) % chunk
+    x = np.concatenate([x, np.repeat(x[:1], pad, axis=0)]) if pad else x
+    return x.reshape(-1, chunk, *x.shape[1:])
+
+
+@jax.jit
+def _ray_exits(rays, starts, p, n, radius, max_width):
+    """Per ray (chunks (C, c, 3) of ``rays`` from ``starts``), the nearest sample j within
+    ``radius`` of it, more than half a radius and at most ``max_width`` along it, whose outward
+    normal faces along the ray: j and whether there is one, (C·c,) each."""
+
+    def chunk(dq):
+        d, q = dq
+        rel = p[None, :, :] - q[:, None, :]  # (c, S, 3)
+        t = jnp.einsum("csk,ck->cs", rel, d)  # along the ray; across it |rel|² - t²
+        perp2 = jnp.sum(rel * rel, axis=-1) - t * t
+        hit = (d @ n.T > 0.0) & (perp2 <= radius * radius) & (t > 0.5 * radius) & (t <= max_width)
+        t = jnp.where(hit, t, jnp.inf)
+        return jnp.argmin(t, axis=1), jnp.isfinite(jnp.min(t, axis=1))
+
+    j, found = jax.lax.map(chunk, (rays, starts))
+    return j.reshape(-1), found.reshape(-1)
 
 
 def antipodal_candidates(
@@ -204,20 +216,25 @@ def _reach_behind(points, mid, axis, u, w, angles, half_span, chunk: int = 128) 
     approach ``cos θ u + sin θ w``, θ = ``angles``) within the slab a gripper's fingers and
     palm cover: ``_SLAB`` either side of the closing plane, and ``_SLAB`` past either contact
     along the closing axis."""
-    out = np.zeros(angles.shape, np.float32)
-    for s in range(0, len(mid), chunk):
-        rel = points[None, :, :] - mid[s:s + chunk, None, :]  # (c, S, 3)
-        lx = np.einsum("csk,ck->cs", rel, axis[s:s + chunk])
-        ru = np.einsum("csk,ck->cs", rel, u[s:s + chunk])
-        rw = np.einsum("csk,ck->cs", rel, w[s:s + chunk])
-        across = np.abs(lx) <= half_span[s:s + chunk, None] + _SLAB
-        for k in range(angles.shape[1]):
-            c, sn = np.cos(angles[s:s + chunk, k])[:, None], np.sin(angles[s:s + chunk, k])[:, None]
-            along = c * ru + sn * rw  # along the approach
-            side = np.abs(c * rw - sn * ru)  # across it, in the closing plane's normal
-            back = np.where(across & (side <= _SLAB), -along, 0.0)
-            out[s:s + chunk, k] = back.max(axis=1)
-    return out
+    rows = [_chunked(np.asarray(x, np.float32), chunk) for x in (mid, axis, u, w, angles, half_span)]
+    return np.asarray(_reach_kernel(jnp.asarray(points, jnp.float32), *rows))[: len(mid)]
+
+
+@jax.jit
+def _reach_kernel(points, mid, axis, u, w, angles, half_span):
+    def chunk(row):
+        m, ax, uu, ww, ang, half = row
+        rel = points[None, :, :] - m[:, None, :]  # (c, S, 3)
+        lx = jnp.einsum("csk,ck->cs", rel, ax)
+        ru = jnp.einsum("csk,ck->cs", rel, uu)
+        rw = jnp.einsum("csk,ck->cs", rel, ww)
+        across = jnp.abs(lx) <= half[:, None] + _SLAB
+        c, sn = jnp.cos(ang)[:, :, None], jnp.sin(ang)[:, :, None]  # (c, K, 1)
+        along = c * ru[:, None] + sn * rw[:, None]  # along the approach
+        side = jnp.abs(c * rw[:, None] - sn * ru[:, None])  # across it, in the closing plane's normal
+        return jnp.max(jnp.where(across[:, None] & (side <= _SLAB), -along, 0.0), axis=-1)
+
+    return jax.lax.map(chunk, (mid, axis, u, w, angles, half_span)).reshape(-1, angles.shape[-1])
 
 
 def posed_grasps(
