@@ -25,7 +25,7 @@ no grasp (no particle with finite weight), then the referee's own reason.
     python benchmarks/grasp_sim.py --split heldout --referee physics
     python benchmarks/grasp_sim.py --split train --gripper robotiq_2f85
     python benchmarks/grasp_sim.py --quick                       # 6 scenes, a smoke test
-    python benchmarks/grasp_sim.py --grasp part_mass.weight=6    # one setting against the defaults
+    python benchmarks/grasp_sim.py --grasp cone_margin=0.05     # one setting against the defaults
     python benchmarks/grasp_sim.py --no-shape-completion         # one-view fields only
 """
 
@@ -83,7 +83,7 @@ def parse_args(argv):
     ap.add_argument("--no-shape-completion", action="store_true",
                     help="grasp from the one-view fields alone (EngineConfig.shape = None)")
     ap.add_argument("--grasp", action="append", default=[], metavar="PATH=VALUE",
-                    help="override a GraspConfig number by its dotted path, e.g. --grasp part_mass.weight=4")
+                    help="override a GraspConfig number by its dotted path, e.g. --grasp cone_margin=0.05")
     ap.add_argument("--engine", action="append", default=[], metavar="PATH=VALUE",
                     help="override an EngineConfig number by its dotted path, e.g. --engine shape.part_weight=0")
     ap.add_argument("--classical", action="append", default=[], metavar="FIELD=VALUE",

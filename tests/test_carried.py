@@ -162,10 +162,10 @@ def test_carried_grasps_are_ranked_on_the_posed_scan(box):
     assert not pierced[ok].any()
     for i in np.flatnonzero(ok):
         pts = gripper_points(config.gripper, samples.width[i]) @ np.asarray(samples.pose[i, :3, :3]).T + np.asarray(samples.pose[i, :3, 3])
-        assert np.all(pts @ np.asarray(table[:3]) + 0.03 >= config.collision.support_clearance - 1e-6)
+        assert np.all(pts @ np.asarray(table[:3]) + 0.03 >= config.support_clearance - 1e-6)
     best = int(g.best[0, 0])
     found, cos = pad_contacts(surface, samples.pose[best], samples.width[best], config.gripper, 0.0005)
-    assert np.asarray(found).all() and np.all(np.asarray(cos) >= np.cos(np.arctan(config.scan.friction)) - 1e-3)
+    assert np.asarray(found).all() and np.all(np.asarray(cos) >= np.cos(np.arctan(config.friction)) - 1e-3)
     # A wall of seen points around the box, or a refused fit: nothing is admissible.
     ring = np.asarray(surface.points)[np.asarray(surface.valid)][::8]
     wall = jnp.asarray(np.concatenate([ring + d for d in np.eye(3, dtype=np.float32) * 0.01]))

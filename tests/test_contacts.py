@@ -8,7 +8,16 @@ import pytest
 
 from vimex_jax.configs import replace_path
 from vimex_jax.geometry import se3
-from vimex_jax.grasp import GraspConfig, GripperConfig, ScanContactConfig
+from vimex_jax.grasp import GraspConfig, GripperConfig
+from vimex_jax.grasp.config import (
+    ALIGN_TEMPERATURE,
+    CONE_WEIGHT,
+    CONTACT_DEPTH,
+    LEVER_WEIGHT,
+    PAD_MARGIN,
+    PIERCE_WEIGHT,
+    SCAN_PART_WEIGHT,
+)
 from vimex_jax.grasp.contacts import pad_contacts, posed_surface, scan_contact_term
 from vimex_jax.memory import shape_model
 from vimex_jax.sim import GraspEvaluator, make_object, make_scene
@@ -49,47 +58,51 @@ def test_pads_meet_the_slab_faces_at_the_closing_angle(slab):
         assert not found[row].any() and np.all(cos[row] == -1.0)
 
 
-# The cone and the pad as they are, and no charge for the scan inside the gripper: the slab's
-# grasps sit their palm 5 mm into it, which the cone tests do not care about.
-BARE = GraspConfig(scan=ScanContactConfig(cone_margin=0.0, pad_margin=0.0, collision_weight=0.0))
+# The cone as it is, no margin kept in hand.
+BARE = GraspConfig(cone_margin=0.0)
+
+
+def _cone_term(surface, poses, widths, config=BARE):
+    """The scan term without the charge for a scan inside the gripper (the slab's grasps sit
+    their palm 5 mm into it, which the cone tests do not care about)."""
+    from vimex_jax.grasp.contacts import scan_contacts
+
+    c = scan_contacts(surface, poses, widths, config)
+    return np.asarray(c.term) + PIERCE_WEIGHT * np.asarray(c.pierced)
 
 
 def test_scan_term_is_zero_inside_the_cone_and_grows_outside(slab):
     config = BARE
     poses = jnp.asarray(np.stack([_about_z(0), _about_z(15), _about_z(35), _about_z(50)]))
     widths = jnp.full((4,), 0.07, jnp.float32)
-    term = np.asarray(scan_contact_term(slab, poses, widths, config))
+    term = _cone_term(slab, poses, widths)
     # atan(0.4) = 21.8°: 0° and 15° are inside the cone, 35° and 50° outside, 50° worse.
     np.testing.assert_allclose(term[:2], 0.0, atol=1e-6)
     limit = 1 / np.sqrt(1 + 0.4**2)
-    w = config.scan.contact_weight
-    np.testing.assert_allclose(term[2], -w * 2 * (limit - np.cos(np.radians(35))) / config.align_temperature, rtol=0.15)
+    np.testing.assert_allclose(term[2], -CONE_WEIGHT * 2 * (limit - np.cos(np.radians(35))) / ALIGN_TEMPERATURE, rtol=0.15)
     assert term[3] < term[2] < 0
-    # The weight scales it; an empty surface (a refused registration) weighs nothing.
-    half = np.asarray(scan_contact_term(slab, poses, widths, replace_path(BARE, "scan.contact_weight", 0.5)))
-    np.testing.assert_allclose(half, 0.5 / w * term, rtol=1e-5)
+    # An empty surface (a refused registration) weighs nothing.
     empty = slab._replace(valid=jnp.zeros_like(slab.valid))
     np.testing.assert_array_equal(np.asarray(scan_contact_term(empty, poses, widths, config)), 0.0)
 
 
 def test_the_cone_margin_and_the_pad_margin_make_the_scan_term_stricter(slab):
     """A margin on the cone weighs a contact 20° off (inside atan 0.4 = 21.8°) when 2° are kept
-    in hand; a margin on the pad's width finds a face 1 mm beside the pad, which the bare pad
-    misses (a finger that meets nothing counts as the worst angle)."""
+    in hand; the pad's margin (PAD_MARGIN, 1.5 mm) finds a face 1 mm beside the pad and misses
+    one 2.5 mm beside it (a finger that meets nothing counts as the worst angle)."""
     widths = jnp.full((1,), 0.07, jnp.float32)
     turned = jnp.asarray(_about_z(20)[None])
-    np.testing.assert_allclose(np.asarray(scan_contact_term(slab, turned, widths, BARE)), 0.0, atol=1e-6)
-    kept = np.asarray(scan_contact_term(slab, turned, widths, replace_path(BARE, "scan.cone_margin", np.radians(2.0))))
-    expected = -BARE.scan.contact_weight * 2 * (np.cos(np.arctan(0.4) - np.radians(2.0)) - np.cos(np.radians(20))) / BARE.align_temperature
+    np.testing.assert_allclose(_cone_term(slab, turned, widths), 0.0, atol=1e-6)
+    kept = _cone_term(slab, turned, widths, replace_path(BARE, "cone_margin", np.radians(2.0)))
+    expected = -CONE_WEIGHT * 2 * (np.cos(np.arctan(0.4) - np.radians(2.0)) - np.cos(np.radians(20))) / ALIGN_TEMPERATURE
     np.testing.assert_allclose(kept, expected, rtol=0.3)
     assert kept[0] < 0
-    # The slab's edge at y = -0.04 sits 1 mm beyond the pad's edge at y = -0.01.
-    beside = jnp.asarray(_about_z(0, (0.0, 0.051, 0.0))[None])
-    bare = np.asarray(scan_contact_term(slab, beside, widths, BARE))
-    wide = np.asarray(scan_contact_term(slab, beside, widths, replace_path(BARE, "scan.pad_margin", 0.0015)))
+    # The slab's edge at y = -0.04 sits 1 mm, then 2.5 mm, beyond the pad's edge at y = -0.01.
+    near = _cone_term(slab, jnp.asarray(_about_z(0, (0.0, 0.051, 0.0))[None]), widths)
+    far = _cone_term(slab, jnp.asarray(_about_z(0, (0.0, 0.0525, 0.0))[None]), widths)
     limit = 1 / np.sqrt(1 + 0.4**2)
-    np.testing.assert_allclose(bare, -BARE.scan.contact_weight * 2 * (limit + 1) / BARE.align_temperature, rtol=1e-4)
-    assert wide[0] > bare[0] + 10
+    np.testing.assert_allclose(far, -CONE_WEIGHT * 2 * (limit + 1) / ALIGN_TEMPERATURE, rtol=1e-4)
+    assert near[0] > far[0] + 10
 
 
 def test_posed_surface_moves_the_samples_and_a_refused_fit_leaves_none(slab):
@@ -158,7 +171,7 @@ def test_a_pad_inside_a_concave_wall_touches_with_its_corners():
     pose[:3, :3] = np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]], np.float32).T
     pose[:3, 3] = (r_in + wall / 2, 0.0, 0.045)
     half = 0.5 * GRIPPER.finger_width
-    for depth, square in ((GraspConfig().scan.contact_depth, False), (0.002, True)):
+    for depth, square in ((CONTACT_DEPTH, False), (0.002, True)):
         found, cos = _contacts(surface, jnp.asarray(pose[None]), jnp.asarray([0.03]), GRIPPER, depth)
         angle = np.degrees(np.arccos(np.clip(np.asarray(cos[0]), -1, 1)))
         assert np.asarray(found[0]).all() and angle[1] < 3.0  # the outer pad meets the convex side squarely
@@ -187,7 +200,7 @@ def test_scan_contacts_agree_with_the_mesh_referee(name):
     widths = np.full(len(poses), 0.08)
     referee = GraspEvaluator(scene).evaluate(poses, widths, 0, make_object(name).part_names[0])
     found, cos = _contacts(surface, jnp.asarray(poses, jnp.float32), jnp.asarray(widths, jnp.float32), GRIPPER,
-                          GraspConfig().scan.contact_depth)
+                          CONTACT_DEPTH)
     limit = 1 / np.sqrt(1 + 0.4**2)
     ours = np.asarray(found).all(1) & (np.asarray(cos) >= limit).all(1)
     theirs = np.asarray(referee.antipodal)
@@ -199,7 +212,7 @@ def test_scan_contacts_agree_with_the_mesh_referee(name):
 def test_a_scan_through_the_gripper_is_charged():
     """A plate 4 cm thick and 3 cm tall between the fingers: a pad 1 mm into its face pierces
     it, one 3 mm in too, and so does the palm lowered onto its edge; a pierced grasp's term is
-    lower by exactly ``scan.collision_weight``, and 0 charges nothing."""
+    lower by ``PIERCE_WEIGHT``."""
     from vimex_jax.grasp.contacts import scan_contacts
 
     box = o3d.geometry.TriangleMesh.create_box(0.04, 0.08, 0.03).translate((-0.02, -0.04, -0.015))
@@ -210,15 +223,16 @@ def test_a_scan_through_the_gripper_is_charged():
     # 3 cm higher, its face 2 cm into the plate from below.
     poses = jnp.asarray(np.stack([_about_z(0)] * 3 + [_about_z(0, (0, 0, 0.03))]))
     widths = jnp.asarray([0.06, 0.038, 0.034, 0.06], jnp.float32)
-    charged = replace_path(BARE, "scan.collision_weight", 3.0)
-    hit = scan_contacts(plate, poses, widths, charged)
+    hit = scan_contacts(plate, poses, widths, BARE)
     np.testing.assert_array_equal(np.asarray(hit.pierced), [False, True, True, True])
-    free = scan_contacts(plate, poses, widths, replace_path(charged, "scan.collision_weight", 0.0))
-    np.testing.assert_array_equal(np.asarray(free.pierced), np.asarray(hit.pierced))
-    np.testing.assert_allclose(np.asarray(hit.term), np.asarray(free.term) - 3.0 * np.asarray(hit.pierced), atol=1e-5)
+    # The clear grasp and the lowered palm close square on the faces: only the charge differs;
+    # pads started inside the plate find no square face and are charged the cone's term too.
+    term = np.asarray(hit.term)
+    np.testing.assert_allclose(term[[0, 3]], [0.0, -PIERCE_WEIGHT], atol=1e-5)
+    assert np.all(term[1:3] <= -PIERCE_WEIGHT)
     # A refused fit pierces nothing.
     refused = plate._replace(valid=jnp.zeros_like(plate.valid))
-    assert not np.asarray(scan_contacts(refused, poses, widths, charged).pierced).any()
+    assert not np.asarray(scan_contacts(refused, poses, widths, BARE).pierced).any()
 
 
 def test_the_scan_inside_the_gripper_agrees_with_the_referees_collisions():
@@ -276,7 +290,7 @@ def test_the_scan_part_term_reads_the_part_under_each_pad(slab):
     widths = jnp.asarray([0.07, 0.07, 0.1], jnp.float32)
     contacts = scan_contacts(labelled, poses, widths, BARE)
     assert np.asarray(contacts.found).all()
-    w = BARE.scan.part_weight
+    w = SCAN_PART_WEIGHT
     on0 = np.asarray(scan_part_term(labelled, contacts, jnp.int32(0), BARE))
     on1 = np.asarray(scan_part_term(labelled, contacts, jnp.int32(1), BARE))
     np.testing.assert_allclose(on0[:2], [0.0, -w], atol=1e-5)
@@ -285,8 +299,6 @@ def test_the_scan_part_term_reads_the_part_under_each_pad(slab):
     np.testing.assert_allclose([on0[2], on1[2]], [-w / 2, -w / 2], atol=1e-5)
     # The contacts' friction-cone term is scan_contact_term's.
     np.testing.assert_allclose(np.asarray(contacts.term), np.asarray(scan_contact_term(labelled, poses, widths, BARE)))
-    half = np.asarray(scan_part_term(labelled, contacts, jnp.int32(1), replace_path(BARE, "scan.part_weight", w / 2)))
-    np.testing.assert_allclose(half, 0.5 * on1, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(scan_part_term(slab, contacts, jnp.int32(1), BARE)), 0.0)
     refused = labelled._replace(valid=jnp.zeros_like(slab.valid))
     np.testing.assert_array_equal(
@@ -343,16 +355,17 @@ def test_a_pad_in_a_concave_wall_touches_with_its_corners_and_on_a_convex_one_li
         return np.degrees(np.arcsin(y / r))
 
     found, cos = pad_contacts(surface, pose, width, GRIPPER, depth)
-    assert np.asarray(found).all()
+    found_m, cos_m = pad_contacts(surface, pose, width, GRIPPER, depth, PAD_MARGIN)  # the scan term's pad
+    assert np.asarray(found).all() and np.asarray(found_m).all()
     planned = np.degrees(np.arccos(np.clip(np.asarray(cos), -1, 1)))
     np.testing.assert_allclose(planned[0], concave_angle(0.010), atol=1.5)
     assert planned[1] < 3.0
     # Past a 15° cone (μ = 0.27) the inner pad is outside, the outer one inside.
-    config = replace_path(BARE, "scan.friction", 0.27)
+    config = replace_path(BARE, "friction", 0.27)
     limit = np.cos(np.arctan(0.27))
-    term = float(scan_contact_term(surface, pose[None], width[None], config)[0])
-    w = config.scan.contact_weight
-    np.testing.assert_allclose(term, -w * (limit - np.cos(np.radians(planned[0]))) / config.align_temperature, rtol=1e-3)
+    term = float(_cone_term(surface, pose[None], width[None], config)[0])
+    np.testing.assert_allclose(term, -CONE_WEIGHT * (limit - float(cos_m[0])) / ALIGN_TEMPERATURE, rtol=1e-3)
+    assert np.degrees(np.arccos(float(cos_m[0]))) > 15.0 and float(cos_m[1]) >= limit
     assert term < -1.0
 
 
@@ -385,7 +398,7 @@ def test_the_lever_term_weighs_gravity_s_torque_against_what_the_pads_resist():
     bar about the closing axis, which only the patches' torsion resists: ``0.1 / (4/3 μ a)``.
     Closed along the vertical there, the torque is about the approach's normal (the pad's y),
     which the pads resist by pressure along their 2 cm patches and friction across the 2 cm
-    gap: ``0.1 / (e_y + μ g + pad_margin)``, a smaller charge. No plane or no weight: none."""
+    gap: ``0.1 / (e_y + μ g + PAD_MARGIN)``, a smaller charge. No plane or no centre: none."""
     from vimex_jax.grasp.contacts import lever_term, scan_contacts
 
     box = o3d.geometry.TriangleMesh.create_box(0.02, 0.30, 0.02).translate((-0.01, -0.15, -0.01))
@@ -397,26 +410,25 @@ def test_the_lever_term_weighs_gravity_s_torque_against_what_the_pads_resist():
     vertical[:3, 3] = (0.0, 0.1, 0.0)
     poses = jnp.asarray(np.stack([_about_z(0), _about_z(0, (0, 0.1, 0)), vertical]))
     widths = jnp.full((3,), 0.06, jnp.float32)
-    config = replace_path(BARE, "scan.lever_weight", 2.0)
+    config = BARE
     contacts = scan_contacts(bar, poses, widths, config)
     assert np.asarray(contacts.found).all()
     # The patches: the pad's width (and margins) across, the bar's 2 cm along the other axis.
     span = np.asarray(contacts.span)
-    np.testing.assert_allclose(span[:2, :, 0], 0.02 + 2 * config.scan.pad_margin, atol=0.003)
+    np.testing.assert_allclose(span[:2, :, 0], 0.02 + 2 * PAD_MARGIN, atol=0.003)
     np.testing.assert_allclose(span[:2, :, 1], 0.02, atol=0.003)
     np.testing.assert_allclose(np.asarray(contacts.gap), 0.02, atol=0.002)
     plane = jnp.asarray([0.0, 0.0, 1.0, 0.01])
     term = np.asarray(lever_term(bar, contacts, poses, plane, config))
-    mu, margin = config.scan.friction, config.scan.pad_margin
+    mu, margin = config.friction, PAD_MARGIN
     e = span.mean(axis=1)
     a = 0.5 * np.sqrt(e[1, 0] * e[1, 1])
-    twist = -2.0 * 0.1 / (4.0 / 3.0 * mu * a)
-    tip = -2.0 * 0.1 / (e[2, 0] + mu * float(contacts.gap[2]) + margin)
-    np.testing.assert_allclose(term, [0.0, twist, tip], rtol=0.05, atol=0.3)
+    twist = -LEVER_WEIGHT * 0.1 / (4.0 / 3.0 * mu * a)
+    tip = -LEVER_WEIGHT * 0.1 / (e[2, 0] + mu * float(contacts.gap[2]) + margin)
+    np.testing.assert_allclose(term, [0.0, twist, tip], rtol=0.05, atol=0.3 * LEVER_WEIGHT / 2.0)
     assert twist < 4 * tip < 0  # twisting about the closing axis costs far more
     # "Up" is the plane's normal whatever its length; the sign of the torque does not matter.
     np.testing.assert_allclose(np.asarray(lever_term(bar, contacts, poses, 3 * plane, config)), term, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(lever_term(bar, contacts, poses, -plane, config)), term, rtol=1e-5)
     assert not np.asarray(lever_term(bar, contacts, poses, None, config)).any()
-    assert not np.asarray(lever_term(bar, contacts, poses, plane, replace_path(config, "scan.lever_weight", 0.0))).any()
     assert not np.asarray(lever_term(bar._replace(center=None), contacts, poses, plane, config)).any()

@@ -152,8 +152,8 @@ def grasp_sim():
 @pytest.mark.parametrize("flag, option, message", [
     ("--classical", "no_such=1", "--classical names a field ClassicalConfig does not have"),
     ("--classical", "weight_lab=heavy", "--classical takes FIELD=VALUE with a ClassicalConfig number field"),
-    ("--grasp", "part_mass.weight", "--grasp takes PATH=VALUE with a number field of GraspConfig"),
-    ("--grasp", "part_mass.weight=-1", "--grasp: GraspConfig.part_mass.weight must be >= 0, got -1.0"),
+    ("--grasp", "part_radius", "--grasp takes PATH=VALUE with a number field of GraspConfig"),
+    ("--grasp", "part_radius=-1", "--grasp: GraspConfig.part_radius must be >= 0, got -1.0"),
     ("--grasp", "mass_weight=1", "--grasp names 'mass_weight', not a number field of GraspConfig"),
     ("--classical", "clip=3", "--classical: classical featurizer: clip must be in (0, 1], got 3.0"),
     ("--engine", "shape.no_such=1", "--engine names 'shape.no_such', not a number field of EngineConfig"),
@@ -176,11 +176,11 @@ def test_grasp_benchmark_script_exits_with_the_message():
     import subprocess
     import sys
 
-    done = subprocess.run([sys.executable, str(GRASP_SIM), "--grasp", "part_mass.weight=-1"], capture_output=True,
+    done = subprocess.run([sys.executable, str(GRASP_SIM), "--grasp", "part_radius=-1"], capture_output=True,
                           text=True, timeout=120)
     assert done.returncode == 2
     assert done.stderr.strip().splitlines()[-1].endswith(
-        "--grasp: GraspConfig.part_mass.weight must be >= 0, got -1.0")
+        "--grasp: GraspConfig.part_radius must be >= 0, got -1.0")
 
 
 def test_grasp_benchmark_ceilings_take_the_heaviest_particle_of_each_kind():

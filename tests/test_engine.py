@@ -179,13 +179,14 @@ def test_a_fitted_detection_is_grasped_with_its_scans_candidates(setup, two_obje
     """The fitted mug takes its grasps from its scan's candidates (routine "scan"), the best of
     each part closing with both pads inside the friction cone on the posed scan; a detection
     without a fit keeps the particle filter's, and with ``scan_grasps`` off so does the mug."""
+    from vimex_jax.grasp.config import CONTACT_DEPTH, PAD_MARGIN
     from vimex_jax.grasp.contacts import pad_contacts, posed_surface
 
     engine, negatives = setup
     fitted = [d for d in two_object_result if d.shape.ok]
     assert fitted and all(d.object == SCANNED for d in fitted)
     scan = engine.task.objects[SCANNED].scan
-    limit = np.cos(np.arctan(engine.config.grasp.scan.friction))
+    limit = np.cos(np.arctan(engine.config.grasp.friction))
     for det in fitted:
         surface = posed_surface(jnp.asarray(scan.points), jnp.asarray(scan.normals), jnp.asarray(scan.valid),
                                 jnp.asarray(det.shape.pose), jnp.bool_(True), jnp.asarray(det.shape.scale))
@@ -193,7 +194,7 @@ def test_a_fitted_detection_is_grasped_with_its_scans_candidates(setup, two_obje
             assert grasps and all(g.routine == "scan" for g in grasps), part
             best = grasps[0]
             found, cos = pad_contacts(surface, jnp.asarray(best.pose), jnp.float32(best.width),
-                                      engine.config.grasp.gripper, engine.config.grasp.scan.contact_depth)
+                                      engine.config.grasp.gripper, CONTACT_DEPTH, PAD_MARGIN)
             assert np.asarray(found).all() and np.all(np.asarray(cos) >= limit - 0.05), part
     for det in two_object_result:
         if not det.shape.ok:
@@ -423,7 +424,7 @@ def test_user_jit_and_vmap_equal_engine(setup, two_object_scene):
         fin = np.isfinite(lw_ref)
         assert (np.isfinite(lw_got) == fin).mean() > 0.99
         both = fin & np.isfinite(lw_got)
-        # Alignment terms divide cosines by align_temperature (0.05), so float reassociation
+        # Alignment terms divide cosines by ALIGN_TEMPERATURE (0.05), so float reassociation
         # under vmap shows in the log-weights at about 1e-2 relative; the poses agree to 1e-4.
         np.testing.assert_allclose(lw_got[both], lw_ref[both], atol=1e-3, rtol=1e-2)
 

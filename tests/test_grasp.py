@@ -19,13 +19,11 @@ from vimex_jax.grasp import (
     GraspContext,
     GraspSample,
     GripperConfig,
-    OccludedGraspConfig,
-    ScanContactConfig,
     SceneCollision,
-    VisibleGraspConfig,
     infer_grasps,
 )
 from vimex_jax.grasp.affordance import draw, normalize_log_weights, weigh
+from vimex_jax.grasp.config import ALIGN_TEMPERATURE, CENTER_SIGMA, CONTACT_DEPTH, PART_WEIGHT
 from vimex_jax.grasp.gripper import gripper_points
 from vimex_jax.grasp.occluded import OCCLUDED_GRASP, distance_at, occluded_distance, weigh_occluded
 from vimex_jax.grasp.visible import VISIBLE_GRASP, frame_pose, part_term, surface_sums, weigh_visible
@@ -225,9 +223,9 @@ def test_visible_weight_terms_hand_computed(field, table):
     scaled = np.clip((np.log(share) - np.log(0.95)) / (np.log(0.95) - np.log(0.05)), -1, 0)
     expected = (
         np.log(0.95)
-        + cfg.part_mass.weight * scaled
-        + (np.cos(tilt) - 1) / cfg.align_temperature
-        - np.sum((contact + [0, 0, DEPTH / 2] - (contact + offset)) ** 2) / (2 * cfg.visible.center_sigma**2)
+        + PART_WEIGHT * scaled
+        + (np.cos(tilt) - 1) / ALIGN_TEMPERATURE
+        - np.sum((contact + [0, 0, DEPTH / 2] - (contact + offset)) ** 2) / (2 * CENTER_SIGMA**2)
     )
     assert np.isclose(_ONE_VIS(field, ctx, g), expected, rtol=1e-4)
 
@@ -244,7 +242,7 @@ def test_best_occluded_grasp_lies_in_empty_space(field, table, big_run):
         pts = _camera_points(pose, float(out.width[i]))
         assert np.all(_states(field, pts) == voxels.NULL)
         d_table = np.linalg.norm(pts[:, None] - tp[tv][None], axis=-1).min()
-        assert d_table > cfg.collision.radius
+        assert d_table > cfg.collision_radius
         # The fingers straddle the box: the occluded body lies between the finger inner faces.
         local = (occ_centres - pose[:3, 3]) @ pose[:3, :3]
         assert np.all(np.abs(local[:, 0]) < 0.5 * float(out.width[i]))
@@ -376,8 +374,7 @@ def test_new_scene_of_the_same_shape_does_not_recompile(field, table):
     moved = field._replace(grid=field.grid._replace(origin=field.grid.origin + 0.01))
     infer_grasps(moved, table[0] + 0.01, table[1], 0, jax.random.key(7), CFG_SMALL)
     retuned = GraspConfig(
-        num_particles=64, top_k=4, visible=VisibleGraspConfig(center_sigma=0.01), scan=ScanContactConfig(friction=0.3),
-        gripper=GripperConfig(max_opening=0.1),
+        num_particles=64, top_k=4, cone_margin=0.05, friction=0.3, gripper=GripperConfig(max_opening=0.1),
     )
     infer_grasps(field, *table, 0, jax.random.key(8), retuned)
     assert grasp._infer_grasps._cache_size() == before
@@ -397,15 +394,13 @@ def test_bad_inputs_raise_input_errors(field, table):
         GraspConfig(num_particles=8, top_k=9)
     with pytest.raises(InputError, match="visible_fraction"):
         GraspConfig(visible_fraction=1.5)
-    # A nested config's bad number is named by its path, and a nested slot must hold its config.
-    with pytest.raises(InputError, match=r"GraspConfig\.scan\.cone_margin must be >= 0, got -0\.1"):
-        GraspConfig(scan=ScanContactConfig(cone_margin=-0.1))
-    with pytest.raises(InputError, match=r"GraspConfig\.occluded\.temperature must be > 0"):
-        GraspConfig(occluded=OccludedGraspConfig(temperature=0.0))
-    with pytest.raises(InputError, match=r"GraspConfig\.align_temperature must be > 0"):
-        GraspConfig(align_temperature=float("nan"))
-    with pytest.raises(InputError, match=r"GraspConfig\.scan must be a ScanContactConfig, got float"):
-        GraspConfig(scan=0.5)
+    # A bad number is named by its path, and the gripper slot must hold a GripperConfig.
+    with pytest.raises(InputError, match=r"GraspConfig\.cone_margin must be >= 0, got -0\.1"):
+        GraspConfig(cone_margin=-0.1)
+    with pytest.raises(InputError, match=r"GraspConfig\.insert_depth must be >= 0, got nan"):
+        GraspConfig(insert_depth=float("nan"))
+    with pytest.raises(InputError, match=r"GraspConfig\.gripper must be a GripperConfig, got float"):
+        GraspConfig(gripper=0.5)
 
 
 def _with_hidden_plate(field):
@@ -577,11 +572,11 @@ def test_a_registered_scan_keeps_both_contacts_in_their_friction_cones(field, ta
     from vimex_jax.grasp.contacts import pad_contacts
 
     wedge = _wedge_scan(40.0)
-    limit = 1 / np.sqrt(1 + CFG_BIG.scan.friction**2)
+    limit = 1 / np.sqrt(1 + CFG_BIG.friction**2)
 
     def best_cos(out):
         b = int(out.best[0])
-        _, cos = pad_contacts(wedge, out.pose[b], out.width[b], CFG_BIG.gripper, CFG_BIG.scan.contact_depth)
+        _, cos = pad_contacts(wedge, out.pose[b], out.width[b], CFG_BIG.gripper, CONTACT_DEPTH)
         return np.asarray(cos)
 
     # One view: the best grasp closes through the front face, and its far finger meets the

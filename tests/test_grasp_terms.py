@@ -31,7 +31,6 @@ from test_grasp import (  # noqa: F401  (field and table are the box fixtures, s
 )
 from vimex_jax import engine, fields
 from vimex_jax.engine.stages import support_plane
-from vimex_jax.configs import replace_path
 from vimex_jax.errors import InputError
 from vimex_jax.geometry import camera, voxels
 from vimex_jax.grasp import (
@@ -40,11 +39,20 @@ from vimex_jax.grasp import (
     GraspConfig,
     GraspContext,
     GraspSample,
-    OccludedGraspConfig,
     SceneCollision,
     infer_grasps,
 )
-from vimex_jax.grasp.occluded import contact_cosines, occupancy_normals, planned_opening, weigh_occluded
+from vimex_jax.grasp.config import ALIGN_TEMPERATURE, CENTER_SIGMA, DISTANCE_CAP, DISTANCE_TEMPERATURE
+from vimex_jax.grasp.gripper import gripper_points_by_axis, transform_by_axis
+from vimex_jax.grasp.occluded import (
+    _min_distance,
+    contact_cosines,
+    occluded_distance,
+    occupancy_normals,
+    planned_opening,
+    weigh_occluded,
+)
+from vimex_jax.grasp.affordance import flat_voxel_index
 from vimex_jax.grasp.visible import frame_pose, weigh_visible
 
 # The box of test_grasp.box_field in voxel indices (4 mm voxels, centres -0.062 + 0.004 i in x
@@ -150,22 +158,28 @@ def test_contact_cosines_are_the_angle_to_the_face_normal(field, degrees):
 
 
 def test_occluded_weight_carries_the_contact_cosines_and_needs_something_to_hold(field):
-    """With the clearance term off (cap 0) and the same fingertip centre, the occluded weight
-    differs between closing angles only by Σ(cos - 1) / align_temperature; a closing line that
+    """With the same fingertip centre, the occluded weight differs between closing angles by
+    the clearance terms' difference and Σ(cos - 1) / ALIGN_TEMPERATURE; a closing line that
     misses the box (moved 3.5 cm in -y, all gripper points still in empty voxels) holds nothing
     and is -inf."""
-    cfg = GraspConfig(occluded=OccludedGraspConfig(distance_cap=0.0))
+    cfg = GraspConfig()
     ctx = _context(EMPTY_SCENE, cfg)
     normals = occupancy_normals(field)
-    square = float(_occ(field, ctx, _straddle(0.0)))
+
+    def clearance(g):
+        points = transform_by_axis(g.pose, gripper_points_by_axis(cfg.gripper, g.width))
+        d = float(_min_distance(field, occluded_distance(field), points, flat_voxel_index(field, points)[0]))
+        return (min(d, DISTANCE_CAP) - DISTANCE_CAP) / DISTANCE_TEMPERATURE
+
+    square = float(_occ(field, ctx, _straddle(0.0))) - clearance(_straddle(0.0))
     assert np.isfinite(square)
     for degrees in (30.0, 45.0):
         a = np.radians(degrees)
         turned = _straddle(a)
         cos, _ = _cosines(field, normals, turned.pose, turned.width, SAMPLES)
-        got = float(_occ(field, ctx, turned)) - square
-        np.testing.assert_allclose(got, float(jnp.sum(cos) - 2.0) / cfg.align_temperature, rtol=1e-4)
-        np.testing.assert_allclose(got, 2.0 * (np.cos(a) - 1.0) / cfg.align_temperature, atol=0.02 / cfg.align_temperature)
+        got = float(_occ(field, ctx, turned)) - clearance(turned) - square
+        np.testing.assert_allclose(got, float(jnp.sum(cos) - 2.0) / ALIGN_TEMPERATURE, rtol=1e-4)
+        np.testing.assert_allclose(got, 2.0 * (np.cos(a) - 1.0) / ALIGN_TEMPERATURE, atol=0.02 / ALIGN_TEMPERATURE)
     missing = _straddle(0.0, BOX_CENTRE + [0.0, -0.035, 0.0])
     _, holds = _cosines(field, normals, missing.pose, missing.width, SAMPLES)
     assert not bool(holds)
@@ -244,7 +258,7 @@ def test_support_plane_rejects_grasps_that_dip_below_it(field, table, routine):
     free = float(weigh(field, _context(scene, cfg), grasp_))
     assert np.isfinite(free)
     width = float(grasp_.width)
-    c = cfg.collision.support_clearance
+    c = cfg.support_clearance
     below = float(weigh(field, _context(scene, cfg, _plane_at(grasp_.pose, width, c - 0.0005)), grasp_))
     above = float(weigh(field, _context(scene, cfg, _plane_at(grasp_.pose, width, c + 0.0005)), grasp_))
     lowered = float(weigh(field, _context(scene, cfg, _plane_at(grasp_.pose, width, 0.03)), grasp_))
@@ -282,7 +296,7 @@ def test_infer_grasps_with_a_support_plane(field, table):
     for i in range(len(after)):
         low = _heights(np.asarray(plain.pose[i]), float(plain.width[i]), plane).min()
         if had[i]:
-            assert keep[i] == (low >= CFG_SMALL.collision.support_clearance), (i, low)
+            assert keep[i] == (low >= CFG_SMALL.support_clearance), (i, low)
     shift = after[keep] - before[keep]
     np.testing.assert_allclose(shift, shift[0], atol=1e-4)
     with pytest.raises(InputError, match="support_plane"):
@@ -525,7 +539,7 @@ def test_visible_centring_is_the_mixture_likelihood_of_the_modes(field, table):
     deep_plain = float(_vis(field, ctx, grasp_at(DEPTH)))
     deep = float(_vis(mixed, ctx, grasp_at(DEPTH)))
     # log Σ p_k exp(-err_k² / 2σ²): the shallow mode's centre is (DEPTH - SHALLOW) / 2 away.
-    sigma = GraspConfig().visible.center_sigma
+    sigma = CENTER_SIGMA
     other = (1 - P_DEEP) * np.exp(-(((DEPTH - SHALLOW) / 2) ** 2) / (2 * sigma**2))
     np.testing.assert_allclose(deep - deep_plain, np.log(P_DEEP + other), atol=1e-3)
     shallow = float(_vis(mixed, ctx, grasp_at(SHALLOW)))
@@ -605,7 +619,7 @@ def test_a_scan_adds_exactly_its_contact_term_to_both_routines(two_parts, table,
 def test_a_labelled_scan_adds_the_contacts_part_term_to_every_particle(two_parts, table, wedge, all_parts_on_wedge):
     """A scan carrying part probabilities adds scan_part_term to each particle's weight, on top
     of the friction-cone term: a grasp whose pads press on the part keeps its weight, one whose
-    pads press elsewhere loses up to scan.part_weight."""
+    pads press elsewhere loses up to SCAN_PART_WEIGHT."""
     from vimex_jax.grasp import infer_grasps_all_parts, scan_contact_term, scan_part_term
     from vimex_jax.grasp.affordance import normalize_log_weights
     from vimex_jax.grasp.contacts import scan_contacts
@@ -626,9 +640,6 @@ def test_a_labelled_scan_adds_the_contacts_part_term_to_every_particle(two_parts
         finite = np.isfinite(want)
         np.testing.assert_array_equal(np.isfinite(out.log_weight[n]), finite)
         np.testing.assert_allclose(np.asarray(out.log_weight[n])[finite], want[finite], rtol=1e-4, atol=1e-4)
-    # scan.part_weight 0 is the unlabelled scan's weights.
-    off = infer_grasps_all_parts(field, *table, key, replace_path(cfg, "scan.part_weight", 0.0), surface=labelled)
-    np.testing.assert_allclose(np.asarray(off.log_weight), np.asarray(bare.log_weight), rtol=1e-5, atol=1e-5)
     # One row of probabilities per part of the field, one column per sample.
     with pytest.raises(InputError, match="part_prob must be"):
         infer_grasps_all_parts(field, *table, key, cfg, surface=wedge._replace(part_prob=jnp.ones((1, 4096))))

@@ -8,7 +8,7 @@ own static fields stay static. The split is read from the dataclass fields, so i
 from them.
 
 :func:`replace_path` replaces one leaf of a nested config by its dotted path
-(``replace_path(config, "scan.contact_weight", 0.0)``), rebuilding every config on the way so
+(``replace_path(config, "grasp.gripper.grip_force", 70.0)``), rebuilding every config on the way so
 each one's ``__post_init__`` checks run again; :func:`number_paths` lists the paths of the
 number fields a command line may set.
 """

@@ -20,14 +20,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from vimex_jax.errors import InputError
 from vimex_jax.fields import ObjectField
 from vimex_jax.grasp.affordance import Affordance, ParticleSet, check_field, draw, run_affordance, weigh
-from vimex_jax.grasp.config import (
-    CollisionConfig,
-    GraspConfig,
-    OccludedGraspConfig,
-    PartMassConfig,
-    ScanContactConfig,
-    VisibleGraspConfig,
-)
+from vimex_jax.grasp.config import GraspConfig
 from vimex_jax.grasp.carried import (
     CarriedGrasps,
     antipodal_candidates,
@@ -53,7 +46,6 @@ __all__ = [
     "Affordance",
     "CARRIED",
     "CarriedGrasps",
-    "CollisionConfig",
     "ContactSurface",
     "GraspConfig",
     "GraspContext",
@@ -62,14 +54,10 @@ __all__ = [
     "GripperConfig",
     "OCCLUDED",
     "OCCLUDED_GRASP",
-    "OccludedGraspConfig",
-    "PartMassConfig",
     "ParticleSet",
-    "ScanContactConfig",
     "SceneCollision",
     "VISIBLE",
     "VISIBLE_GRASP",
-    "VisibleGraspConfig",
     "antipodal_candidates",
     "carried_grasps_all_parts",
     "gripper_mesh",
@@ -108,7 +96,7 @@ def infer_grasps(
     key:          a ``jax.random`` key; the same key gives the same particles.
     support_plane: optional (4,) plane ``(n, offset)`` the object stands on (camera on the
                   positive side, e.g. ``proposals.fit_plane``); no gripper point may come
-                  within ``config.collision.support_clearance`` of it or below, also where the
+                  within ``config.support_clearance`` of it or below, also where the
                   object hides it.
     surface:      optional registered scan of the object (:func:`posed_surface`); every
                   particle's two contacts on it are weighed against the friction cone

@@ -267,9 +267,9 @@ def posed_grasps(
 def carried_geometry(context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
     """0 for a posed candidate the gripper can take, ``-inf`` otherwise: at the grasp and coming
     in along its approach from a finger's length back, no gripper point within
-    ``collision.radius`` of a valid scene point (the caller includes the object's own seen
+    ``collision_radius`` of a valid scene point (the caller includes the object's own seen
     points: the scan stands for the object, but a fit is not exact) and every one
-    ``collision.support_clearance`` above the support plane. The field's voxels are not read:
+    ``support_clearance`` above the support plane. The field's voxels are not read:
     the posed scan is the object's solid (a grasp it passes through is refused where the scan's
     contacts are weighed), and the scan's terms rank the candidates that pass."""
     cfg = context.config
@@ -281,8 +281,8 @@ def carried_geometry(context: GraspContext, particle: GraspSample) -> Float[Arra
     points = jnp.concatenate([local + f * grip.finger_length * back for f in _APPROACH_SHARES], axis=1)
     points = transform_by_axis(particle.pose, points)
     hits_scene = collides_with_points(grip, particle.pose, particle.width, context.scene.points, context.scene.valid,
-                                      cfg.collision.radius, sweep=grip.finger_length)
-    ok = ~hits_scene & ~below_support(context.scene, points, cfg.collision.support_clearance)
+                                      cfg.collision_radius, sweep=grip.finger_length)
+    ok = ~hits_scene & ~below_support(context.scene, points, cfg.support_clearance)
     return jnp.where(ok, 0.0, NEG_INF)
 
 

@@ -19,7 +19,7 @@ the sample spacing.
 
 The same sweep says whether the scan passes through the gripper: a valid sample inside a
 finger or the palm is a collision the field's voxels can miss (the palm resting a millimetre
-into a rim), and :func:`scan_contacts` charges it ``GraspConfig.scan.collision_weight``.
+into a rim), and :func:`scan_contacts` charges it ``grasp.config.PIERCE_WEIGHT``.
 
 When the scan's samples carry part probabilities (``ContactSurface.part_prob``), the contact
 samples also say which part each pad presses on: :func:`scan_contacts` returns them with the
@@ -45,7 +45,16 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from vimex_jax.geometry.register import ShapeModel, place
-from vimex_jax.grasp.config import GraspConfig
+from vimex_jax.grasp.config import (
+    ALIGN_TEMPERATURE,
+    CONE_WEIGHT,
+    CONTACT_DEPTH,
+    LEVER_WEIGHT,
+    PAD_MARGIN,
+    PIERCE_WEIGHT,
+    SCAN_PART_WEIGHT,
+    GraspConfig,
+)
 from vimex_jax.grasp.gripper import GripperConfig, gripper_boxes
 from vimex_jax.grasp.terms import PROB_FLOOR, ContactSurface, log_spread
 
@@ -90,12 +99,14 @@ def pad_contacts(
     width: Float[Array, ""],
     gripper: GripperConfig,
     depth: Float[Array, ""] | float,
+    margin: Float[Array, ""] | float = 0.0,
 ) -> tuple[Bool[Array, "2"], Float[Array, "2"]]:
     """Each finger's contact with ``surface`` for one grasp (gripper → camera ``pose``, opening
-    ``width``): ``found`` (2,) whether the pad's sweep meets a sample, and ``cos`` (2,) the cosine
-    between the finger's closing direction and the inward normal at its contact (-1 where none).
-    Finger 0 is the -x finger (closing along +x), finger 1 the +x finger."""
-    found, cos, *_ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth)
+    ``width``), the pad widened by ``margin`` on each side (the scan term's is ``PAD_MARGIN``):
+    ``found`` (2,) whether the pad's sweep meets a sample, and ``cos`` (2,) the cosine between
+    the finger's closing direction and the inward normal at its contact (-1 where none). Finger
+    0 is the -x finger (closing along +x), finger 1 the +x finger."""
+    found, cos, *_ = _block_contacts(surface, pose[None], jnp.reshape(width, (1,)), gripper, depth, margin)
     return found[0], cos[0]
 
 
@@ -175,7 +186,7 @@ class ScanContacts(NamedTuple):
     """Both fingers' contacts of P grasps on a :class:`ContactSurface` (:func:`scan_contacts`).
 
     term:    (P,) the friction-cone log-weight term (:func:`scan_contact_term`), less
-             ``GraspConfig.scan.collision_weight`` for a pierced grasp.
+             ``PIERCE_WEIGHT`` for a pierced grasp.
     index:   (P, 2) each finger's contact sample (0 where it meets nothing).
     found:   (P, 2) whether the finger meets the surface at all.
     pierced: (P,) whether the scan passes through the gripper: a valid sample inside a finger
@@ -205,8 +216,6 @@ def scan_contacts(
     (:func:`scan_contact_term`); no contact and a zero term for every grasp when ``surface`` has
     no valid sample."""
     n = poses.shape[0]
-    scan = config.scan
-
     def sweep():
         blocks = -(-n // _BLOCK)
         pad = blocks * _BLOCK - n
@@ -214,16 +223,16 @@ def scan_contacts(
         widths_b = jnp.concatenate([widths, jnp.zeros((pad,), widths.dtype)])
         # A block of grasps at a time keeps the (grasps, samples) intermediates in cache.
         found, cos, index, pierced, pivot, span, gap, least = jax.lax.map(
-            lambda a: _block_contacts(surface, a[0], a[1], config.gripper, scan.contact_depth, scan.pad_margin),
+            lambda a: _block_contacts(surface, a[0], a[1], config.gripper, CONTACT_DEPTH, PAD_MARGIN),
             (poses_b.reshape(blocks, _BLOCK, 4, 4), widths_b.reshape(blocks, _BLOCK)),
         )  # a finger that meets nothing has cos = -1, the worst angle
         found, cos, index = (a.reshape(-1, 2)[:n] for a in (found, cos, index))
         pierced, pivot = pierced.reshape(-1)[:n], pivot.reshape(-1, 3)[:n]
         span, gap = span.reshape(-1, 2, 2)[:n], gap.reshape(-1)[:n]
         least = least.reshape(blocks * _BLOCK, 2, least.shape[-1])[:n]
-        limit = jnp.cos(jnp.maximum(jnp.arctan(scan.friction) - scan.cone_margin, 0.0))
-        term = -scan.contact_weight * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / config.align_temperature
-        term = term - jnp.where(pierced, scan.collision_weight, 0.0)
+        limit = jnp.cos(jnp.maximum(jnp.arctan(config.friction) - config.cone_margin, 0.0))
+        term = -CONE_WEIGHT * jnp.sum(jnp.maximum(limit - cos, 0.0), axis=1) / ALIGN_TEMPERATURE
+        term = term - jnp.where(pierced, PIERCE_WEIGHT, 0.0)
         return ScanContacts(term, index, found, pierced, pivot, span, gap, least)
 
     def none():
@@ -239,10 +248,10 @@ def scan_contacts(
 def scan_contact_term(
     surface: ContactSurface, poses: Float[Array, "P 4 4"], widths: Float[Array, "P"], config: GraspConfig
 ) -> Float[Array, "P"]:
-    """Log-weight term per grasp, ``-w Σ_fingers max(0, cos(atan(μ) - m) - cos θ_f) / align_temperature``
-    with w = ``config.scan.contact_weight``, μ = ``config.scan.friction``, m =
-    ``config.scan.cone_margin`` and ``θ_f`` the angle of finger f's contact, each pad widened by
-    ``config.scan.pad_margin``, less ``config.scan.collision_weight`` where the scan passes
+    """Log-weight term per grasp, ``-w Σ_fingers max(0, cos(atan(μ) - m) - cos θ_f) / ALIGN_TEMPERATURE``
+    with w = ``CONE_WEIGHT``, μ = ``config.friction``, m = ``config.cone_margin`` and ``θ_f``
+    the angle of finger f's contact, each pad widened by ``PAD_MARGIN``, less
+    ``PIERCE_WEIGHT`` where the scan passes
     through the gripper (``ScanContacts.pierced``); 0 for every grasp when ``surface`` has no
     valid sample."""
     return scan_contacts(surface, poses, widths, config).term
@@ -255,7 +264,7 @@ def lever_term(
     support: Float[Array, "4"] | None,
     config: GraspConfig,
 ) -> Float[Array, "P"]:
-    """Log-weight term per grasp, ``-w D`` with w = ``config.scan.lever_weight`` and ``D`` how
+    """Log-weight term per grasp, ``-w D`` with w = ``LEVER_WEIGHT`` and ``D`` how
     far gravity's torque on the held object exceeds what the two pads resist, per unit of the
     weight over the grip force. With ``t = up × (c − pivot)`` (the torque of a unit weight at the
     centre of mass ``c`` about the patches' midpoint, "up" ``support``'s normal) in the gripper
@@ -265,7 +274,7 @@ def lever_term(
 
     - about the closing axis only the patches' torsional friction resists, ``2 · 2/3 μ N a`` for
       two discs of radius ``a`` (here ``a = ½ √(e_y e_z)`` of the patches' mean extents, and at
-      least ``pad_margin``);
+      least ``PAD_MARGIN``);
     - about y and z the pads resist by shifting their pressure along their patches (``N e``,
       ``e`` the patches' mean extent along z or y) and by opposite friction across their gap
       ``g`` (``μ N g``).
@@ -277,18 +286,17 @@ def lever_term(
     n = poses.shape[0]
     if surface.center is None or support is None:
         return jnp.zeros((n,), poses.dtype)
-    scan = config.scan
     up = support[:3] / jnp.maximum(jnp.linalg.norm(support[:3]), 1e-12)  # a zero normal: no plane
     torque = jnp.cross(up, surface.center - contacts.pivot)
     t = jnp.einsum("pji,pj->pi", poses[:, :3, :3], torque)  # in the gripper frame
     e = jnp.mean(contacts.span, axis=1)  # (P, 2): mean extent along y, z
-    mu = scan.friction
-    a = jnp.maximum(0.5 * jnp.sqrt(e[:, 0] * e[:, 1]), scan.pad_margin)
+    mu = config.friction
+    a = jnp.maximum(0.5 * jnp.sqrt(e[:, 0] * e[:, 1]), PAD_MARGIN)
     resist_g = mu * contacts.gap
     demand = (jnp.abs(t[:, 0]) / (4.0 / 3.0 * mu * a)
-              + jnp.abs(t[:, 1]) / (e[:, 1] + resist_g + scan.pad_margin)
-              + jnp.abs(t[:, 2]) / (e[:, 0] + resist_g + scan.pad_margin))
-    return jnp.where(jnp.all(contacts.found, axis=1), -scan.lever_weight * demand, 0.0)
+              + jnp.abs(t[:, 1]) / (e[:, 1] + resist_g + PAD_MARGIN)
+              + jnp.abs(t[:, 2]) / (e[:, 0] + resist_g + PAD_MARGIN))
+    return jnp.where(jnp.all(contacts.found, axis=1), -LEVER_WEIGHT * demand, 0.0)
 
 
 def scan_part_term(
@@ -298,7 +306,7 @@ def scan_part_term(
     ``w/2 Σ_fingers clip((log p_f − log p_hi) / (log p_hi − log p_lo), −1, 0)`` with ``p_f`` the
     part's least probability over finger f's contact patch (``ScanContacts.least``: the whole
     pad on the part), ``p_hi`` / ``p_lo`` the largest / smallest
-    over the valid samples and w = ``config.scan.part_weight``; a finger that meets nothing
+    over the valid samples and w = ``SCAN_PART_WEIGHT``; a finger that meets nothing
     counts as the worst sample. 0 for every grasp when the surface has no valid sample, no part
     probabilities, or no spread in them (no evidence), as the field's part mass term
     (:func:`~vimex_jax.grasp.visible.part_term`) is normalised.
@@ -313,5 +321,5 @@ def scan_part_term(
     log_p, hi, spread = log_spread(surface.part_prob[part], surface.valid)
     least = jnp.log(jnp.maximum(jnp.take(contacts.least, part, axis=2), PROB_FLOOR))
     scaled = jnp.where(contacts.found, (least - hi) / jnp.maximum(spread, 1e-6), -1.0)
-    term = 0.5 * config.scan.part_weight * jnp.sum(jnp.clip(scaled, -1.0, 0.0), axis=1)
+    term = 0.5 * SCAN_PART_WEIGHT * jnp.sum(jnp.clip(scaled, -1.0, 0.0), axis=1)
     return jnp.where(spread > 1e-6, term, 0.0)

@@ -5,11 +5,11 @@ the paper ("samples points x_mid within m_obj, samples a rotation axis ŵ with �
 an angle α"):
 
 * a surface point ``x_s`` uniform over the surface voxels (jittered), with outward normal ``n``;
-* the axis ``ŵ ~ normalise(n + axis_sigma · ε)``, reflected across the tangent plane when it
+* the axis ``ŵ ~ normalise(n + AXIS_SIGMA · ε)``, reflected across the tangent plane when it
   points inwards, so ``ŵ · n > 0``; the approach is ``z = -ŵ`` (from the seen side, into the
   object) and ``α ~ U[0, π)`` turns the closing axis about it (the gripper is symmetric under
   a half turn);
-* ``x_mid = x_s + d · z`` with ``d ~ U[insert_depth_min, insert_depth_max]``: the fingertips go
+* ``x_mid = x_s + d · z`` with ``d ~ U[0, insert_depth]``: the fingertips go
   past the seen surface so that the fingers straddle the object's unseen body — a top-down grasp
   holds the object between two faces the camera does not see;
 * the opening (:func:`planned_opening`): the occupied span on the closing line through ``x_mid``
@@ -17,16 +17,17 @@ an angle α"):
   no wider than the object keeps the far finger off a neighbouring part (a mug's body beside its
   handle) and the gripper out of clutter.
 
-Log-weight (every term ≤ 0 at its best)::
+Log-weight (every term ≤ 0 at its best; CAP is ``DISTANCE_CAP``, the capitalised scales are
+``grasp.config``'s fixed constants)::
 
-    part_mass.weight · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
+    PART_WEIGHT · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
                                                                 x_mid (visible.part_term)
-  + (min(d_occ, cap) - cap) / temperature                       clearance from the occluded body
-  + Σ_fingers (min(cos_f, 1) - 1) / align_temperature           contacts square to the closing
+  + (min(d_occ, CAP) - CAP) / DISTANCE_TEMPERATURE            clearance from the occluded body
+  + Σ_fingers (min(cos_f, 1) - 1) / ALIGN_TEMPERATURE           contacts square to the closing
                                                                 axis (contact_cosines)
   -inf unless: x_s is a surface voxel, ŵ · n > 0, width ≤ max_opening, every gripper point lies
-  in a NULL voxel (or outside the grid), no valid scene point is within collision.radius, every
-  gripper point is collision.support_clearance above the support plane (if any), and something lies
+  in a NULL voxel (or outside the grid), no valid scene point is within collision_radius, every
+  gripper point is support_clearance above the support plane (if any), and something lies
   between the fingers on the closing line.
 
 The contact term is ours: section 6 asks the fingers to keep away from the occluded body but
@@ -59,6 +60,7 @@ from vimex_jax.grasp.affordance import (
     sample_state_point,
     state_at,
 )
+from vimex_jax.grasp.config import ALIGN_TEMPERATURE, AXIS_SIGMA, DISTANCE_CAP, DISTANCE_TEMPERATURE, PART_WEIGHT
 from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
 from vimex_jax.grasp.terms import GraspContext, GraspSample, below_support
 from vimex_jax.grasp.visible import (
@@ -179,16 +181,16 @@ def contact_cosines(
 
 def sample_occluded(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
     """One occluded-grasp proposal (section 6). See the module docstring for the distribution."""
-    cfg, occ = context.config, context.config.occluded
+    cfg = context.config
     k_pt, k_axis, k_depth, k_alpha = jax.random.split(key, 4)
     x_s = sample_state_point(k_pt, field, voxels.SURFACE)
     n = stored_normal(field, x_s)
-    w = unit(n + occ.axis_sigma * jax.random.normal(k_axis, (3,)))
+    w = unit(n + AXIS_SIGMA * jax.random.normal(k_axis, (3,)))
     w = jnp.where(jnp.dot(w, n) > 0, w, unit(w - 2.0 * jnp.dot(w, n) * n))
     # A draw exactly in the tangent plane (probability 0) would stay there; fall back to n.
     w = jnp.where(jnp.dot(w, n) > 1e-6, w, n)
     approach = -w
-    depth = jax.random.uniform(k_depth, (), minval=occ.insert_depth_min, maxval=occ.insert_depth_max)
+    depth = jax.random.uniform(k_depth, (), minval=0.0, maxval=cfg.insert_depth)
     alpha = jax.random.uniform(k_alpha, (), maxval=jnp.pi)
     closing = se3.rotation_about_axis(approach, alpha) @ perpendicular(approach)
     x_mid, width = planned_opening(field, x_s + depth * approach, closing, cfg)
@@ -230,13 +232,13 @@ def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSam
 
 def occluded_part_score(field: ObjectField, sums, part: Int[Array, ""], particle: GraspSample, cfg) -> Float[Array, ""]:
     """The part term of the occluded weight: the part mass around the fingertip centre."""
-    return part_term(field, sums, part, particle.pose[:3, 3], cfg.part_mass.half_extent, cfg.part_mass.weight)
+    return part_term(field, sums, part, particle.pose[:3, 3], cfg.part_radius, PART_WEIGHT)
 
 
 def occluded_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
     """The part-independent terms and constraints of the occluded weight (``context.part`` is
     not read): clearance, contact cosines, and ``-inf`` for a violated constraint."""
-    cfg, occ = context.config, context.config.occluded
+    cfg = context.config
     grip = cfg.gripper
     pose, width, x_s = particle.pose, particle.width, particle.contact
     approach = pose[:3, 2]
@@ -248,13 +250,13 @@ def occluded_geometry(field: ObjectField, context: GraspContext, particle: Grasp
     flat, inside = flat_voxel_index(field, points)
     states = jnp.take(field.state.reshape(-1), flat, mode="clip")
     all_empty = jnp.all(~inside | (states == voxels.NULL))
-    hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision.radius)
+    hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision_radius)
 
     d_occ = _min_distance(field, occluded_distance(field), points, flat)
-    clearance = (jnp.minimum(d_occ, occ.distance_cap) - occ.distance_cap) / occ.temperature
+    clearance = (jnp.minimum(d_occ, DISTANCE_CAP) - DISTANCE_CAP) / DISTANCE_TEMPERATURE
 
     cos, holds = contact_cosines(field, occupancy_normals(field), pose, width, _CLOSING_SAMPLES)
-    antipodal = jnp.sum(jnp.minimum(cos, 1.0) - 1.0) / cfg.align_temperature
+    antipodal = jnp.sum(jnp.minimum(cos, 1.0) - 1.0) / ALIGN_TEMPERATURE
 
     ok = (
         (state_at(field, x_s) == voxels.SURFACE)
@@ -263,7 +265,7 @@ def occluded_geometry(field: ObjectField, context: GraspContext, particle: Grasp
         & (width <= grip.max_opening)
         & all_empty
         & ~hits_scene
-        & ~below_support(context.scene, points, cfg.collision.support_clearance)
+        & ~below_support(context.scene, points, cfg.support_clearance)
     )
     return jnp.where(ok, clearance + antipodal, NEG_INF)
 

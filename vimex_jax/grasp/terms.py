@@ -48,7 +48,7 @@ class SceneCollision(NamedTuple):
              padded; valid: (S,) which rows are real points.
     support: optional (4,) plane ``(n, offset)`` the object stands on, ``n · x + offset`` the
              height above it with the camera on the positive side (``proposals.Plane``). Every
-             gripper point must stay ``GraspConfig.collision.support_clearance`` above it,
+             gripper point must stay ``GraspConfig.support_clearance`` above it,
              including under the object, where the camera sees no table points. None: no plane
              test; a zero normal with a positive offset is a plane nothing is below.
     surface: optional :class:`ContactSurface`, the object's registered scan; both fingers'

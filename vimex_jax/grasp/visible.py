@@ -6,28 +6,29 @@ antipodal distance ``R`` drawn from the metadata's modes at ``x_c`` (``affordanc
 with plain ``[R]`` metadata the expected distance ``field.metadata[..., 0]``; with
 ``memory.antipodal_metadata`` rows one of the modes, by its probability, among those of the
 side the contact faces — free space, or the object across a cavity); the fingertip centre
-``x_mid ~ N(x_c - R/2 · n_c, mid_sigma²)`` with ``n_c`` the outward normal; the closing axis
-``-n_c`` slightly perturbed (``tilt_sigma``); the approach direction perpendicular to it at an
+``x_mid ~ N(x_c - R/2 · n_c, MID_SIGMA²)`` with ``n_c`` the outward normal; the closing axis
+``-n_c`` slightly perturbed (``TILT_SIGMA``); the approach direction perpendicular to it at an
 angle ``α ~ U[0, 2π)`` about it; opening ``min(R + clearance, max_opening)``.
 
-Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 0 at its best)::
+The capitalised scales are ``grasp.config``'s fixed constants; the rest are
+:class:`~vimex_jax.grasp.GraspConfig` fields and the gripper's. Log-weight (the section 6 loss, ``-ℓ`` plus log-probabilities, every term ≤ 0 at its best)::
 
     log p[A(x_c) = A_part]                                     part probability at the contact
-  + part_mass.weight · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
+  + PART_WEIGHT · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
                                                                x_c (:func:`part_term`)
-  + (|ŵ · n_c| - 1) / align_temperature                         closing axis along the normal
-  + log Σ_k p_k exp(-‖x_c - R_k/2 · n_c - x_mid‖² / (2 center_sigma²))
+  + (|ŵ · n_c| - 1) / ALIGN_TEMPERATURE                         closing axis along the normal
+  + log Σ_k p_k exp(-‖x_c - R_k/2 · n_c - x_mid‖² / (2 CENTER_SIGMA²))
                                                                midpoint half R inside, under
                                                                the modes (one mode: section
                                                                6's Gaussian penalty)
-  + cavity_weight · (cos θ - 1) / align_temperature             no flat pad in a concave spot,
+  + CAVITY_WEIGHT · (cos θ - 1) / ALIGN_TEMPERATURE             no flat pad in a concave spot,
                                                                sin θ = finger_width / L
                                                                (cavity_width)
   -inf unless: x_c is a surface voxel; R > 0 (metadata present) for the mode that explains
   the particle best; width ≤ max_opening and width - R at least a quarter of ``clearance``;
   no gripper point in a SURFACE voxel, no point of the near finger or the palm in an
   OCCLUDED one (no point at all on a completed field); no valid scene point within
-  collision.radius of the gripper; every gripper point collision.support_clearance above the scene's
+  collision_radius of the gripper; every gripper point support_clearance above the scene's
   support plane, if any.
 
 The first four are section 6's. The one after them is ours: the referee judges both fingers'
@@ -76,6 +77,7 @@ from vimex_jax.grasp.affordance import (
     state_at,
     states_at,
 )
+from vimex_jax.grasp.config import ALIGN_TEMPERATURE, CAVITY_WEIGHT, CENTER_SIGMA, MID_SIGMA, PART_WEIGHT, TILT_SIGMA
 from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
 from vimex_jax.grasp.terms import PROB_FLOOR, GraspContext, GraspSample, below_support, log_spread
 
@@ -184,7 +186,7 @@ def cavity_width(field: ObjectField, x: Float[Array, "3"], n: Float[Array, "3"])
     ``L`` away, and a cavity of width ``L`` bends about as a cylinder of radius ``L/2``. A flat
     pad of half width ``a`` pressed there touches at its edges, whose normals are off the
     closing axis by ``asin(2a/L)`` (19° for a 2 cm pad in a 6 cm mug): the visible weight
-    charges that like a misaligned closing axis (``GraspConfig.visible.cavity_weight``).
+    charges that like a misaligned closing axis (``CAVITY_WEIGHT``).
     """
     t = jnp.linspace(_CAVITY_START, _CAVITY_REACH, _CAVITY_SAMPLES)
     line = x[:, None] + n[:, None] * t[None, :]
@@ -194,15 +196,15 @@ def cavity_width(field: ObjectField, x: Float[Array, "3"], n: Float[Array, "3"])
 
 def sample_visible(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
     """One visible-grasp proposal (section 6). See the module docstring for the distribution."""
-    cfg, vis = context.config, context.config.visible
+    cfg = context.config
     k_pt, k_mid, k_tilt, k_alpha, k_mode = jax.random.split(key, 5)
     x_c = sample_state_point(k_pt, field, voxels.SURFACE)
     n = stored_normal(field, x_c)
     prob, mean = antipodal_modes(metadata_at(field, x_c), jnp.isfinite(cavity_width(field, x_c, n)))
     mode = jax.random.categorical(k_mode, jnp.where(prob > 0, jnp.log(jnp.maximum(prob, 1e-30)), -jnp.inf))
     r = mean[mode]
-    x_mid = x_c - 0.5 * r * n + vis.mid_sigma * jax.random.normal(k_mid, (3,))
-    closing = unit(-n + vis.tilt_sigma * jax.random.normal(k_tilt, (3,)))
+    x_mid = x_c - 0.5 * r * n + MID_SIGMA * jax.random.normal(k_mid, (3,))
+    closing = unit(-n + TILT_SIGMA * jax.random.normal(k_tilt, (3,)))
     alpha = jax.random.uniform(k_alpha, (), maxval=2.0 * jnp.pi)
     approach = se3.rotation_about_axis(closing, alpha) @ perpendicular(closing)
     width = jnp.clip(r + cfg.clearance, 0.0, cfg.gripper.max_opening)
@@ -227,31 +229,31 @@ def visible_part_score(
     around the contact (:func:`part_term`)."""
     x_c = particle.contact
     log_part = jnp.log(part_prob_at(field, part, x_c))
-    return log_part + part_term(field, sums, part, x_c, cfg.part_mass.half_extent, cfg.part_mass.weight)
+    return log_part + part_term(field, sums, part, x_c, cfg.part_radius, PART_WEIGHT)
 
 
 def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
     """The part-independent terms and constraints of the visible weight (``context.part`` is
     not read): alignment, centring, cavity, and ``-inf`` for a violated constraint."""
-    cfg, vis = context.config, context.config.visible
+    cfg = context.config
     grip = cfg.gripper
     x_c, pose, width = particle.contact, particle.pose, particle.width
     n = unit(normal_at(field, x_c))
     x_mid, closing = pose[:3, 3], pose[:3, 0]
 
-    align = (jnp.abs(jnp.dot(closing, n)) - 1.0) / cfg.align_temperature
+    align = (jnp.abs(jnp.dot(closing, n)) - 1.0) / ALIGN_TEMPERATURE
     # Centring on half the antipodal distance: the log-likelihood of the fingertip centre under
     # the metadata's modes, log Σ_k p_k exp(-‖x_c - R_k/2 n - x_mid‖² / 2σ²); with one mode
     # (plain [R] metadata) that is the Gaussian penalty of section 6, 0 at best.
     across = cavity_width(field, x_c, n)
     prob, mean = antipodal_modes(metadata_at(field, x_c), jnp.isfinite(across))
     err = x_c[None, :] - 0.5 * mean[:, None] * n[None, :] - x_mid[None, :]
-    log_lik = jnp.where(prob > 0, jnp.log(jnp.maximum(prob, 1e-30)) - jnp.sum(err * err, axis=-1) / (2.0 * vis.center_sigma**2), -jnp.inf)
+    log_lik = jnp.where(prob > 0, jnp.log(jnp.maximum(prob, 1e-30)) - jnp.sum(err * err, axis=-1) / (2.0 * CENTER_SIGMA**2), -jnp.inf)
     center = jax.nn.logsumexp(log_lik)
     r = mean[jnp.argmax(log_lik)]  # the mode this particle was drawn from, most likely
 
     s_bend = jnp.minimum(grip.finger_width / across, 1.0)
-    bend = vis.cavity_weight * (jnp.sqrt(1.0 - s_bend * s_bend) - 1.0) / cfg.align_temperature
+    bend = CAVITY_WEIGHT * (jnp.sqrt(1.0 - s_bend * s_bend) - 1.0) / ALIGN_TEMPERATURE
 
     local = gripper_points_by_axis(grip, width)
     points = transform_by_axis(pose, local)
@@ -263,7 +265,7 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
     # the object's own far side, which the far finger must not enter either.
     near_or_palm = (local[0] <= -0.5 * width + 1e-6) | (local[2] <= grip.tip_extent - grip.finger_length + 1e-6)
     hits_hidden = jnp.any((near_or_palm | field.completed) & (states == voxels.OCCLUDED))
-    hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision.radius)
+    hits_scene = collides_with_points(grip, pose, width, context.scene.points, context.scene.valid, cfg.collision_radius)
     ok = (
         (state_at(field, x_c) == voxels.SURFACE)
         & (r > 0)
@@ -272,7 +274,7 @@ def visible_geometry(field: ObjectField, context: GraspContext, particle: GraspS
         & ~hits_surface
         & ~hits_hidden
         & ~hits_scene
-        & ~below_support(context.scene, points, cfg.collision.support_clearance)
+        & ~below_support(context.scene, points, cfg.support_clearance)
     )
     total = align + center + bend
     return jnp.where(ok, total, NEG_INF)
