@@ -42,7 +42,7 @@ from vimex_jax.grasp import (
     SceneCollision,
     infer_grasps,
 )
-from vimex_jax.grasp.config import ALIGN_TEMPERATURE, CENTER_SIGMA, DISTANCE_CAP, DISTANCE_TEMPERATURE
+from vimex_jax.grasp.config import ALIGN_TEMPERATURE, CENTER_SIGMA, DISTANCE_CAP, DISTANCE_TEMPERATURE, PART_WEIGHT
 from vimex_jax.grasp.gripper import gripper_points_by_axis, transform_by_axis
 from vimex_jax.grasp.occluded import (
     _min_distance,
@@ -643,3 +643,35 @@ def test_a_labelled_scan_adds_the_contacts_part_term_to_every_particle(two_parts
     # One row of probabilities per part of the field, one column per sample.
     with pytest.raises(InputError, match="part_prob must be"):
         infer_grasps_all_parts(field, *table, key, cfg, surface=wedge._replace(part_prob=jnp.ones((1, 4096))))
+
+
+def test_the_occluded_part_mass_is_read_where_the_pads_press(two_parts):
+    """The box's handle strip (part 0) is x < -5 mm. Closing across the box along x, the
+    predicted contacts are its side faces at x = ∓2 cm, one on the handle and one on the body,
+    and the part score is the mean of the part mass at the two; closing along y over the strip
+    puts both pads on the handle and scores best for part 0 and worst for part 1."""
+    from vimex_jax.grasp.occluded import occluded_part_score, predicted_contacts
+    from vimex_jax.grasp.visible import part_term, surface_sums
+
+    field, cfg = two_parts, GraspConfig()
+    sums = surface_sums(field)
+    # 6 mm behind the front face: the part cubes about the contacts reach the seen surface.
+    shallow = np.array([0.0, 0.0, 0.508])
+    across = _straddle(0.0, shallow)
+    a, b = (np.asarray(p) for p in predicted_contacts(field, across.pose, across.width))
+    np.testing.assert_allclose(a[0], -0.02, atol=0.004)
+    np.testing.assert_allclose(b[0], 0.02, atol=0.004)
+    np.testing.assert_allclose(a[1:], shallow[1:], atol=1e-6)
+    mass = [float(part_term(field, sums, jnp.int32(0), jnp.asarray(p), cfg.part_radius, PART_WEIGHT)) for p in (a, b)]
+    assert mass[0] > mass[1] + 1.0
+    got = float(occluded_part_score(field, sums, jnp.int32(0), across, cfg))
+    np.testing.assert_allclose(got, 0.5 * sum(mass), rtol=1e-5)
+    on_strip = _straddle(np.pi / 2, shallow + [-0.013, 0.0, 0.0])
+    a, b = (np.asarray(p) for p in predicted_contacts(field, on_strip.pose, on_strip.width))
+    assert a[0] < -0.005 and b[0] < -0.005 and abs(a[1] - b[1]) > 0.04
+    score = [float(occluded_part_score(field, sums, jnp.int32(n), on_strip, cfg)) for n in (0, 1)]
+    assert score[0] > got + 0.5 and score[0] > score[1] + 1.0
+    # An empty closing line reads both at the fingertip centre.
+    away = _straddle(0.0, shallow + [0.0, -0.07, 0.0])
+    for p in predicted_contacts(field, away.pose, away.width):
+        np.testing.assert_allclose(np.asarray(p), shallow + [0.0, -0.07, 0.0], atol=1e-6)

@@ -20,8 +20,10 @@ an angle α"):
 Log-weight (every term ≤ 0 at its best; CAP is ``DISTANCE_CAP``, the capitalised scales are
 ``grasp.config``'s fixed constants)::
 
-    PART_WEIGHT · clip(log(s / p_hi) / log(p_hi / p_lo), -1, 0)  part mass in a cube around
-                                                                x_mid (visible.part_term)
+    PART_WEIGHT · mean_f clip(log(s_f / p_hi) / log(p_hi / p_lo), -1, 0)
+                                                                part mass in a cube around
+                                                                each finger's predicted
+                                                                contact (visible.part_term)
   + (min(d_occ, CAP) - CAP) / DISTANCE_TEMPERATURE            clearance from the occluded body
   + Σ_fingers (min(cos_f, 1) - 1) / ALIGN_TEMPERATURE           contacts square to the closing
                                                                 axis (contact_cosines)
@@ -35,9 +37,11 @@ not to close on it squarely. Along the closing line each finger's first occupied
 it will touch, and the occupancy's own gradient gives a normal there, also on the hidden sides
 where occluded voxels border space the camera saw empty (:func:`occupancy_normals`).
 
-The part mass is the visible routine's (:func:`~vimex_jax.grasp.visible.part_term`):
-occluded voxels all carry ``c_A``, so only the seen surface near ``x_mid`` says which part the
-fingers close on.
+The part mass is the visible routine's (:func:`~vimex_jax.grasp.visible.part_term`), read
+around each finger's predicted contact (the first occupied point on the closing line from its
+side) rather than the fingertip centre: a centre on a handle can have one finger close on the
+body beside it. Occluded voxels all carry ``c_A``, so the seen surface near the contacts says
+which part the fingers close on.
 
 ``d_occ`` is the smallest distance from a gripper point to an occluded voxel centre, read from an
 exact Euclidean distance transform of the occluded voxels (:func:`occluded_distance`), computed
@@ -231,8 +235,27 @@ def weigh_occluded(field: ObjectField, context: GraspContext, particle: GraspSam
 
 
 def occluded_part_score(field: ObjectField, sums, part: Int[Array, ""], particle: GraspSample, cfg) -> Float[Array, ""]:
-    """The part term of the occluded weight: the part mass around the fingertip centre."""
-    return part_term(field, sums, part, particle.pose[:3, 3], cfg.part_radius, PART_WEIGHT)
+    """The part term of the occluded weight: the mean of the part mass around each finger's
+    predicted contact (:func:`predicted_contacts`), where the pads will press, not around the
+    fingertip centre between them."""
+    a, b = predicted_contacts(field, particle.pose, particle.width)
+    return 0.5 * (part_term(field, sums, part, a, cfg.part_radius, PART_WEIGHT)
+                  + part_term(field, sums, part, b, cfg.part_radius, PART_WEIGHT))
+
+
+def predicted_contacts(
+    field: ObjectField, pose: Float[Array, "4 4"], width: Float[Array, ""]
+) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
+    """The first occupied point from each finger's side on the closing line between the pads
+    (``_CLOSING_SAMPLES`` along it, as :func:`contact_cosines`): the -x finger's contact, then
+    the +x finger's. Both are the fingertip centre when the line holds nothing."""
+    closing, origin = pose[:3, 0], pose[:3, 3]
+    t = jnp.linspace(-0.5, 0.5, _CLOSING_SAMPLES) * width
+    _, occupied = occupied_along(field, origin[:, None] + closing[:, None] * t[None, :])
+    hit = jnp.any(occupied)
+    first = jnp.where(hit, t[jnp.argmax(occupied)], 0.0)
+    last = jnp.where(hit, t[_CLOSING_SAMPLES - 1 - jnp.argmax(occupied[::-1])], 0.0)
+    return origin + first * closing, origin + last * closing
 
 
 def occluded_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
