@@ -83,7 +83,7 @@ class GraspConfig:
     support_clearance: every gripper point stays this far above the scene's support plane, when
                        it has one (:class:`~vimex_jax.grasp.terms.SceneCollision`), metres.
     part_radius:       half edge of the cube the part's share is read in on the field, around
-                       the contact (visible) or the fingertip centre (occluded), metres.
+                       the contact (visible) or each finger's predicted contact (occluded), metres.
     insert_depth:      the occluded routine's fingertip centre goes up to this far past the
                        sampled surface point along the approach (uniform from 0), metres.
     """
