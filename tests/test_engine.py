@@ -248,15 +248,24 @@ def test_near_tie_goes_to_the_object_whose_scan_fits(setup, two_object_scene):
             assert not fits.ok[slot[pan]]  # a drill's scan on a pan
         else:  # the pan has no scan: its near win stands, and nothing is fitted to its views
             assert settled.object[slot[mug]] == pan and not moved.any() and not fits.ok.any()
-    # Only a runner-up within the margin is contested; margin 0 never contests.
+    # Only a runner-up within the margin is contested; margin 0 (without refits) never contests.
     far = rec._replace(best_positive=rec.best_positive.at[q_of[mug], mug].add(config.shape.tie_margin))
     assert np.asarray(E.stages._runner_up(config, far, assigned))[q_of[mug]] == -1
     assert np.asarray(E.stages._runner_up(config, rec, assigned))[q_of[mug]] == mug
-    exact = config.replace(shape=dataclasses.replace(config.shape, tie_margin=0.0))
+    exact = config.replace(shape=dataclasses.replace(config.shape, tie_margin=0.0, refits=0))
     assert np.all(np.asarray(E.stages._runner_up(exact, rec, assigned)) == -1)
     settled, fits, moved = jax.tree.map(np.asarray, jax.jit(lambda arrays: E.stage_register(
         exact, arrays, depth, intr, out.proposals.masks, support, rec, slots, jax.random.PRNGKey(0)))(both))
     assert np.array_equal(settled.object, np.asarray(slots.object)) and not moved.any() and not fits.ok.any()
+    # With refits, a refused fit tries the next accepting object's scan, margin or not: the mug's
+    # view goes to the mug; on the pan's view the mug's scan is refused too and the pan keeps it.
+    retry = exact.replace(shape=dataclasses.replace(exact.shape, refits=1))
+    settled, fits, moved = jax.tree.map(np.asarray, jax.jit(lambda arrays: E.stage_register(
+        retry, arrays, depth, intr, out.proposals.masks, support, rec, slots, jax.random.PRNGKey(0)))(both))
+    assert settled.object[slot[mug]] == mug and moved[slot[mug]] and fits.ok[slot[mug]]
+    assert settled.object[slot[pan]] == pan and not moved[slot[pan]] and not fits.ok[slot[pan]]
+    with pytest.raises(InputError, match="ShapeCompletion.refits must be an integer >= 0"):
+        dataclasses.replace(exact.shape, refits=-1)
 
 
 def _labelled_scan_arrays(engine, negatives):

@@ -51,6 +51,10 @@ class ShapeCompletion:
                    takes it (a fit that passes beats one that fails; of two that pass the lower
                    ``(1 − inliers) + violation_weight · violation`` wins). 0: the nearest
                    positive always wins, and no second fit is compiled.
+    refits:        a detection whose fit is refused tries the scans of up to this many more of
+                   the objects that accept its proposal, nearest positive first; the first whose
+                   fit passes takes the detection (a scan of another object rarely explains the
+                   view). 0: the detection keeps its object with the one-view field.
     """
 
     register: RegisterConfig = RegisterConfig()
@@ -59,6 +63,7 @@ class ShapeCompletion:
     label_stretch: float = 0.05
     scan_grasps: bool = True
     tie_margin: float = 0.05
+    refits: int = 3
 
     def __post_init__(self):
         for name, ok in (("part_weight", self.part_weight >= 0), ("part_radius", self.part_radius > 0),
@@ -66,6 +71,9 @@ class ShapeCompletion:
             if not ok:
                 raise InputError(f"ShapeCompletion.{name} must be {'> 0' if name == 'part_radius' else '>= 0'}, "
                                  f"got {getattr(self, name)}")
+        if isinstance(self.refits, bool) or int(self.refits) != self.refits or self.refits < 0:
+            raise InputError(f"ShapeCompletion.refits must be an integer >= 0, got {self.refits}")
+        object.__setattr__(self, "refits", int(self.refits))  # 3.0 from a command line
 
 
 @dataclasses.dataclass(frozen=True)

@@ -260,7 +260,8 @@ def stage_register(config: EngineConfig, arrays: EngineArrays, depth, intr, mask
     A slot whose proposal another accepting object nearly claims as well (within
     ``ShapeCompletion.tie_margin``, both objects with a scan) has both scans fitted; the better
     fit takes the slot (:func:`_fit_score`; the nearest positive keeps it when neither passes).
-    ``support``: the table plane (:func:`support_plane`), which a fit is held to touch.
+    A slot whose fit is still refused tries up to ``ShapeCompletion.refits`` more accepting
+    objects' scans, nearest positive first, and the first that passes takes it. ``support``: the table plane (:func:`support_plane`), which a fit is held to touch.
     Returns the slots with their objects settled, each slot's fit (``ok`` False where the field
     must stay one view's) and (Dn,) whether the fits moved the slot to another object. Without
     shape completion nothing is fitted and the slots stay as they are.
@@ -282,17 +283,45 @@ def stage_register(config: EngineConfig, arrays: EngineArrays, depth, intr, mask
     def settle(slot):
         own = slots.object[slot]
         if config.shape.tie_margin == 0:  # static: nothing is contested
-            return own, fit(own, slot, keys[slot]), jnp.zeros((), bool)
-        # The slot's own object, and the runner-up where it is contested: one fit in the
-        # compiled loop, run once or twice.
-        r = jnp.maximum(rival[slot], 0)
-        objects = jnp.stack([own, r])
-        active = jnp.stack([jnp.ones((), bool), (rival[slot] >= 0) & scanned[r]])
-        ks = jnp.stack([keys[slot], jax.random.fold_in(keys[slot], 1)])
-        fits = jax.lax.map(lambda c: jax.lax.cond(active[c], lambda: fit(objects[c], slot, ks[c]), no_fit),
-                           jnp.arange(2))
-        moved = _fit_score(reg, take(fits, 1)) < _fit_score(reg, take(fits, 0))
-        return objects[moved.astype(jnp.int32)], take(fits, moved.astype(jnp.int32)), moved
+            chosen, kept, tried = own, fit(own, slot, keys[slot]), jnp.int32(-1)
+        else:
+            # The slot's own object, and the runner-up where it is contested: one fit in the
+            # compiled loop, run once or twice.
+            r = jnp.maximum(rival[slot], 0)
+            objects = jnp.stack([own, r])
+            active = jnp.stack([jnp.ones((), bool), (rival[slot] >= 0) & scanned[r]])
+            ks = jnp.stack([keys[slot], jax.random.fold_in(keys[slot], 1)])
+            fits = jax.lax.map(lambda c: jax.lax.cond(active[c], lambda: fit(objects[c], slot, ks[c]), no_fit),
+                               jnp.arange(2))
+            moved = (_fit_score(reg, take(fits, 1)) < _fit_score(reg, take(fits, 0))).astype(jnp.int32)
+            chosen, kept, tried = objects[moved], take(fits, moved), jnp.where(active[1], r, -1)
+        if config.shape.refits:  # static
+            chosen, kept = refit(slot, chosen, kept, tried)
+        return chosen, kept, chosen != own
+
+    def refit(slot, chosen, kept, tried):
+        """While the kept fit is refused, the next accepting objects with a scan, nearest
+        positive first (those fitted already left out), up to ``ShapeCompletion.refits`` of
+        them: the first whose fit passes takes the slot."""
+        p = slots.proposal[slot]
+        score = jnp.where(rec.label[p] & scanned, rec.best_positive[p], jnp.inf)
+        score = score.at[slots.object[slot]].set(jnp.inf)
+        score = jnp.where(tried >= 0, score.at[jnp.maximum(tried, 0)].set(jnp.inf), score)
+        order = jnp.argsort(score)[: config.shape.refits]
+
+        def more(carry):
+            j, _, current = carry
+            nxt = score[order[jnp.minimum(j, order.shape[0] - 1)]]
+            return (j < order.shape[0]) & ~current.ok & jnp.isfinite(nxt)
+
+        def step(carry):
+            j, obj, current = carry
+            cand = order[j]
+            f = fit(cand, slot, jax.random.fold_in(keys[slot], j + 2))
+            return j + 1, jnp.where(f.ok, cand, obj), jax.tree.map(lambda a, b: jnp.where(f.ok, a, b), f, current)
+
+        _, chosen, kept = jax.lax.while_loop(more, step, (jnp.zeros((), jnp.int32), chosen, kept))
+        return chosen, kept
 
     # Empty slots and objects without a scan skip the search (their fit is the identity, not ok).
     has_scan = scanned[jnp.maximum(slots.object, 0)] & slots.valid
