@@ -261,7 +261,8 @@ def stage_register(config: EngineConfig, arrays: EngineArrays, depth, intr, mask
     ``ShapeCompletion.tie_margin``, both objects with a scan) has both scans fitted; the better
     fit takes the slot (:func:`_fit_score`; the nearest positive keeps it when neither passes).
     A slot whose fit is still refused tries up to ``ShapeCompletion.refits`` more accepting
-    objects' scans, nearest positive first, and the first that passes takes it. ``support``: the table plane (:func:`support_plane`), which a fit is held to touch.
+    objects' scans, nearest positive first, and the first that passes takes it.
+    ``support``: the table plane (:func:`support_plane`), which a fit is held to touch.
     Returns the slots with their objects settled, each slot's fit (``ok`` False where the field
     must stay one view's) and (Dn,) whether the fits moved the slot to another object. Without
     shape completion nothing is fitted and the slots stay as they are.
