@@ -57,8 +57,9 @@ class Detection:
     heaviest first, only grasps with a finite weight.
     shape: the registration of the object's scan (:class:`~vimex_jax.geometry.register.
     Registration`, NumPy); ``shape.ok`` says whether the field's hidden side was filled in.
-    shape_chosen: the proposal's nearest positive was another object's, within
-    ``ShapeCompletion.tie_margin`` of this one's, and this object's scan fitted the view better.
+    shape_chosen: the proposal's nearest positive was another object's, and the scans moved it
+    here: within ``ShapeCompletion.tie_margin`` of this one's this object's scan fitted the view
+    better, or that object's fit was refused and this one's passed (``ShapeCompletion.refits``).
     """
 
     object: str
