@@ -216,6 +216,7 @@ def scan_contacts(
     (:func:`scan_contact_term`); no contact and a zero term for every grasp when ``surface`` has
     no valid sample."""
     n = poses.shape[0]
+
     def sweep():
         blocks = -(-n // _BLOCK)
         pad = blocks * _BLOCK - n
@@ -250,10 +251,9 @@ def scan_contact_term(
 ) -> Float[Array, "P"]:
     """Log-weight term per grasp, ``-w Σ_fingers max(0, cos(atan(μ) - m) - cos θ_f) / ALIGN_TEMPERATURE``
     with w = ``CONE_WEIGHT``, μ = ``config.friction``, m = ``config.cone_margin`` and ``θ_f``
-    the angle of finger f's contact, each pad widened by ``PAD_MARGIN``, less
-    ``PIERCE_WEIGHT`` where the scan passes
-    through the gripper (``ScanContacts.pierced``); 0 for every grasp when ``surface`` has no
-    valid sample."""
+    the angle of finger f's contact, each pad widened by ``PAD_MARGIN``, less ``PIERCE_WEIGHT``
+    where the scan passes through the gripper (``ScanContacts.pierced``); 0 for every grasp
+    when ``surface`` has no valid sample."""
     return scan_contacts(surface, poses, widths, config).term
 
 

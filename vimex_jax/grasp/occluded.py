@@ -158,6 +158,16 @@ def occupancy_normals(field: ObjectField) -> Float[Array, "X Y Z 3"]:
     return jnp.where(norm > 1e-6, -grad / jnp.maximum(norm, 1e-6), 0.0)
 
 
+def _closing_line(field: ObjectField, origin, closing, width, samples: int):
+    """``samples`` points on the closing line through ``origin``, from ``-width/2`` to
+    ``+width/2`` along ``closing``: their offsets t (samples,), flat voxel indices, and the
+    first and last occupied sample (each finger's first touch from its side) and whether any
+    is occupied."""
+    t = jnp.linspace(-0.5, 0.5, samples) * width
+    flat, occupied = occupied_along(field, origin[:, None] + closing[:, None] * t[None, :])
+    return t, flat, jnp.argmax(occupied), samples - 1 - jnp.argmax(occupied[::-1]), jnp.any(occupied)
+
+
 def contact_cosines(
     field: ObjectField, normals: Float[Array, "X Y Z 3"], pose: Float[Array, "4 4"], width: Float[Array, ""], samples: int
 ) -> tuple[Float[Array, "2"], Bool[Array, ""]]:
@@ -169,18 +179,14 @@ def contact_cosines(
     the inward occupancy normal there (1 = squarely antipodal), and whether any point between
     the fingers is occupied (an empty closing line holds nothing).
     """
-    closing, origin = pose[:3, 0], pose[:3, 3]
-    t = jnp.linspace(-0.5, 0.5, samples) * width
-    line = origin[:, None] + closing[:, None] * t[None, :]
-    flat, occupied = occupied_along(field, line)
-    first = jnp.argmax(occupied)
-    last = samples - 1 - jnp.argmax(occupied[::-1])
+    closing = pose[:3, 0]
+    _, flat, first, last, hit = _closing_line(field, pose[:3, 3], closing, width, samples)
     table = normals.reshape(-1, 3)
     n_first = jnp.take(table, flat[first], axis=0, mode="clip")
     n_last = jnp.take(table, flat[last], axis=0, mode="clip")
     # The -x finger closes along +x: squarely antipodal where the outward normal is -x.
     cos = jnp.stack([-jnp.dot(n_first, closing), jnp.dot(n_last, closing)])
-    return cos, jnp.any(occupied)
+    return cos, hit
 
 
 def sample_occluded(key: PRNGKeyArray, field: ObjectField, context: GraspContext) -> GraspSample:
@@ -213,12 +219,9 @@ def planned_opening(
     weight rejects it: nothing lies between the fingers).
     """
     full = jnp.asarray(cfg.gripper.max_opening, jnp.float32)
-    t = jnp.linspace(-0.5, 0.5, _CLOSING_SAMPLES) * full
-    _, occupied = occupied_along(field, x_mid[:, None] + closing[:, None] * t[None, :])
-    first = t[jnp.argmax(occupied)]
-    last = t[_CLOSING_SAMPLES - 1 - jnp.argmax(occupied[::-1])]
+    t, _, i, j, hit = _closing_line(field, x_mid, closing, full, _CLOSING_SAMPLES)
+    first, last = t[i], t[j]
     step = full / (_CLOSING_SAMPLES - 1)
-    hit = jnp.any(occupied)
     centre = jnp.where(hit, x_mid + 0.5 * (first + last) * closing, x_mid)
     width = jnp.where(hit, jnp.minimum(last - first + step + cfg.clearance, full), full)
     return centre, width
@@ -250,12 +253,8 @@ def predicted_contacts(
     (``_CLOSING_SAMPLES`` along it, as :func:`contact_cosines`): the -x finger's contact, then
     the +x finger's. Both are the fingertip centre when the line holds nothing."""
     closing, origin = pose[:3, 0], pose[:3, 3]
-    t = jnp.linspace(-0.5, 0.5, _CLOSING_SAMPLES) * width
-    _, occupied = occupied_along(field, origin[:, None] + closing[:, None] * t[None, :])
-    hit = jnp.any(occupied)
-    first = jnp.where(hit, t[jnp.argmax(occupied)], 0.0)
-    last = jnp.where(hit, t[_CLOSING_SAMPLES - 1 - jnp.argmax(occupied[::-1])], 0.0)
-    return origin + first * closing, origin + last * closing
+    t, _, i, j, hit = _closing_line(field, origin, closing, width, _CLOSING_SAMPLES)
+    return origin + jnp.where(hit, t[i], 0.0) * closing, origin + jnp.where(hit, t[j], 0.0) * closing
 
 
 def occluded_geometry(field: ObjectField, context: GraspContext, particle: GraspSample) -> Float[Array, ""]:
