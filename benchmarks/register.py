@@ -17,11 +17,13 @@ milliseconds per fit.
 
     python benchmarks/register.py                   # 30 objects of the train split, both fits
     python benchmarks/register.py --objects 8 --baseline none
+    python benchmarks/register.py --baseline HEAD --variant starts=384   # the working tree, two settings
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import os
 import subprocess
@@ -99,6 +101,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip", type=int, default=0, help="leave out the first SKIP objects")
     ap.add_argument("--baseline", default=BASELINE, help="git revision of the baseline fit, or 'none'")
+    ap.add_argument("--variant", action="append", default=[], metavar="FIELD=V[,FIELD=V]",
+                    help="also fit with these RegisterConfig fields changed (repeatable; one row each)")
     args = ap.parse_args(argv)
 
     import jax
@@ -111,6 +115,11 @@ def main(argv=None) -> int:
 
     config = EngineConfig.sim_benchmark().shape.register
     fits = {"current": (reg, config)}
+    for text in args.variant:
+        changes = dict(item.split("=", 1) for item in text.split(","))
+        typed = {k: type(getattr(config, k))(float(v) if isinstance(getattr(config, k), float) else int(v))
+                 for k, v in changes.items()}
+        fits[text] = (reg, dataclasses.replace(config, **typed))
     if args.baseline != "none":
         old = load_baseline(args.baseline)
         fits = {f"baseline {args.baseline}": (old, old.RegisterConfig(scale_range=config.scale_range)), **fits}

@@ -72,14 +72,19 @@ def test_nearest_is_the_brute_force_nearest_valid_point(m):
     assert np.all(np.isinf(np.asarray(none_dist)))
 
 
-def test_start_rotations_are_rotations_starting_at_the_identity():
+def test_start_rotations_are_rotations_that_cover_so3_evenly():
     rots = reg.start_rotations(64)
     assert rots.shape == (64, 3, 3)
     np.testing.assert_allclose(rots @ np.swapaxes(rots, 1, 2), np.broadcast_to(np.eye(3), rots.shape), atol=1e-5)
     np.testing.assert_allclose(np.linalg.det(rots), 1.0, atol=1e-5)
-    np.testing.assert_allclose(rots[0], np.eye(3), atol=1e-6)
-    # Spread out: the rotation axes' z components cover both signs.
-    assert len({np.sign(r[2, 2]) for r in rots}) == 2
+    np.testing.assert_array_equal(rots, reg.start_rotations(64))  # deterministic
+    # Every one of 5000 random rotations lies within 60 degrees of a start (64 uniform random
+    # draws leave gaps of over 70 degrees).
+    from scipy.spatial.transform import Rotation
+
+    probe = Rotation.random(5000, random_state=1).as_matrix()
+    cos = (np.einsum("aij,bij->ab", probe, rots) - 1) / 2
+    assert np.degrees(np.arccos(np.clip(cos.max(axis=1), -1, 1))).max() < 60.0
 
 
 def test_free_space_violation_counts_points_the_camera_saw_past():

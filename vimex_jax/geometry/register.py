@@ -73,7 +73,7 @@ class Registration(NamedTuple):
 class RegisterConfig:
     """Static settings of :func:`register` (metres).
 
-    starts:           start rotations (:func:`start_rotations`: a fixed uniform random set).
+    starts:           start rotations (:func:`start_rotations`: a fixed, evenly spread set).
     screen:           when fewer than ``starts``, every start first runs the coarse iterations
                       rigidly against half the coarse points and half the scene points, and only
                       the ``screen`` best rotations start the coarse fits (a quarter of the work
@@ -83,8 +83,10 @@ class RegisterConfig:
     coarse_points, coarse_iterations: every start first runs this many ICP iterations against
                       about this many model points (an even subsample);
     keep:             the best ``keep`` coarse fits then run ``iterations`` more against the
-                      whole model (the best quarter of them after the first third), and the
-                      best of those is the result.
+                      whole model, and the best of those is the result. In the screening, the
+                      coarse fits and this refinement alike, only the best quarter of the fits
+                      (at least ``screen``, ``keep`` and 1) run the last two thirds of the
+                      stage's iterations.
     trim_start, trim_end: correspondences farther than this are ignored; the cut shrinks
                       geometrically from the first to the second over the iterations.
     inlier_distance:  a scene point within this of the model counts as explained.
@@ -152,18 +154,16 @@ class RegisterConfig:
             raise InputError(f"RegisterConfig needs 0 < trim_end <= trim_start, got {self.trim_end}, {self.trim_start}")
 
 
-def start_rotations(count: int, seed: int = 0) -> np.ndarray:
-    """(count, 3, 3) rotations spread over SO(3): uniform random unit quaternions (Shoemake's
-    method) from a fixed-seed generator, so the set is the same on every call; the identity
-    first."""
-    rng = np.random.default_rng(seed)
-    u1, u2, u3 = rng.random((3, count))
-    q = np.stack(
-        [np.sqrt(1 - u1) * np.sin(2 * np.pi * u2), np.sqrt(1 - u1) * np.cos(2 * np.pi * u2),
-         np.sqrt(u1) * np.sin(2 * np.pi * u3), np.sqrt(u1) * np.cos(2 * np.pi * u3)], axis=1
-    )
-    q[0] = (0.0, 0.0, 0.0, 1.0)
-    x, y, z, w = q.T
+def start_rotations(count: int) -> np.ndarray:
+    """(count, 3, 3) rotations spread evenly over SO(3): the super-Fibonacci spiral of unit
+    quaternions (Alexa 2022), deterministic and low-discrepancy. It covers SO(3) about as
+    closely with 384 rotations as uniform random draws do with 768 (the farthest rotation from
+    the set: about 30° against 34°), so fewer starts leave no wider gaps."""
+    phi, psi = np.sqrt(2.0), 1.533751168755204288118041  # psi: the real root of psi^4 = psi + 4
+    s = np.arange(count) + 0.5
+    r, big_r = np.sqrt(s / count), np.sqrt(1.0 - s / count)
+    alpha, beta = 2.0 * np.pi * s / phi, 2.0 * np.pi * s / psi
+    x, y, z, w = r * np.sin(alpha), r * np.cos(alpha), big_r * np.sin(beta), big_r * np.cos(beta)
     rot = np.stack(
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
          2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
@@ -402,39 +402,46 @@ def register(
         return jax.vmap(lambda r, t, s: attempt(stages, scene[:points], scene_ok[:points], r, t, s, scale_range))(
             rot, trans, log_scale)
 
+    def pruned(m, iterations, trim_start, trim_end, going, rot, trans, log_scale, points, scale_range):
+        """``iterations`` ICP iterations against ``m`` from every start, the trim shrinking from
+        ``trim_start`` to ``trim_end``; a third of the way through only the ``going`` best fits
+        go on (successive halving: by then a fit that will not win is plainly behind, or a
+        copy of a better one).
+        Returns the survivors' :func:`fits` and their indices among the starts."""
+        top, n1 = jnp.arange(rot.shape[0]), iterations // 3
+        if n1 and going < rot.shape[0]:
+            ratio = (trim_end / trim_start) ** (1.0 / max(iterations - 1, 1))
+            rot, trans, log_scale, *_, score = fits([(m, n1, trim_start, trim_start * ratio ** (n1 - 1))], rot, trans,
+                                                    log_scale, points, scale_range)
+            top = jax.lax.top_k(-score, going)[1]
+            rot, trans, log_scale = rot[top], trans[top], log_scale[top]
+            iterations, trim_start = iterations - n1, trim_start * ratio**n1
+        return fits([(m, iterations, trim_start, trim_end)], rot, trans, log_scale, points, scale_range), top
+
     rots = jnp.asarray(start_rotations(config.starts))
     trans0 = jnp.broadcast_to(c_scene + 0.5 * radius * ray, (config.starts, 3))
     log0 = jnp.zeros((config.starts, 3))
     if config.screen < config.starts:
         # Screening: every start runs the coarse iterations rigidly on half the points, and only
         # the rotations of the ``screen`` best start the coarse fits.
-        half = max(config.coarse_points // 2, 1)
-        *_, score = fits([(subsample(centred, half), config.coarse_iterations, config.trim_start, mid)], rots, trans0,
-                         log0, max(config.scene_points // 2, 1), 0.0)
-        _, top = jax.lax.top_k(-score, config.screen)
+        (*_, score), top = pruned(subsample(centred, max(config.coarse_points // 2, 1)), config.coarse_iterations,
+                                  config.trim_start, mid, max(config.starts // 4, config.screen), rots, trans0, log0,
+                                  max(config.scene_points // 2, 1), 0.0)
+        top = top[jax.lax.top_k(-score, config.screen)[1]]
         rots, trans0, log0 = rots[top], trans0[top], log0[top]
 
     # With a scale range every start is tried both rigid and stretched, and the best few of
     # both sets go on. A scan of another size needs the stretch to find its orientation at all;
     # the scanned object itself is found best rigidly (a free stretch lets a wrong start score
     # nearly as well).
-    coarse_fits = [fits([(coarse, config.coarse_iterations, config.trim_start, mid)], rots, trans0, log0,
-                        config.scene_points, r) for r in ([0.0, config.scale_range] if config.scale_range > 0 else [0.0])]
+    coarse_fits = [pruned(coarse, config.coarse_iterations, config.trim_start, mid,
+                          max(rots.shape[0] // 4, config.keep), rots, trans0, log0, config.scene_points, r)[0]
+                   for r in ([0.0, config.scale_range] if config.scale_range > 0 else [0.0])]
     rot, trans, log_scale, _, _, score = (jnp.concatenate(parts) for parts in zip(*coarse_fits))
     _, top = jax.lax.top_k(-score, min(config.keep, score.shape[0]))
-    # A third of the way through the refinement, only the best quarter of the fits go on: by
-    # then the fits that will not win are plain (fits of the same pose, or far behind).
-    n1, few = config.iterations // 3, max(top.shape[0] // 4, 1)
-    if n1 and few < top.shape[0]:
-        ratio = (config.trim_end / mid) ** (1.0 / max(config.iterations - 1, 1))
-        rot, trans, log_scale, _, _, score = fits([(centred, n1, mid, mid * ratio ** (n1 - 1))], rot[top], trans[top],
-                                                  log_scale[top], config.scene_points, config.scale_range)
-        _, top = jax.lax.top_k(-score, few)
-        stages = [(centred, config.iterations - n1, mid * ratio**n1, config.trim_end)]
-    else:
-        stages = [(centred, config.iterations, mid, config.trim_end)]
-    rot, trans, log_scale, inliers, violation, score = fits(stages, rot[top], trans[top], log_scale[top],
-                                                            config.scene_points, config.scale_range)
+    (rot, trans, log_scale, inliers, violation, score), _ = pruned(
+        centred, config.iterations, mid, config.trim_end, max(top.shape[0] // 4, 1), rot[top], trans[top],
+        log_scale[top], config.scene_points, config.scale_range)
     best = jnp.argmin(score)
     scale = jnp.exp(log_scale[best])
     accepted = (n_ok > 0) & jnp.any(model.valid) & (inliers[best] >= config.min_inliers) & (violation[best] <= config.max_violation)
