@@ -148,10 +148,10 @@ def drill_view():
 FAST = reg.RegisterConfig(starts=128)
 
 
-def _fit(scene, intr, name, stretch=(1.0, 1.0, 1.0), config=FAST):
+def _fit(scene, intr, name, stretch=(1.0, 1.0, 1.0), config=FAST, samples=2048):
     """Register ``name``'s scan, its mesh shrunk by ``stretch`` (so the fit must stretch it back)."""
     obj = make_object(name)
-    model = jax.tree.map(jnp.asarray, shape_model((obj.vertices / np.asarray(stretch), obj.triangles), 2048))
+    model = jax.tree.map(jnp.asarray, shape_model((obj.vertices / np.asarray(stretch), obj.triangles), samples))
     mask = jnp.asarray(scene.object_ids == 0)
     return jax.tree.map(np.asarray, _register(model, jnp.asarray(scene.depth, jnp.float32), mask, intr,
                                               jax.random.key(0), config))
@@ -173,7 +173,7 @@ def test_register_recovers_the_pose_of_the_scanned_object(drill_view):
 def test_screening_keeps_the_fit_of_the_full_search(drill_view):
     """Screening the starts (the best 32 of 128 go on to the coarse fits) lands on the pose
     the coarse fits from every start find; screening down to 1 start of 128 is still a fit
-    (the identity start is not the answer, so it shows the screen ranks, not only keeps)."""
+    (the truth lies over 30° from the identity, so it shows the screen ranks the starts)."""
     scene, intr = drill_view
     full = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, screen=128))
     screened = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, screen=32))
@@ -184,6 +184,19 @@ def test_screening_keeps_the_fit_of_the_full_search(drill_view):
     assert _angle(np.eye(4), truth) > 30.0
     one = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, screen=1))
     assert one.ok and _angle(one.pose, truth) < 3.0
+
+
+def test_a_subsampled_first_third_of_the_refinement_lands_on_the_full_fit(drill_view):
+    """With 8192 samples, the refinement's first third against a quarter of them (the
+    default ``refine_points``) and against all of them end at the same pose: the last two
+    thirds run against every sample either way."""
+    scene, intr = drill_view
+    truth = scene.objects[0].object_to_camera
+    quarter = _fit(scene, intr, "drill_red", config=FAST, samples=8192)
+    full = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, refine_points=0), samples=8192)
+    assert FAST.refine_points == 2048 and quarter.ok and full.ok
+    assert _angle(quarter.pose, full.pose) < 0.5 and np.linalg.norm(quarter.pose[:3, 3] - full.pose[:3, 3]) < 0.001
+    assert _angle(quarter.pose, truth) < 3.0 and np.linalg.norm(quarter.pose[:3, 3] - truth[:3, 3]) < 0.005
 
 
 @pytest.mark.slow
@@ -274,6 +287,9 @@ def test_register_config_refuses_bad_values():
         reg.RegisterConfig(support_weight=-1.0)
     with pytest.raises(InputError, match="support_points"):
         reg.RegisterConfig(support_points=0)
+    for bad in (-1, 2.5):
+        with pytest.raises(InputError, match="refine_points"):
+            reg.RegisterConfig(refine_points=bad)
 
 
 def test_shape_model_spreads_unit_normal_points_whose_areas_sum_to_the_mesh():

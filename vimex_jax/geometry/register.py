@@ -83,10 +83,11 @@ class RegisterConfig:
     coarse_points, coarse_iterations: every start first runs this many ICP iterations against
                       about this many model points (an even subsample);
     keep:             the best ``keep`` coarse fits then run ``iterations`` more against the
-                      whole model, and the best of those is the result. In the screening, the
-                      coarse fits and this refinement alike, only the best quarter of the fits
-                      (at least ``screen``, ``keep`` and 1) run the last two thirds of the
-                      stage's iterations.
+                      whole model (the first third of them against an even subsample of about
+                      ``refine_points`` samples; 0: all), and the best of those is the result.
+                      In the screening, the coarse fits and this refinement alike, only the
+                      best quarter of the fits (at least ``screen``, ``keep`` and 1) run the
+                      last two thirds of the stage's iterations.
     trim_start, trim_end: correspondences farther than this are ignored; the cut shrinks
                       geometrically from the first to the second over the iterations.
     inlier_distance:  a scene point within this of the model counts as explained.
@@ -136,6 +137,7 @@ class RegisterConfig:
     support_points: int = 16
     support_weight: float = 0.25
     support_reach: float = 0.02
+    refine_points: int = 2048
 
     def __post_init__(self):
         counts = (self.starts, self.screen, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep, self.iterations,
@@ -145,6 +147,8 @@ class RegisterConfig:
                 "RegisterConfig starts, screen, scene_points, coarse_points, coarse_iterations, keep, iterations, "
                 f"inside_points and support_points must be >= 1, got {counts}"
             )
+        if int(self.refine_points) != self.refine_points or self.refine_points < 0:
+            raise InputError(f"RegisterConfig refine_points must be an integer >= 0 (0: every sample), got {self.refine_points}")
         if not 0 <= self.scale_range <= 1:
             raise InputError(f"RegisterConfig scale_range must lie in [0, 1], got {self.scale_range}")
         if not (self.support_weight >= 0 and self.support_reach >= 0):
@@ -402,7 +406,7 @@ def register(
         return jax.vmap(lambda r, t, s: attempt(stages, scene[:points], scene_ok[:points], r, t, s, scale_range))(
             rot, trans, log_scale)
 
-    def pruned(m, iterations, trim_start, trim_end, going, rot, trans, log_scale, points, scale_range):
+    def pruned(m, iterations, trim_start, trim_end, going, rot, trans, log_scale, points, scale_range, first=None):
         """``iterations`` ICP iterations against ``m`` from every start, the trim shrinking from
         ``trim_start`` to ``trim_end``; a third of the way through only the ``going`` best fits
         go on (successive halving: by then a fit that will not win is plainly behind, or a
@@ -411,8 +415,9 @@ def register(
         top, n1 = jnp.arange(rot.shape[0]), iterations // 3
         if n1 and going < rot.shape[0]:
             ratio = (trim_end / trim_start) ** (1.0 / max(iterations - 1, 1))
-            rot, trans, log_scale, *_, score = fits([(m, n1, trim_start, trim_start * ratio ** (n1 - 1))], rot, trans,
-                                                    log_scale, points, scale_range)
+            rot, trans, log_scale, *_, score = fits([(m if first is None else first, n1, trim_start,
+                                                      trim_start * ratio ** (n1 - 1))], rot, trans, log_scale, points,
+                                                    scale_range)
             top = jax.lax.top_k(-score, going)[1]
             rot, trans, log_scale = rot[top], trans[top], log_scale[top]
             iterations, trim_start = iterations - n1, trim_start * ratio**n1
@@ -441,7 +446,8 @@ def register(
     _, top = jax.lax.top_k(-score, min(config.keep, score.shape[0]))
     (rot, trans, log_scale, inliers, violation, score), _ = pruned(
         centred, config.iterations, mid, config.trim_end, max(top.shape[0] // 4, 1), rot[top], trans[top],
-        log_scale[top], config.scene_points, config.scale_range)
+        log_scale[top], config.scene_points, config.scale_range,
+        subsample(centred, config.refine_points) if config.refine_points else None)
     best = jnp.argmin(score)
     scale = jnp.exp(log_scale[best])
     accepted = (n_ok > 0) & jnp.any(model.valid) & (inliers[best] >= config.min_inliers) & (violation[best] <= config.max_violation)
