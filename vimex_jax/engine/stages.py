@@ -282,47 +282,35 @@ def stage_register(config: EngineConfig, arrays: EngineArrays, depth, intr, mask
         return register(take(t.scan.model, o), depth, masks[slots.proposal[slot]], intr, k, reg, support)
 
     def settle(slot):
-        own = slots.object[slot]
-        if config.shape.tie_margin == 0:  # static: nothing is contested
-            chosen, kept, tried = own, fit(own, slot, keys[slot]), jnp.int32(-1)
-        else:
-            # The slot's own object, and the runner-up where it is contested: one fit in the
-            # compiled loop, run once or twice.
-            r = jnp.maximum(rival[slot], 0)
-            objects = jnp.stack([own, r])
-            active = jnp.stack([jnp.ones((), bool), (rival[slot] >= 0) & scanned[r]])
-            ks = jnp.stack([keys[slot], jax.random.fold_in(keys[slot], 1)])
-            fits = jax.lax.map(lambda c: jax.lax.cond(active[c], lambda: fit(objects[c], slot, ks[c]), no_fit),
-                               jnp.arange(2))
-            moved = (_fit_score(reg, take(fits, 1)) < _fit_score(reg, take(fits, 0))).astype(jnp.int32)
-            chosen, kept, tried = objects[moved], take(fits, moved), jnp.where(active[1], r, -1)
-        if config.shape.refits:  # static
-            chosen, kept = refit(slot, chosen, kept, tried)
-        return chosen, kept, chosen != own
-
-    def refit(slot, chosen, kept, tried):
-        """While the kept fit is refused, the next accepting objects with a scan, nearest
-        positive first (those fitted already left out), up to ``ShapeCompletion.refits`` of
-        them: the first whose fit passes takes the slot."""
-        p = slots.proposal[slot]
-        score = jnp.where(rec.label[p] & scanned, rec.best_positive[p], jnp.inf)
-        score = score.at[slots.object[slot]].set(jnp.inf)
-        score = jnp.where(tried >= 0, score.at[jnp.maximum(tried, 0)].set(jnp.inf), score)
+        """The slot's object and fit. Candidates in turn: its own object; the runner-up where
+        the slot is contested (the better fit wins); then, while the kept fit is refused, the
+        next accepting objects with a scan, nearest positive first, up to ``refits`` of them
+        (the first that passes wins). One fit in one loop: the engine compiles it once."""
+        own, p = slots.object[slot], slots.proposal[slot]
+        r = jnp.maximum(rival[slot], 0)
+        contested = (rival[slot] >= 0) & scanned[r] & (config.shape.tie_margin > 0)
+        score = jnp.where(rec.label[p] & scanned, rec.best_positive[p], jnp.inf).at[own].set(jnp.inf)
+        score = jnp.where(contested, score.at[r].set(jnp.inf), score)
         order = jnp.argsort(score)[: config.shape.refits]
+        objects = jnp.concatenate([jnp.stack([own, r]), order.astype(own.dtype)])
+        usable = jnp.concatenate([jnp.stack([jnp.ones((), bool), contested]), jnp.isfinite(score[order])])
 
         def more(carry):
-            j, _, current = carry
-            nxt = score[order[jnp.minimum(j, order.shape[0] - 1)]]
-            return (j < order.shape[0]) & ~current.ok & jnp.isfinite(nxt)
+            j, _, kept = carry
+            return (j < objects.shape[0]) & ((j < 2) | (~kept.ok & usable[jnp.minimum(j, objects.shape[0] - 1)]))
 
         def step(carry):
-            j, obj, current = carry
-            cand = order[j]
-            f = fit(cand, slot, jax.random.fold_in(keys[slot], j + 2))
-            return j + 1, jnp.where(f.ok, cand, obj), jax.tree.map(lambda a, b: jnp.where(f.ok, a, b), f, current)
+            j, chosen, kept = carry
+            k = jnp.where(j == 0, keys[slot], jax.random.fold_in(keys[slot], j))
+            f = jax.lax.cond(usable[j], lambda: fit(objects[j], slot, k), no_fit)
+            # The own fit is always kept first; a later one must score better (a refused fit
+            # scores +inf, so a refit replaces the kept fit only when it passes).
+            take_it = (j == 0) | (_fit_score(reg, f) < _fit_score(reg, kept))
+            return (j + 1, jnp.where(take_it, objects[j], chosen),
+                    jax.tree.map(lambda a, b: jnp.where(take_it, a, b), f, kept))
 
-        _, chosen, kept = jax.lax.while_loop(more, step, (jnp.zeros((), jnp.int32), chosen, kept))
-        return chosen, kept
+        _, chosen, kept = jax.lax.while_loop(more, step, (jnp.zeros((), jnp.int32), own, no_fit()))
+        return chosen, kept, chosen != own
 
     # Empty slots and objects without a scan skip the search (their fit is the identity, not ok).
     has_scan = scanned[jnp.maximum(slots.object, 0)] & slots.valid
