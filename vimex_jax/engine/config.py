@@ -50,7 +50,7 @@ class ShapeCompletion:
                    this of the nearest one's has both objects' scans fitted, and the better fit
                    takes it (a fit that passes beats one that fails; of two that pass the lower
                    ``(1 − inliers) + violation_weight · violation`` wins). 0: the nearest
-                   positive always wins, and no second fit is compiled.
+                   positive always wins (unless its fit is refused: ``refits``).
     refits:        a detection whose fit is refused tries the scans of up to this many more of
                    the objects that accept its proposal, nearest positive first; the first whose
                    fit passes takes the detection (a scan of another object rarely explains the
