@@ -117,8 +117,7 @@ def main(argv=None) -> int:
     fits = {"current": (reg, config)}
     for text in args.variant:
         changes = dict(item.split("=", 1) for item in text.split(","))
-        typed = {k: type(getattr(config, k))(float(v) if isinstance(getattr(config, k), float) else int(v))
-                 for k, v in changes.items()}
+        typed = {k: float(v) if isinstance(getattr(config, k), float) else int(v) for k, v in changes.items()}
         fits[text] = (reg, dataclasses.replace(config, **typed))
     if args.baseline != "none":
         old = load_baseline(args.baseline)

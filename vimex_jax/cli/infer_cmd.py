@@ -35,9 +35,9 @@ STEM_scene.ply (point cloud and gripper meshes).
 When the task keeps an object's scanned mesh (`vimex describe --memory`), every detection of
 that object has the scan registered to it, and where the fit passes, the hidden side of its
 field is filled in and the grasps' finger contacts are weighed on the scan (about 0.5 s more
-per frame on two CPU cores, and a first compile about 20 s longer). --scale-range R lets the fit stretch the scan by up to 1+R along its
-own axes, for an instance of other proportions than the scanned one; --no-shape-completion
-keeps the one-view fields.
+per frame on two CPU cores, and a first compile about 20 s longer). --scale-range R lets the
+fit stretch the scan by up to 1+R along its own axes, for an instance of other proportions
+than the scanned one; --no-shape-completion keeps the one-view fields.
 
 The featurizer is the one the task was built with (DINOv2 tasks need --weights, or converted
 weights in the cache); --featurizer picks another one explicitly and is refused when the task

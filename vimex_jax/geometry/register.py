@@ -148,7 +148,8 @@ class RegisterConfig:
                 f"inside_points and support_points must be >= 1, got {counts}"
             )
         if int(self.refine_points) != self.refine_points or self.refine_points < 0:
-            raise InputError(f"RegisterConfig refine_points must be an integer >= 0 (0: every sample), got {self.refine_points}")
+            raise InputError("RegisterConfig refine_points must be an integer >= 0 (0: every sample), "
+                             f"got {self.refine_points}")
         if not 0 <= self.scale_range <= 1:
             raise InputError(f"RegisterConfig scale_range must lie in [0, 1], got {self.scale_range}")
         if not (self.support_weight >= 0 and self.support_reach >= 0):
@@ -410,8 +411,9 @@ def register(
         """``iterations`` ICP iterations against ``m`` from every start, the trim shrinking from
         ``trim_start`` to ``trim_end``; a third of the way through only the ``going`` best fits
         go on (successive halving: by then a fit that will not win is plainly behind, or a
-        copy of a better one).
-        Returns the survivors' :func:`fits` and their indices among the starts."""
+        copy of a better one). ``first``: the model that third runs against, when not ``m``
+        (an even subsample of it). Returns the survivors' :func:`fits` and their indices among
+        the starts."""
         top, n1 = jnp.arange(rot.shape[0]), iterations // 3
         if n1 and going < rot.shape[0]:
             ratio = (trim_end / trim_start) ** (1.0 / max(iterations - 1, 1))
