@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 
 from vimex_jax.errors import InputError
-from vimex_jax.geometry import camera, register as reg
+from vimex_jax.geometry import camera, register as reg, se3
 from vimex_jax.memory import shape_model
 from vimex_jax.sim import make_object, make_scene
 
@@ -135,6 +135,33 @@ def test_inside_model_agrees_with_mesh_occupancy():
     wide = np.asarray(reg.inside_model(jax.tree.map(jnp.asarray, model), jnp.asarray(pose),
                                        jnp.asarray(pts + pose[:3, 3]), scale=jnp.asarray(scale)))
     assert (wide != truth).mean() > 0.05  # and not the unstretched mesh's
+
+
+def test_inside_grid_agrees_with_the_direct_sum_away_from_the_surface():
+    obj = make_object("mug_red")
+    model = jax.tree.map(jnp.asarray, reg.subsample(shape_model((obj.vertices, obj.triangles), 8192), 2048))
+    rng = np.random.default_rng(2)
+    lo, hi = obj.vertices.min(0) - 0.02, obj.vertices.max(0) + 0.02
+    pts = rng.uniform(lo, hi, size=(6000, 3)).astype(np.float32)
+    pose = np.asarray(se3.pose(jnp.asarray(se3.rotation_about_axis(jnp.array([0.0, 0.6, 0.8]), 0.7)),
+                               jnp.array([0.1, -0.05, 0.7])))
+    scale = jnp.array([1.2, 0.9, 1.05])
+    grid = jax.jit(reg.winding_grid)(model)
+    for s in (None, scale):
+        x = jnp.asarray((pts * (1.0 if s is None else np.asarray(s))) @ pose[:3, :3].T + pose[:3, 3])
+        direct = np.asarray(reg.inside_model(model, jnp.asarray(pose), x, scale=s))
+        table = np.asarray(reg.inside_grid(grid, jnp.asarray(pose), x, scale=s))
+        assert direct.sum() > 200 and (table == direct).mean() > 0.995
+        # Where they differ, the point lies within two node spacings of the surface.
+        near = np.min(np.linalg.norm(pts[table != direct, None] - np.asarray(model.points)[None], axis=-1), axis=1)
+        assert np.all(near < 2.0 * float(np.max(grid.spacing)))
+    # Beyond the grid is outside, and a scan without samples holds nothing.
+    far = jnp.asarray(pose[:3, 3] + np.array([[0.5, 0.0, 0.0]], np.float32))
+    assert not bool(reg.inside_grid(grid, jnp.asarray(pose), far)[0])
+    empty = jax.jit(reg.winding_grid)(model._replace(valid=jnp.zeros_like(model.valid)))
+    assert not np.any(np.asarray(reg.inside_grid(empty, jnp.eye(4), jnp.asarray(pts))))
+    with pytest.raises(InputError, match="nodes per axis"):
+        reg.winding_grid(model, nodes=5)
 
 
 @pytest.fixture(scope="module")

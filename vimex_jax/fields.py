@@ -23,7 +23,7 @@ from jaxtyping import Array, Bool, Float, Int8
 from vimex_jax.errors import InputError
 from vimex_jax.features import preprocess
 from vimex_jax.geometry import camera, register, voxels
-from vimex_jax.geometry.register import Registration, ShapeModel
+from vimex_jax.geometry.register import InsideGrid, Registration, ShapeModel
 from vimex_jax.geometry.voxels import VoxelGrid
 from vimex_jax.memory import Memory
 
@@ -280,15 +280,18 @@ def object_field(
     return ObjectField(grid, state, normals, part_prob, part_sat, metadata, valid, jnp.zeros((), bool))
 
 
-def complete_field(field: ObjectField, model: ShapeModel, registration: Registration) -> ObjectField:
+def complete_field(field: ObjectField, model: ShapeModel | InsideGrid, registration: Registration) -> ObjectField:
     """The field with its hidden side filled in from a registered scan (``geometry.register``):
     OCCLUDED voxels outside the posed model become NULL (empty space behind the object), the
     rest stay OCCLUDED and are now known to be solid (``completed`` True). A registration that
     failed (``ok`` False) leaves the field as it was. Part probabilities of the emptied voxels
-    are 0, as on any NULL voxel."""
+    are 0, as on any NULL voxel. ``model``: the scan's samples (the winding number summed over
+    them, :func:`~vimex_jax.geometry.register.inside_model`) or its tabulated winding number
+    (:class:`~vimex_jax.geometry.register.InsideGrid`, one lookup per voxel; the engine's)."""
     shape = field.state.shape
     centres = voxels.voxel_centers(field.grid, shape).reshape(-1, 3)
-    solid = register.inside_model(model, registration.pose, centres, scale=registration.scale).reshape(shape)
+    test = register.inside_grid if isinstance(model, InsideGrid) else register.inside_model
+    solid = test(model, registration.pose, centres, scale=registration.scale).reshape(shape)
     use = registration.ok & field.valid
     emptied = use & (field.state == voxels.OCCLUDED) & ~solid
     part_prob = jnp.where(emptied[None], 0.0, field.part_prob)

@@ -36,7 +36,7 @@ from vimex_jax.errors import MismatchError
 from vimex_jax.features import preprocess
 from vimex_jax.fields import ObjectField, complete_field, object_field, scan_parts
 from vimex_jax.geometry import camera, voxels
-from vimex_jax.geometry.register import RegisterConfig, Registration, register, subsample
+from vimex_jax.geometry.register import RegisterConfig, Registration, register
 from vimex_jax.grasp import (
     GraspParticles,
     carried_grasps_all_parts,
@@ -342,8 +342,7 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, fields: ObjectF
         o = jnp.maximum(slots.object[slot], 0)
         model = take(t.scan.model, o)
         fit = take(shapes, slot)
-        inside = subsample(model, shape.register.inside_points)
-        field = complete_field(take(fields, slot), inside, fit)
+        field = complete_field(take(fields, slot), take(arrays.inside, o), fit)
         if shape.part_weight > 0:  # the scan's parts, where its samples carry descriptors
             parts = scan_sample_parts_of(config, arrays, o, fit)
             field = scan_parts(field, model, parts.T, t.scan.seen[o], fit, shape.part_radius, shape.part_weight)

@@ -98,9 +98,10 @@ class RegisterConfig:
                       another object or a wrong orientation sticks out far more
                       (``docs/presets.md`` says how the default was chosen).
     violation_weight: score = (1 - inliers) + violation_weight · violation.
-    inside_points:    completing a field (:func:`inside_model` over its voxels) uses an even
-                      subsample of about this many of the model's points (:func:`subsample`);
-                      the winding number needs far fewer than the fit and the grasp contacts.
+    inside_points:    completing a field (which voxels lie inside the fitted scan) uses an
+                      even subsample of about this many of the model's points
+                      (:func:`subsample`), their winding number tabulated once per scan
+                      (:class:`InsideGrid`); it needs far fewer than the fit and the contacts.
     scale_range:      0 fits the scan rigidly: it is the object itself. r > 0 also fits a stretch
                       of the scan along each of its own axes, within [1/(1+r), 1+r], so one
                       instance's scan can stand for another of other proportions (a taller
@@ -469,13 +470,21 @@ def inside_model(
     interpenetrating components (where it counts 2). The distance is floored at the radius of
     a sample's own disc, so a point on the surface does not blow up the sum. A stretched fit
     (``scale``) is tested in the model's frame: inside and outside survive any invertible
-    linear map, so the points are mapped back, ``(Rᵀ (x − t)) / scale``, not the samples."""
-    if scale is not None:
-        points = ((points - pose[:3, 3]) @ pose[:3, :3]) / scale
-        pose = jnp.eye(4, dtype=points.dtype)
-    placed = se3.transform_points(pose, model.points)
+    linear map, so the points are mapped back, ``(Rᵀ (x − t)) / scale``, not the samples.
+    :class:`InsideGrid` answers the same for many points at once from a table."""
+    return _winding(model, _to_model(pose, points, scale), chunk) > 0.5
+
+
+def _to_model(pose, points, scale):
+    """Camera-frame points in the model's own frame: ``(Rᵀ (x − t)) / scale``."""
+    local = (points - pose[:3, 3]) @ pose[:3, :3]
+    return local if scale is None else local / scale
+
+
+def _winding(model: ShapeModel, points: Float[Array, "V 3"], chunk: int = 512) -> Float[Array, "V"]:
+    """The model's winding number at model-frame ``points`` (:func:`inside_model`)."""
     weight = jnp.where(model.valid, model.areas, 0.0) / (4.0 * jnp.pi)
-    normals = weight[:, None] * (model.normals @ pose[:3, :3].T)
+    normals = weight[:, None] * model.normals
     floor2 = jnp.maximum(model.areas, 1e-12) / jnp.pi
     n = points.shape[0]
     pad = -n % chunk
@@ -484,9 +493,74 @@ def inside_model(
     def one(block):
         # Coordinate by coordinate and through rsqrt: XLA:CPU fuses this into one pass over
         # (chunk, M), twenty times faster than a norm over a trailing axis of 3.
-        d = [placed[None, :, j] - block[:, j, None] for j in range(3)]
+        d = [model.points[None, :, j] - block[:, j, None] for j in range(3)]
         inv = jax.lax.rsqrt(jnp.maximum(d[0] ** 2 + d[1] ** 2 + d[2] ** 2, floor2[None, :]))
         dot = d[0] * normals[None, :, 0] + d[1] * normals[None, :, 1] + d[2] * normals[None, :, 2]
-        return jnp.sum(dot * inv * inv * inv, axis=1) > 0.5
+        return jnp.sum(dot * inv * inv * inv, axis=1)
 
     return jax.lax.map(one, blocks).reshape(-1)[:n]
+
+
+#: Nodes per axis of an :class:`InsideGrid` (``INSIDE_NODES``³ winding numbers per scan).
+INSIDE_NODES = 64
+# Nodes of margin outside the scan's box on each side: the winding number has fallen to about 0
+# there, so interpolating towards the box's edge reads "outside".
+_INSIDE_MARGIN = 2
+
+
+class InsideGrid(NamedTuple):
+    """A scan's winding number (:func:`inside_model`) tabulated on a regular grid of nodes over
+    its box in its own frame (:func:`winding_grid`), so that a fitted scan says which of many
+    points are inside it with one trilinear lookup per point (:func:`inside_grid`) instead of
+    a sum over its samples.
+
+    origin:  (3,) the first node, model frame (metres).
+    spacing: (3,) the distance between nodes along each axis.
+    winding: (G, G, G) the winding number at every node; all 0 for a scan without samples.
+    """
+
+    origin: Float[Array, "3"]
+    spacing: Float[Array, "3"]
+    winding: Float[Array, "G G G"]
+
+
+def winding_grid(model: ShapeModel, nodes: int = INSIDE_NODES, chunk: int = 512) -> InsideGrid:
+    """The :class:`InsideGrid` of ``model``: ``nodes`` per axis over the valid samples' box
+    grown by ``_INSIDE_MARGIN`` spacings on each side. Built once per scan (the engine does it
+    with its task arrays); pure and jit-able. Raises InputError for fewer than
+    ``2 · _INSIDE_MARGIN + 2`` nodes."""
+    if int(nodes) != nodes or nodes < 2 * _INSIDE_MARGIN + 2:
+        raise InputError(f"an InsideGrid needs an integer of at least {2 * _INSIDE_MARGIN + 2} nodes per axis, got {nodes}")
+    lo = jnp.min(jnp.where(model.valid[:, None], model.points, jnp.inf), axis=0)
+    hi = jnp.max(jnp.where(model.valid[:, None], model.points, -jnp.inf), axis=0)
+    some = jnp.any(model.valid)
+    lo, hi = jnp.where(some, lo, 0.0), jnp.where(some, hi, 0.0)
+    spacing = jnp.maximum(hi - lo, 1e-6) / (nodes - 1 - 2 * _INSIDE_MARGIN)
+    origin = lo - _INSIDE_MARGIN * spacing
+    axes = [origin[j] + spacing[j] * jnp.arange(nodes, dtype=jnp.float32) for j in range(3)]
+    at = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return InsideGrid(origin, spacing, _winding(model, at, chunk).reshape(nodes, nodes, nodes))
+
+
+def inside_grid(
+    grid: InsideGrid, pose: Float[Array, "4 4"], points: Float[Array, "V 3"], scale: Float[Array, "3"] | None = None,
+) -> Bool[Array, "V"]:
+    """:func:`inside_model` read from a scan's :class:`InsideGrid`: the points mapped back into
+    the scan's frame (``scale`` a fit's stretch), the winding number interpolated trilinearly
+    between the nodes, inside where it exceeds ½; every point beyond the grid is outside. It
+    agrees with the direct sum away from the surface; within about a node spacing of it the
+    two may differ."""
+    g = jnp.asarray(grid.winding.shape)
+    u = (_to_model(pose, points, scale) - grid.origin) / grid.spacing
+    within = jnp.all((u >= 0) & (u <= g - 1), axis=1)
+    base = jnp.clip(jnp.floor(u), 0, g - 2).astype(jnp.int32)
+    f = jnp.clip(u - base, 0.0, 1.0)
+    value = jnp.zeros(points.shape[0], grid.winding.dtype)
+    for corner in range(8):
+        bits = [(corner >> j) & 1 for j in range(3)]
+        idx = [base[:, j] + bits[j] for j in range(3)]
+        w = 1.0
+        for j in range(3):
+            w = w * (f[:, j] if bits[j] else 1.0 - f[:, j])
+        value = value + w * grid.winding[idx[0], idx[1], idx[2]]
+    return within & (value > 0.5)
