@@ -14,7 +14,6 @@ from vimex_jax.grasp.carried import (
     antipodal_candidates,
     antipodal_pairs,
     posed_grasps,
-    take_candidates,
 )
 from vimex_jax.memory import shape_model
 
@@ -100,22 +99,6 @@ def test_posed_grasps_follow_the_stretched_fit(box):
     assert not np.asarray(none).any()
 
 
-def test_take_candidates_draws_real_ones_first_and_keeps_a_short_list():
-    valid = np.zeros(10, bool)
-    valid[[1, 4, 5, 8]] = True
-    c = CarriedGrasps(np.arange(60, dtype=np.float32).reshape(10, 2, 3),
-                      np.repeat(np.arange(10, dtype=np.float32)[:, None], 3, 1), valid)
-    c = jax.tree.map(jnp.asarray, c)
-    taken = take_candidates(c, jax.random.key(0), 6)
-    ids = np.asarray(taken.approach[:, 0])
-    assert set(ids[:4]) == {1.0, 4.0, 5.0, 8.0} and not np.asarray(taken.valid)[4:].any()
-    assert len(set(ids)) == 6  # without replacement
-    other = take_candidates(c, jax.random.key(1), 6)
-    assert set(np.asarray(other.approach[:, 0])[:4]) == {1.0, 4.0, 5.0, 8.0}
-    every = take_candidates(c, jax.random.key(0), 13)  # fewer than asked: all of them, as they are
-    np.testing.assert_array_equal(np.asarray(every.approach[:, 0]), np.arange(10))
-
-
 def test_a_scans_candidates_are_saved_with_it_and_follow_its_labels(tmp_path, box):
     from vimex_jax.task import TaskCapacity, TaskDescription
 
@@ -166,6 +149,20 @@ def test_carried_grasps_are_ranked_on_the_posed_scan(box):
     best = int(g.best[0, 0])
     found, cos = pad_contacts(surface, samples.pose[best], samples.width[best], config.gripper, 0.0005)
     assert np.asarray(found).all() and np.all(np.asarray(cos) >= np.cos(np.arctan(config.friction)) - 1e-3)
+    # Weighing only the first 16 admissible candidates on the scan: the same weights, up to
+    # the normalisation over the particles kept.
+    admissible = np.flatnonzero(np.isfinite(np.asarray(
+        carried_grasps_all_parts(field, *none, samples, real, config, table, None).log_weight[0])))
+    first = carried_grasps_all_parts(field, *none, samples, real, config, table, surface, weighed=16)
+    assert first.log_weight.shape == (1, 16)
+    np.testing.assert_allclose(np.asarray(first.pose[0]), np.asarray(samples.pose)[admissible[:16]])
+    kept = np.asarray(first.log_weight[0])
+    full = np.asarray(g.log_weight[0])[admissible[:16]]
+    assert np.array_equal(np.isfinite(kept), np.isfinite(full)) and np.isfinite(kept).sum() > 2
+    shift = kept[np.isfinite(kept)] - full[np.isfinite(full)]
+    np.testing.assert_allclose(shift, shift[0], atol=1e-4)
+    with pytest.raises(InputError, match="weighed"):
+        carried_grasps_all_parts(field, *none, samples, real, config, table, surface, weighed=2)
     # A wall of seen points around the box, or a refused fit: nothing is admissible.
     ring = np.asarray(surface.points)[np.asarray(surface.valid)][::8]
     wall = jnp.asarray(np.concatenate([ring + d for d in np.eye(3, dtype=np.float32) * 0.01]))
@@ -174,6 +171,39 @@ def test_carried_grasps_are_ranked_on_the_posed_scan(box):
     _, refused = posed_grasps(c, pose, None, jnp.bool_(False), config)
     g = carried_grasps_all_parts(field, *none, samples, refused, config, table, surface)
     assert not np.isfinite(np.asarray(g.log_weight)).any()
+
+
+def test_the_approach_is_judged_above_the_table_by_the_boxes_corners():
+    """carried_geometry reads the gripper boxes' corners at the grasp and a finger's length back;
+    it refuses exactly the poses that some point of the gripper's sample lattice, anywhere along
+    the approach, puts below the table's clearance."""
+    from vimex_jax.grasp.carried import carried_geometry
+    from vimex_jax.grasp.gripper import gripper_points
+    from vimex_jax.grasp.terms import GraspContext, GraspSample, SceneCollision
+    from test_grasp import box_field
+
+    config = GraspConfig()
+    grip = config.gripper
+    rng = np.random.default_rng(4)
+    n = 400
+    axes = rng.normal(size=(n, 3))
+    poses = np.array(jax.vmap(lambda a, t: se3.pose(se3.rotation_about_axis(a, t),
+                                                       jnp.zeros(3)))(jnp.asarray(axes), jnp.asarray(rng.uniform(0, np.pi, n))))
+    poses[:, :3, 3] = rng.uniform([-0.05, -0.05, 0.5], [0.05, 0.15, 0.7], size=(n, 3))
+    widths = rng.uniform(0.0, grip.max_opening, n).astype(np.float32)
+    table = jnp.asarray([0.0, -1.0, 0.0, 0.1])
+    scene = SceneCollision(jnp.zeros((1, 3)), jnp.zeros((1,), bool), table)
+    context = GraspContext(scene, jnp.int32(0), config)
+    samples = GraspSample(jnp.asarray(poses, jnp.float32), jnp.asarray(widths), jnp.zeros((n, 3)))
+    got = np.isfinite(np.asarray(jax.vmap(carried_geometry, in_axes=(None, 0))(context, samples)))
+    want = np.empty(n, bool)
+    for i in range(n):
+        local = np.asarray(gripper_points(grip, widths[i]))
+        path = np.concatenate([local - [0.0, 0.0, f * grip.finger_length] for f in np.linspace(0.0, 1.0, 11)])
+        world = path @ poses[i, :3, :3].T + poses[i, :3, 3]
+        want[i] = np.all(world @ np.asarray(table[:3]) + 0.1 >= config.support_clearance)
+    assert 50 < want.sum() < n - 50  # both kinds among the poses
+    np.testing.assert_array_equal(got, want)
 
 
 def test_padded_particles_keep_the_scans_grasps_and_weigh_the_rest_minus_inf():

@@ -43,10 +43,16 @@ from vimex_jax.grasp import (
     infer_grasps_all_parts,
     posed_grasps,
     posed_surface,
-    take_candidates,
 )
 from vimex_jax.proposals import Proposals, fit_plane, propose_masks
 from vimex_jax.recognition.device import Recognition, recognise
+
+
+#: A fitted detection's scan candidates weighed on the posed scan, as a share of
+#: ``GraspConfig.num_particles``: the first that the gripper can take, in the task's random
+#: order (``benchmarks/engine.md``: the geometry refuses about two thirds of them, and the
+#: contacts on the scan are most of the grasp stage's time).
+SCAN_WEIGHED_SHARE = 0.5
 
 
 def take(tree, *idx):
@@ -384,16 +390,19 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
         search = particle_filter
         # (A task with fewer candidates than top_k grasps keeps the particle filter.)
         if surface is not None and config.shape.scan_grasps and config.capacity.grasps >= config.grasp.top_k:
-            k_take = jax.random.fold_in(keys[slot], 7)
-            candidates = take_candidates(take(arrays.task.scan.grasps, o), k_take, config.grasp.num_particles)
+            candidates = take(arrays.task.scan.grasps, o)
 
             def carried():
+                # Every candidate is posed and checked against the scene; the first that pass,
+                # up to half the particles, are weighed on the posed scan (SCAN_WEIGHED_SHARE).
                 samples, real = posed_grasps(candidates, fit.pose, fit.scale, fit.ok, config.grasp)
                 # The object's own seen points too: the posed scan stands for it, but not exactly.
                 own_pts, own_ok = _object_points(config, points, masks[slots.proposal[slot]])
+                weighed = min(max(int(SCAN_WEIGHED_SHARE * config.grasp.num_particles), config.grasp.top_k),
+                              candidates.valid.shape[0])
                 return carried_grasps_all_parts(field, jnp.concatenate([scene_pts, own_pts]),
                                                 jnp.concatenate([scene_ok, own_ok]), samples, real, config.grasp,
-                                                support, surface)
+                                                support, surface, weighed)
 
             def scan_first():
                 g = pad_particles(carried(), config.grasp.num_particles)

@@ -11,6 +11,7 @@ weighs the scan's own antipodal grasps instead, posed by the fit (:mod:`vimex_ja
 
 from __future__ import annotations
 
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -25,7 +26,6 @@ from vimex_jax.grasp.carried import (
     CarriedGrasps,
     antipodal_candidates,
     posed_grasps,
-    take_candidates,
     weigh_carried,
 )
 from vimex_jax.grasp.contacts import (
@@ -71,7 +71,6 @@ __all__ = [
     "scan_contact_term",
     "scan_part_term",
     "solid_center",
-    "take_candidates",
 ]
 
 
@@ -253,6 +252,7 @@ def carried_grasps_all_parts(
     config: GraspConfig = GraspConfig(),
     support_plane: Float[Array, "4"] | None = None,
     surface: ContactSurface | None = None,
+    weighed: int | None = None,
 ) -> GraspParticles:
     """The scan's own grasp candidates, posed by its registration (:func:`posed_grasps`: P
     ``samples``, ``real`` marking those that exist), weighed for every part of ``field`` like
@@ -263,18 +263,27 @@ def carried_grasps_all_parts(
     plane, or cannot open that far) plus, on the posed scan ``surface``, both pads' friction
     cones, gravity's torque against what the pads resist and the part under both pads; ``-inf``
     where the scan passes through the gripper. Without a surface only the geometry ranks them.
-    Arguments and errors otherwise as :func:`infer_grasps_all_parts`."""
+
+    ``weighed`` (static): with a surface, only the first this many candidates the gripper can
+    take (in their order) are weighed on it and returned, as ``weighed`` particles per part:
+    the contacts on the scan are most of the cost, and the geometry refuses most candidates.
+    None: all P. Arguments and errors otherwise as :func:`infer_grasps_all_parts`."""
     scene = _checked_scene(field, scene_points, scene_valid, config, support_plane, surface)
-    return _carried_all_parts(field, scene, samples, real, config)
+    if weighed is not None and (int(weighed) != weighed or weighed < config.top_k):
+        raise InputError(f"weighed must be an integer >= config.top_k = {config.top_k}, got {weighed}")
+    return _carried_all_parts(field, scene, samples, real, config, None if weighed is None else int(weighed))
 
 
-@jax.jit
-def _carried_all_parts(field, scene, samples, real, config):
+@functools.partial(jax.jit, static_argnums=5)
+def _carried_all_parts(field, scene, samples, real, config, weighed):
     n_parts = field.part_prob.shape[0]
     context = GraspContext(scene, jnp.int32(0), config)
     geo = weigh_carried(field, context, samples, real)
     contacts = None
     if scene.surface is not None:
+        if weighed is not None and weighed < geo.shape[0]:
+            keep = jnp.argsort(~jnp.isfinite(geo), stable=True)[:weighed]  # the admissible first
+            samples, geo = jax.tree.map(lambda a: a[keep], samples), geo[keep]
         contacts = scan_contacts(scene.surface, samples.pose, samples.width, config)
         geo = geo + contacts.term + lever_term(scene.surface, contacts, samples.pose, scene.support, config)
         geo = jnp.where(contacts.pierced, -jnp.inf, geo)  # the scan is the object's solid here

@@ -30,7 +30,7 @@ from jaxtyping import Array, Bool, Float
 
 from vimex_jax.errors import InputError
 from vimex_jax.fields import ObjectField
-from vimex_jax.grasp.gripper import collides_with_points, gripper_points_by_axis, transform_by_axis
+from vimex_jax.grasp.gripper import collides_with_points, gripper_boxes, transform_by_axis
 from vimex_jax.grasp.terms import GraspContext, GraspSample, below_support
 from vimex_jax.grasp.visible import frame_pose
 
@@ -39,8 +39,8 @@ NEG_INF = -jnp.inf
 DEFAULT_CANDIDATES = 2048
 # A grasp keeps at least this share of GraspConfig.clearance (as the visible routine does).
 _MIN_CLEARANCE_SHARE = 0.25
-# The approach is checked at these shares of a finger's length back from the grasp.
-_APPROACH_SHARES = (0.0, 0.5, 1.0)
+# A box's eight corners, as shares of its extent along x, y, z.
+_CORNERS = np.array([[(c >> j) & 1 for j in range(3)] for c in range(8)], np.float32)
 # The contacts' midpoint sits this share of the finger's length behind the fingertips: a pinch
 # near the pads' tips touches the least of a neighbouring part (docs/presets.md).
 _TIP_SHARE = 0.1
@@ -201,16 +201,6 @@ def antipodal_candidates(
                          np.ones(len(chosen), bool))
 
 
-def take_candidates(grasps: CarriedGrasps, key, count: int) -> CarriedGrasps:
-    """``min(count, G)`` of the G candidates (static), drawn without replacement, real ones
-    first; all of them when G ≤ ``count``."""
-    g = grasps.valid.shape[0]
-    if g <= count:
-        return grasps
-    order = jnp.argsort(jnp.where(grasps.valid, jax.random.uniform(key, (g,)), 2.0))[:count]
-    return jax.tree.map(lambda a: a[order], grasps)
-
-
 def _reach_behind(points, mid, axis, u, w, angles, half_span, chunk: int = 128) -> np.ndarray:
     """(G, K) how far the samples reach back behind each grasp's contacts' midpoint (against its
     approach ``cos θ u + sin θ w``, θ = ``angles``) within the slab a gripper's fingers and
@@ -274,12 +264,15 @@ def carried_geometry(context: GraspContext, particle: GraspSample) -> Float[Arra
     contacts are weighed), and the scan's terms rank the candidates that pass."""
     cfg = context.config
     grip = cfg.gripper
-    local = gripper_points_by_axis(grip, particle.width)
-    # The open gripper at the grasp and coming in along its approach, from a finger's length
-    # back (half way and the start): the pads slide onto the object from outside.
-    back = jnp.stack([jnp.zeros_like(local[0]), jnp.zeros_like(local[0]), jnp.full_like(local[0], -1.0)])
-    points = jnp.concatenate([local + f * grip.finger_length * back for f in _APPROACH_SHARES], axis=1)
-    points = transform_by_axis(particle.pose, points)
+    # The open gripper at the grasp and coming in along its approach from a finger's length
+    # back: the pads slide onto the object from outside. Its lowest point on the way is a
+    # corner of one of its boxes at the grasp or at the start (a box's lowest point is a
+    # corner, and the height moves linearly along the approach).
+    boxes = gripper_boxes(grip, particle.width)
+    bits = jnp.asarray(_CORNERS)  # (8, 3)
+    corners = (boxes.lo[:, None] + bits[None] * (boxes.hi - boxes.lo)[:, None]).reshape(-1, 3)
+    corners = jnp.concatenate([corners, corners - jnp.array([0.0, 0.0, grip.finger_length])])
+    points = transform_by_axis(particle.pose, corners.T)
     hits_scene = collides_with_points(grip, particle.pose, particle.width, context.scene.points, context.scene.valid,
                                       cfg.collision_radius, sweep=grip.finger_length)
     ok = ~hits_scene & ~below_support(context.scene, points, cfg.support_clearance)
