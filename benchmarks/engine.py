@@ -7,9 +7,9 @@ ViT-B/14 with random weights (speed only).
 The task is built from synthetic exemplar views (vimex_jax.sim); the negative store is a
 synthetic set of random unit descriptors (global on the device, a working set's spatial too).
 
-    python benchmarks/engine.py                      # 640x480, 4096 particles, all featurizers
+    python benchmarks/engine.py                      # 640x480, the demo's sizes, all featurizers
     python benchmarks/engine.py --quick              # 320x240, 256 particles, classical only
-    python benchmarks/engine.py --featurizers classical dinov2_vits14 --particles 1024
+    python benchmarks/engine.py --featurizers classical dinov2_vits14 --particles 4096
 
 Fields and grasps are timed on the scene's detection slots (the fused path skips empty slots);
 ``--full-slots`` adds their cost with every proposal the proposer found taken as a detection.
@@ -280,8 +280,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--featurizers", nargs="+", default=["classical", "dinov2_vits14", "dinov2_vitb14"])
     ap.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"))
-    ap.add_argument("--particles", type=int, default=4096, help="grasp particles per detection, shared by its parts")
-    ap.add_argument("--proposals", type=int, default=8)
+    ap.add_argument("--particles", type=int, default=1024,
+                    help="grasp particles per detection, shared by its parts (default: the demo's, %(default)s)")
+    ap.add_argument("--proposals", type=int, default=6, help="proposal slots (default: the demo's, %(default)s)")
     ap.add_argument("--grid", type=int, default=32)
     ap.add_argument("--working-set", type=int, default=32)
     ap.add_argument("--negatives", type=int, default=10000)
