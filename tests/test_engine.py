@@ -155,7 +155,7 @@ def test_scanned_object_is_registered_and_its_field_completed(setup, two_object_
     centres = np.asarray(voxels.voxel_centers(mug.field.grid, state.shape))
     hidden = state == voxels.OCCLUDED
     scan = jax.tree.map(jnp.asarray, engine.task.objects[SCANNED].scan.model)
-    grid = jax.tree.map(lambda a: a[engine.task.object_names().index(SCANNED)], engine.arrays.inside)
+    grid = jax.tree.map(lambda a: a[engine.task.object_names().index(SCANNED)], engine.arrays.task.scan.inside)
     assert hidden.sum() > 20 and np.all(np.asarray(inside_grid(grid, jnp.asarray(mug.shape.pose), centres[hidden])))
     # The engine's table agrees with the winding number summed over all the scan's samples
     # but for voxels at the surface.

@@ -205,7 +205,7 @@ def test_scanned_shapes_are_checked_padded_and_optional(tmp_path):
     t.save(tmp_path / "cup.task")
     manifest = json.loads((tmp_path / "cup.task" / "manifest.json").read_text())
     assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True, "metadata": False,
-                                                  "part_labels": None, "grasps": 0}
+                                                  "part_labels": None, "grasps": 0, "inside": True}
     assert manifest["objects"][1]["shape"] is None
     del manifest["objects"][0]["shape"]["descriptors"]
     write_older_manifest(tmp_path / "cup.task", manifest)
@@ -355,11 +355,14 @@ def test_a_task_saved_in_the_layout_before_the_scan_pytree_loads_equal(tmp_path)
     assert scan_keys == {"objects.0.shape.points", "objects.0.shape.normals", "objects.0.shape.areas",
                          "objects.0.shape.valid", "objects.0.shape_descriptors", "objects.0.shape_seen",
                          "objects.0.shape_metadata", "objects.0.shape_part_prob"} | {
-                         f"objects.0.shape_grasps.{f}" for f in ("contacts", "approach", "valid")}
+                         f"objects.0.shape_grasps.{f}" for f in ("contacts", "approach", "valid")} | {
+                         f"objects.0.shape_inside.{f}" for f in ("origin", "spacing", "winding")}
     assert manifest["objects"][0]["shape"] == {"points": 5, "descriptors": True, "metadata": True,
-                                                  "part_labels": ["handle", "rim"], "grasps": 0}
+                                                  "part_labels": ["handle", "rim"], "grasps": 0, "inside": True}
     assert manifest["format_version"] == 1
     del manifest["objects"][0]["shape"]["grasps"]  # candidates came later: they are sampled on load
+    del manifest["objects"][0]["shape"]["inside"]  # and so is the inside grid, computed on load
+    manifest["arrays"] = {k: v for k, v in manifest["arrays"].items() if not k.startswith("objects.0.shape_inside")}
     # Rewrite the arrays from the old layout's names alone: the loader reads nothing else.
     old = {
         "objects.0.shape.points": np.asarray(cup.scan.points), "objects.0.shape.normals": np.asarray(cup.scan.normals),
@@ -368,7 +371,8 @@ def test_a_task_saved_in_the_layout_before_the_scan_pytree_loads_equal(tmp_path)
         "objects.0.shape_metadata": cup.scan.metadata,
         "objects.0.shape_part_prob": np.stack([cup.scan.parts["handle"], cup.scan.parts["rim"]]),
     }
-    flat = {k: v for k, v in task_mod.persist.array_tree(t).items() if k not in old} | old
+    flat = {k: v for k, v in task_mod.persist.array_tree(t).items()
+            if k not in old and not k.startswith("objects.0.shape_inside")} | old
     shutil.rmtree(out / "arrays")
     with ocp.StandardCheckpointer() as ckpt:
         ckpt.save((out / "arrays").resolve(), task_mod.persist._nest({k.replace(".", "/"): np.ascontiguousarray(v)

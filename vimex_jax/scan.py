@@ -42,6 +42,10 @@ class Scan(NamedTuple):
     grasps:      antipodal grasp candidates on the scan, in its frame
                  (:class:`~vimex_jax.grasp.carried.CarriedGrasps`, G rows), which the engine
                  poses with a fit; None on the host before they are sampled.
+    inside:      the scan's winding number on a grid in its frame
+                 (:class:`~vimex_jax.geometry.register.InsideGrid`), which says which voxels
+                 of a fitted detection's field lie inside it; None on the host before it is
+                 computed.
     """
 
     points: Float[Array, "S 3"]
@@ -54,6 +58,7 @@ class Scan(NamedTuple):
     labelled: Any = False
     metadata: Float[Array, "S R"] | None = None
     grasps: Any = None
+    inside: Any = None
 
     @property
     def model(self) -> ShapeModel:
@@ -64,4 +69,5 @@ class Scan(NamedTuple):
     @classmethod
     def of(cls, model: ShapeModel, descriptors=None, seen=None, metadata=None) -> "Scan":
         """A scan of ``model``'s surface with the given optional per-sample arrays, unlabelled."""
-        return cls(model.points, model.normals, model.areas, model.valid, descriptors, seen, None, False, metadata, None)
+        return cls(model.points, model.normals, model.areas, model.valid, descriptors, seen, None, False, metadata, None,
+                   None)

@@ -19,7 +19,6 @@ from jaxtyping import Array, Bool, Float, Int
 from vimex_jax.engine.config import EngineConfig
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
 from vimex_jax.fields import scan_sample_parts
-from vimex_jax.geometry.register import InsideGrid, subsample, winding_grid
 from vimex_jax.recognition.device import Candidates, ObjectCandidates
 
 
@@ -40,10 +39,6 @@ class EngineArrays(NamedTuple):
                    object has no scan).
     shape_parts_read: (O, N, M) the descriptors' reading alone, for a fit stretched past
                    ``ShapeCompletion.label_stretch``.
-    inside:        each scan's winding number on a grid in its frame
-                   (:class:`~vimex_jax.geometry.register.InsideGrid`, leading (O,) axis; of
-                   ``RegisterConfig.inside_points`` samples), which completes a fitted field
-                   with one lookup per voxel; a 2³ grid of zeros without shape completion.
     """
 
     task: Any
@@ -53,7 +48,6 @@ class EngineArrays(NamedTuple):
     off_device: Bool[Array, "O S"]
     shape_parts: Float[Array, "O N M"]
     shape_parts_read: Float[Array, "O N M"]
-    inside: InsideGrid
 
     def candidates(self) -> ObjectCandidates:
         """Every object's candidates for the on-device search (leading (O,) axis)."""
@@ -170,21 +164,6 @@ def build_arrays(task, config: EngineConfig, negatives=None) -> tuple[EngineArra
         off_device=jnp.asarray(candidate),
         shape_parts=shape_parts,
         shape_parts_read=read,
-        inside=_inside_grids(task_arrays.scan.model, config),
     )
     return arrays, sources
 
-
-def _inside_grids(models, config: EngineConfig) -> InsideGrid:
-    """Every object's :class:`InsideGrid` (leading (O,) axis), from an even subsample of
-    ``inside_points`` of its scan's samples; objects without a scan get zeros (never read)."""
-    o = models.valid.shape[0]
-    if config.shape is None:
-        return InsideGrid(jnp.zeros((o, 3)), jnp.ones((o, 3)), jnp.zeros((o, 2, 2, 2)))
-    count = config.shape.register.inside_points
-
-    @jax.jit
-    def build(models):
-        return jax.lax.map(lambda m: winding_grid(subsample(m, count)), models)
-
-    return build(models)

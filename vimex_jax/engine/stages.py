@@ -348,7 +348,7 @@ def stage_completion(config: EngineConfig, arrays: EngineArrays, fields: ObjectF
         o = jnp.maximum(slots.object[slot], 0)
         model = take(t.scan.model, o)
         fit = take(shapes, slot)
-        field = complete_field(take(fields, slot), take(arrays.inside, o), fit)
+        field = complete_field(take(fields, slot), take(t.scan.inside, o), fit)
         if shape.part_weight > 0:  # the scan's parts, where its samples carry descriptors
             parts = scan_sample_parts_of(config, arrays, o, fit)
             field = scan_parts(field, model, parts.T, t.scan.seen[o], fit, shape.part_radius, shape.part_weight)

@@ -98,10 +98,6 @@ class RegisterConfig:
                       another object or a wrong orientation sticks out far more
                       (``docs/presets.md`` says how the default was chosen).
     violation_weight: score = (1 - inliers) + violation_weight · violation.
-    inside_points:    completing a field (which voxels lie inside the fitted scan) uses an
-                      even subsample of about this many of the model's points
-                      (:func:`subsample`), their winding number tabulated once per scan
-                      (:class:`InsideGrid`); it needs far fewer than the fit and the contacts.
     scale_range:      0 fits the scan rigidly: it is the object itself. r > 0 also fits a stretch
                       of the scan along each of its own axes, within [1/(1+r), 1+r], so one
                       instance's scan can stand for another of other proportions (a taller
@@ -133,7 +129,6 @@ class RegisterConfig:
     min_inliers: float = 0.8
     max_violation: float = 0.1
     violation_weight: float = 2.0
-    inside_points: int = 2048
     scale_range: float = 0.0
     support_points: int = 16
     support_weight: float = 0.25
@@ -141,12 +136,12 @@ class RegisterConfig:
     refine_points: int = 2048
 
     def __post_init__(self):
-        counts = (self.starts, self.screen, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep, self.iterations,
-                  self.inside_points, self.support_points)
+        counts = (self.starts, self.screen, self.scene_points, self.coarse_points, self.coarse_iterations, self.keep,
+                  self.iterations, self.support_points)
         if min(counts) < 1:
             raise InputError(
-                "RegisterConfig starts, screen, scene_points, coarse_points, coarse_iterations, keep, iterations, "
-                f"inside_points and support_points must be >= 1, got {counts}"
+                "RegisterConfig starts, screen, scene_points, coarse_points, coarse_iterations, keep, iterations "
+                f"and support_points must be >= 1, got {counts}"
             )
         if int(self.refine_points) != self.refine_points or self.refine_points < 0:
             raise InputError("RegisterConfig refine_points must be an integer >= 0 (0: every sample), "
@@ -503,6 +498,10 @@ def _winding(model: ShapeModel, points: Float[Array, "V 3"], chunk: int = 512) -
 
 #: Nodes per axis of an :class:`InsideGrid` (``INSIDE_NODES``³ winding numbers per scan).
 INSIDE_NODES = 64
+#: A scan's :class:`InsideGrid` sums the winding number over an even subsample of about this
+#: many of its samples (:func:`subsample`): inside and outside need far fewer than the fit and
+#: the contacts (against a mesh's own occupancy, 2048 of 8192 samples agree as well as all).
+INSIDE_SAMPLES = 2048
 # Nodes of margin outside the scan's box on each side: the winding number has fallen to about 0
 # there, so interpolating towards the box's edge reads "outside".
 _INSIDE_MARGIN = 2
@@ -540,6 +539,18 @@ def winding_grid(model: ShapeModel, nodes: int = INSIDE_NODES, chunk: int = 512)
     axes = [origin[j] + spacing[j] * jnp.arange(nodes, dtype=jnp.float32) for j in range(3)]
     at = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     return InsideGrid(origin, spacing, _winding(model, at, chunk).reshape(nodes, nodes, nodes))
+
+
+def scan_inside_grid(model: ShapeModel) -> InsideGrid:
+    """The :class:`InsideGrid` of a scan's samples (host arrays in, NumPy arrays out; about
+    0.35 s on two CPU cores): :func:`winding_grid` of an even subsample of ``INSIDE_SAMPLES``.
+    The task keeps it with the scan (``TaskDescription.set_shape``)."""
+    return InsideGrid(*(np.asarray(a) for a in _scan_grid(jax.tree.map(jnp.asarray, model))))
+
+
+@jax.jit
+def _scan_grid(model: ShapeModel) -> InsideGrid:
+    return winding_grid(subsample(model, INSIDE_SAMPLES))
 
 
 def inside_grid(

@@ -12,6 +12,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from vimex_jax.errors import InputError
 from vimex_jax.fields import PartSet
+from vimex_jax.geometry.register import INSIDE_NODES, InsideGrid, scan_inside_grid
 from vimex_jax.grasp.carried import CarriedGrasps
 from vimex_jax.memory import Memory
 from vimex_jax.scan import Scan
@@ -63,8 +64,9 @@ class TaskArrays(NamedTuple):
     memory: Memory  # descriptors (O, M, D), metadata (O, M, R), valid (O, M)
     # points/normals (O, S, 3), areas/valid/seen (O, S), descriptors (O, S, D) zero where unseen,
     # parts (O, N, S) labelled part probabilities in the parts' order, labelled (O,), metadata
-    # (O, S, R) zero rows where none; grasps (O, G, ...) the scan's grasp candidates; an object
-    # without a scan has every sample and candidate invalid.
+    # (O, S, R) zero rows where none; grasps (O, G, ...) the scan's grasp candidates; inside
+    # (O, G³) its winding-number grid; an object without a scan has every sample and candidate
+    # invalid and a zero grid.
     scan: Scan
 
 
@@ -103,7 +105,7 @@ def _padded_scan(o: ObjectDescription | None, s_n: int, n_n: int, d: int, r_n: i
         return Scan(np.zeros((s_n, 3), np.float32), np.zeros((s_n, 3), np.float32), np.zeros(s_n, np.float32),
                     np.zeros(s_n, bool), np.zeros((s_n, d), np.float32), np.zeros(s_n, bool),
                     np.zeros((n_n, s_n), np.float32), np.asarray(False), np.zeros((s_n, r_n), np.float32),
-                    CarriedGrasps.empty(g_n))
+                    CarriedGrasps.empty(g_n), _no_inside())
     count = len(scan.valid)
     labels = np.zeros((n_n, s_n), np.float32)
     if scan.parts is not None:
@@ -120,7 +122,22 @@ def _padded_scan(o: ObjectDescription | None, s_n: int, n_n: int, d: int, r_n: i
         parts=labels, labelled=np.asarray(scan.parts is not None),
         metadata=_pad(np.zeros((0, r_n), np.float32) if scan.metadata is None else scan.metadata, s_n),
         grasps=(CarriedGrasps.empty(0) if scan.grasps is None else scan.grasps).padded(g_n),
+        inside=_inside_of(scan),
     )
+
+
+def _no_inside() -> InsideGrid:
+    """The inside grid of an object without a scan: zeros (nothing is inside; never read)."""
+    n = INSIDE_NODES
+    return InsideGrid(np.zeros(3, np.float32), np.ones(3, np.float32), np.zeros((n, n, n), np.float32))
+
+
+def _inside_of(scan: Scan) -> InsideGrid:
+    """The scan's inside grid (computed here for a scan built without ``set_shape``)."""
+    grid = scan_inside_grid(scan.model) if scan.inside is None else scan.inside
+    if grid.winding.shape != (INSIDE_NODES,) * 3:
+        raise InputError(f"a scan's inside grid must have {INSIDE_NODES}^3 nodes, got {grid.winding.shape}")
+    return InsideGrid(*(np.asarray(a, np.float32) for a in grid))
 
 
 def task_arrays(task: TaskDescription, capacity: TaskCapacity = TaskCapacity()) -> TaskArrays:

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from vimex_jax.errors import InputError, MismatchError
-from vimex_jax.geometry.register import ShapeModel
+from vimex_jax.geometry.register import ShapeModel, scan_inside_grid
 from vimex_jax.memory import Memory
 from vimex_jax.grasp.carried import DEFAULT_CANDIDATES, antipodal_candidates
 from vimex_jax.scan import Scan
@@ -255,7 +255,8 @@ class TaskDescription:
 
         ``grasp_candidates`` antipodal grasps are sampled on the scan and kept with it
         (``grasp.antipodal_candidates``; :meth:`set_shape_parts` samples them again, a share per
-        part): the engine grasps a fitted detection with them."""
+        part): the engine grasps a fitted detection with them. So is the scan's winding number
+        on a grid (``geometry.register.scan_inside_grid``), which completes a fitted field."""
         obj = self._object(name)
         if shape is None:
             obj.scan = None
@@ -283,7 +284,8 @@ class TaskDescription:
         meta = None if metadata is None else self._shape_metadata(name, metadata, len(pts))
         # Unlabelled: the previous scan's labels were of its own samples.
         grasps = antipodal_candidates(pts, nrm, ok, grasp_candidates)
-        obj.scan = Scan.of(ShapeModel(pts, nrm, areas, ok), desc, seen, meta)._replace(grasps=grasps)
+        model = ShapeModel(pts, nrm, areas, ok)
+        obj.scan = Scan.of(model, desc, seen, meta)._replace(grasps=grasps, inside=scan_inside_grid(model))
 
     def set_shape_parts(self, name: str, part_prob: dict[str, Any] | None) -> None:
         """Part labels of the object's scan samples (after :meth:`set_shape`): ``{part name:

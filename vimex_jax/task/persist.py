@@ -18,7 +18,7 @@ import numpy as np
 
 from vimex_jax import storage
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
-from vimex_jax.geometry.register import ShapeModel
+from vimex_jax.geometry.register import InsideGrid, ShapeModel, scan_inside_grid
 from vimex_jax.grasp.carried import CarriedGrasps, antipodal_candidates
 from vimex_jax.memory import Memory
 from vimex_jax.scan import Scan
@@ -61,6 +61,9 @@ def array_tree(task: TaskDescription) -> dict[str, np.ndarray]:
             if scan.grasps is not None:
                 for field in CarriedGrasps._fields:
                     flat[f"{pre}.shape_grasps.{field}"] = np.asarray(getattr(scan.grasps, field))
+            if scan.inside is not None:
+                for field in InsideGrid._fields:
+                    flat[f"{pre}.shape_inside.{field}"] = np.asarray(getattr(scan.inside, field), np.float32)
     return {k: np.ascontiguousarray(v) for k, v in flat.items()}
 
 
@@ -69,7 +72,8 @@ def _scan_entry(scan: Scan | None) -> dict | None:
         return None
     return {"points": int(len(scan.valid)), "descriptors": scan.descriptors is not None,
             "metadata": scan.metadata is not None, "part_labels": None if scan.parts is None else list(scan.parts),
-            "grasps": None if scan.grasps is None else int(len(scan.grasps.valid))}
+            "grasps": None if scan.grasps is None else int(len(scan.grasps.valid)),
+            "inside": scan.inside is not None}
 
 
 def manifest_of(task: TaskDescription, arrays: dict[str, np.ndarray]) -> dict:
@@ -148,6 +152,14 @@ def _load_scan(mpath: Path, name: str, entry: dict, flat: dict[str, np.ndarray],
     else:  # a task saved before scans kept their grasps: sample them as set_shape(_parts) would
         parts = None if not scan.parts else np.stack(list(scan.parts.values()))
         scan = scan._replace(grasps=antipodal_candidates(scan.points, scan.normals, scan.valid, part_prob=parts))
+    if entry.get("inside"):
+        inside = InsideGrid(*(flat[f"{pre}.shape_inside.{f}"] for f in InsideGrid._fields))
+        if inside.origin.shape != (3,) or inside.spacing.shape != (3,) or inside.winding.ndim != 3:
+            raise FileFormatError(f"{mpath}: object {name!r}: its scan's inside grid has shapes "
+                                  f"{inside.origin.shape}, {inside.spacing.shape}, {inside.winding.shape}")
+        scan = scan._replace(inside=inside)
+    else:  # a task saved before scans kept it: compute it as set_shape would
+        scan = scan._replace(inside=scan_inside_grid(scan.model))
     return scan
 
 
