@@ -166,4 +166,3 @@ def build_arrays(task, config: EngineConfig, negatives=None) -> tuple[EngineArra
         shape_parts_read=read,
     )
     return arrays, sources
-

@@ -525,8 +525,8 @@ class InsideGrid(NamedTuple):
 
 def winding_grid(model: ShapeModel, nodes: int = INSIDE_NODES, chunk: int = 512) -> InsideGrid:
     """The :class:`InsideGrid` of ``model``: ``nodes`` per axis over the valid samples' box
-    grown by ``_INSIDE_MARGIN`` spacings on each side. Built once per scan (the engine does it
-    with its task arrays); pure and jit-able. Raises InputError for fewer than
+    grown by ``_INSIDE_MARGIN`` spacings on each side. Built once per scan, when the task
+    receives it (:func:`scan_inside_grid`); pure and jit-able. Raises InputError for fewer than
     ``2 · _INSIDE_MARGIN + 2`` nodes."""
     if int(nodes) != nodes or nodes < 2 * _INSIDE_MARGIN + 2:
         raise InputError(f"an InsideGrid needs an integer of at least {2 * _INSIDE_MARGIN + 2} nodes per axis, got {nodes}")
