@@ -398,8 +398,7 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
                 samples, real = posed_grasps(candidates, fit.pose, fit.scale, fit.ok, config.grasp)
                 # The object's own seen points too: the posed scan stands for it, but not exactly.
                 own_pts, own_ok = _object_points(config, points, masks[slots.proposal[slot]])
-                weighed = min(max(int(SCAN_WEIGHED_SHARE * config.grasp.num_particles), config.grasp.top_k),
-                              candidates.valid.shape[0])
+                weighed = max(int(SCAN_WEIGHED_SHARE * config.grasp.num_particles), config.grasp.top_k)
                 return carried_grasps_all_parts(field, jnp.concatenate([scene_pts, own_pts]),
                                                 jnp.concatenate([scene_ok, own_ok]), samples, real, config.grasp,
                                                 support, surface, weighed)

@@ -18,7 +18,7 @@ import numpy as np
 
 from vimex_jax import storage
 from vimex_jax.errors import FileFormatError, InputError, MismatchError
-from vimex_jax.geometry.register import InsideGrid, ShapeModel, scan_inside_grid
+from vimex_jax.geometry.register import INSIDE_NODES, InsideGrid, ShapeModel, scan_inside_grid
 from vimex_jax.grasp.carried import CarriedGrasps, antipodal_candidates
 from vimex_jax.memory import Memory
 from vimex_jax.scan import Scan
@@ -154,7 +154,7 @@ def _load_scan(mpath: Path, name: str, entry: dict, flat: dict[str, np.ndarray],
         scan = scan._replace(grasps=antipodal_candidates(scan.points, scan.normals, scan.valid, part_prob=parts))
     if entry.get("inside"):
         inside = InsideGrid(*(flat[f"{pre}.shape_inside.{f}"] for f in InsideGrid._fields))
-        if inside.origin.shape != (3,) or inside.spacing.shape != (3,) or inside.winding.ndim != 3:
+        if inside.origin.shape != (3,) or inside.spacing.shape != (3,) or inside.winding.shape != (INSIDE_NODES,) * 3:
             raise FileFormatError(f"{mpath}: object {name!r}: its scan's inside grid has shapes "
                                   f"{inside.origin.shape}, {inside.spacing.shape}, {inside.winding.shape}")
         scan = scan._replace(inside=inside)
