@@ -405,11 +405,14 @@ def stage_grasps(config: EngineConfig, arrays: EngineArrays, points: camera.Poin
 
             def scan_first():
                 g = pad_particles(carried(), config.grasp.num_particles)
-                usable = jnp.any(jnp.isfinite(g.log_weight) & part_valid[slot][:, None])
-                return jax.lax.cond(usable, lambda: g, particle_filter)
+                return g, jnp.any(jnp.isfinite(g.log_weight) & part_valid[slot][:, None])
 
-            # A passing fit is grasped with its scan's candidates, the particle filter elsewhere.
-            search = lambda: jax.lax.cond(fit.ok & jnp.any(candidates.valid), scan_first, particle_filter)  # noqa: E731
+            def search():
+                # A passing fit is grasped with its scan's candidates, the particle filter where
+                # none fits or none of its candidates is usable (one particle filter in the
+                # program: each branch that holds one compiles it anew).
+                g, usable = _only_where(fit.ok & jnp.any(candidates.valid), scan_first)
+                return jax.lax.cond(usable, lambda: g, particle_filter)
         g = _only_where(slots.valid[slot], search)
         return g._replace(log_weight=jnp.where(part_valid[slot][:, None], g.log_weight, -jnp.inf))
 
