@@ -290,6 +290,73 @@ def test_the_support_plane_holds_a_stretched_fit_on_the_table():
         assert other.ok and foot > 0.02 and abs(score - plain_score) < 0.01
 
 
+def _box_model(extents, samples=4096):
+    box = o3d.geometry.TriangleMesh.create_box(*extents)
+    return jax.tree.map(jnp.asarray, shape_model((np.asarray(box.vertices), np.asarray(box.triangles)), samples))
+
+
+def test_rest_sides_of_a_box_are_its_faces_steadiest_first():
+    """A 4 × 6 × 20 cm box stands on any face. Its steadiest side is a broad flank (margin 3
+    cm, half its width), then the other flank pair or the ends (2 cm); every side found is a
+    face's outward normal, the sides are distinct, and a box has no seventh side."""
+    model = _box_model((0.04, 0.06, 0.20))
+    sides = reg.rest_sides(model, count=7)
+    down, found = np.asarray(sides.down), np.asarray(sides.found)
+    assert found[:6].all() and not found[6]
+    assert abs(down[0][0]) > 0.99  # ±x: the 6 × 20 cm face, the broadest margin
+    assert np.all(np.max(np.abs(down[:6]), axis=1) > 0.99)  # each along an axis
+    np.testing.assert_allclose(np.sort(np.abs(down[:6]).argmax(1)), [0, 0, 1, 1, 2, 2])
+    np.testing.assert_allclose(np.abs(down[:6] @ down[:6].T), np.eye(6) + (np.abs(down[:6] @ down[:6].T) > 0.99) * (1 - np.eye(6)), atol=0.02)
+    # On the host, as the task's arrays keep them: the same sides.
+    host = reg.scan_rest_sides(model)
+    np.testing.assert_allclose(host.down, np.asarray(reg.rest_sides(model).down), atol=1e-6)
+
+
+def test_rest_sides_leave_out_a_side_whose_centroid_overhangs():
+    """An L of two boxes: lying on the short leg's end, its centroid lies beyond that end, so
+    that side is not a rest; the long leg's faces and the L's flanks are."""
+    a = o3d.geometry.TriangleMesh.create_box(0.20, 0.04, 0.02)  # the long leg along x
+    b = o3d.geometry.TriangleMesh.create_box(0.02, 0.04, 0.06).translate((0.0, 0.0, 0.02))  # short leg up
+    mesh = a + b
+    model = jax.tree.map(jnp.asarray, shape_model((np.asarray(mesh.vertices), np.asarray(mesh.triangles)), 4096))
+    sides = reg.rest_sides(model, count=6)
+    down = np.asarray(sides.down)[np.asarray(sides.found)]
+    assert not np.any(down @ np.array([0.0, 0.0, 1.0]) > 0.95)  # standing on the short leg's top end
+    assert np.any(down @ np.array([0.0, 0.0, -1.0]) > 0.99)  # the long leg's underside
+    assert np.any(np.abs(down @ np.array([0.0, 1.0, 0.0])) > 0.99)  # a flank of the L
+
+
+def test_rest_starts_stand_each_side_on_the_plane_turned_evenly():
+    model = _box_model((0.04, 0.06, 0.20))
+    up = jnp.asarray(np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5]), jnp.float32)
+    sides = reg.rest_sides(model)
+    rots, found = reg.rest_starts(sides, up, 48)
+    rots, down = np.asarray(rots).reshape(8, 6, 3, 3), np.asarray(sides.down)
+    np.testing.assert_array_equal(np.asarray(found), np.repeat(np.asarray(sides.found), 6))  # a box has 6 sides
+    np.testing.assert_allclose(np.einsum("rtij,rj->rti", rots, down), np.broadcast_to(-np.asarray(up), (8, 6, 3)),
+                               atol=1e-5)
+    np.testing.assert_allclose(np.einsum("rtij,rtkj->rtik", rots, rots), np.broadcast_to(np.eye(3), (8, 6, 3, 3)),
+                               atol=1e-5)
+    # Successive turns differ by 60° about the plane's normal.
+    step = np.einsum("rtji,rtjk->rtik", rots[:, :-1], rots[:, 1:])  # R_t^T R_(t+1), in the model frame
+    assert np.allclose([_angle(s, np.eye(3)) for s in step.reshape(-1, 3, 3)], 60.0, atol=0.1)
+
+
+@pytest.mark.slow
+def test_rest_starts_find_an_object_on_the_table_from_few_starts(drill_view):
+    """The drill stands on the table: 72 starts, 64 of them on its sides turned in 45° steps,
+    find its pose."""
+    scene, intr = drill_view
+    obj = make_object("drill_red")
+    model = jax.tree.map(jnp.asarray, shape_model((obj.vertices, obj.triangles), 2048))
+    config = reg.RegisterConfig(starts=72, screen=16, rest_starts=64)
+    fit = jax.tree.map(np.asarray, _register(model, jnp.asarray(scene.depth, jnp.float32),
+                                              jnp.asarray(scene.object_ids == 0), intr, jax.random.key(0), config,
+                                              _table_plane(scene), reg.scan_rest_sides(model)))
+    truth = scene.objects[0].object_to_camera
+    assert fit.ok and _angle(fit.pose, truth) < 3.0 and np.linalg.norm(fit.pose[:3, 3] - truth[:3, 3]) < 0.005
+
+
 def test_register_refuses_a_scan_of_another_object(drill_view):
     scene, intr = drill_view
     fit = _fit(scene, intr, "pan_black")

@@ -46,6 +46,9 @@ class Scan(NamedTuple):
                  (:class:`~vimex_jax.geometry.register.InsideGrid`), which says which voxels
                  of a fitted detection's field lie inside it; None on the host before it is
                  computed.
+    rests:       the sides the scan can stand on
+                 (:class:`~vimex_jax.geometry.register.RestSides`), where a fit resting on a
+                 table starts; None on the host (the task's arrays compute them).
     """
 
     points: Float[Array, "S 3"]
@@ -59,6 +62,7 @@ class Scan(NamedTuple):
     metadata: Float[Array, "S R"] | None = None
     grasps: Any = None
     inside: Any = None
+    rests: Any = None
 
     @property
     def model(self) -> ShapeModel:

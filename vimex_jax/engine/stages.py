@@ -285,7 +285,8 @@ def stage_register(config: EngineConfig, arrays: EngineArrays, depth, intr, mask
     rival = _runner_up(config, rec, assigned)[slots.proposal]
 
     def fit(o, slot, k):
-        return register(take(t.scan.model, o), depth, masks[slots.proposal[slot]], intr, k, reg, support)
+        return register(take(t.scan.model, o), depth, masks[slots.proposal[slot]], intr, k, reg, support,
+                        take(t.scan.rests, o))
 
     def settle(slot):
         """The slot's object and fit. Candidates in turn: its own object; the runner-up where

@@ -74,6 +74,13 @@ class RegisterConfig:
     """Static settings of :func:`register` (metres).
 
     starts:           start rotations (:func:`start_rotations`: a fixed, evenly spread set).
+    rest_starts:      when the object stands on the ``support`` plane, this many of the
+                      ``starts`` are instead the scan resting on one of its ``REST_SIDES``
+                      broadest stable sides (:func:`rest_sides`), turned in even steps about
+                      the plane's normal: an object on a table rests on a side, so these
+                      starts lie near the truth. The rest of the starts stay evenly spread
+                      (an object leaning on another, or on a side the scan's samples miss).
+                      A multiple of ``REST_SIDES``; 0 seeds none.
     screen:           when fewer than ``starts``, every start first runs the coarse iterations
                       rigidly against half the coarse points and half the scene points, and only
                       the ``screen`` best rotations start the coarse fits (a quarter of the work
@@ -116,6 +123,7 @@ class RegisterConfig:
     """
 
     starts: int = 768
+    rest_starts: int = 0
     screen: int = 64
     scene_points: int = 256
     coarse_points: int = 256
@@ -143,6 +151,9 @@ class RegisterConfig:
                 "RegisterConfig starts, screen, scene_points, coarse_points, coarse_iterations, keep, iterations "
                 f"and support_points must be >= 1, got {counts}"
             )
+        if not (0 <= self.rest_starts < self.starts and self.rest_starts % REST_SIDES == 0):
+            raise InputError(f"RegisterConfig rest_starts must be a multiple of {REST_SIDES} in [0, starts), "
+                             f"got {self.rest_starts} with starts {self.starts}")
         if int(self.refine_points) != self.refine_points or self.refine_points < 0:
             raise InputError("RegisterConfig refine_points must be an integer >= 0 (0: every sample), "
                              f"got {self.refine_points}")
@@ -171,6 +182,102 @@ def start_rotations(count: int) -> np.ndarray:
          2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1
     )
     return rot.reshape(count, 3, 3).astype(np.float32)
+
+
+REST_SIDES = 8  # the stable sides a resting scan is started on (RegisterConfig.rest_starts)
+_REST_CANDIDATES = 256  # sample normals tried as the down direction of a side
+_REST_POINTS = 2048  # samples that may touch the plane
+_REST_TURNS = 16  # directions across a side along which its margin is measured
+_REST_CONTACT = 0.003  # m: samples this close to the plane below them touch it
+_REST_APART = float(np.cos(np.radians(30.0)))  # sides closer than 30° count as one
+
+
+class RestSides(NamedTuple):
+    """The sides a scan can stand on (:func:`rest_sides`), in its own frame.
+
+    down:  (R, 3) each side's outward unit normal: the direction that points down when the
+           scan rests on it.
+    found: (R,) whether the side exists (a scan may stand on fewer than R).
+    """
+
+    down: Float[Array, "R 3"]
+    found: Bool[Array, "R"]
+
+
+def rest_sides(model: ShapeModel, count: int = REST_SIDES) -> RestSides:
+    """The ``count`` steadiest sides ``model`` can stand on (:class:`RestSides`).
+
+    The outward normals of an even subsample of the samples are the candidates ``d``. Resting
+    on the plane below it along ``d``, the model touches it with the samples within
+    ``_REST_CONTACT`` of its lowest point, and it stands when the samples' centroid lies over
+    the contact patch. How steadily: the margin, the distance from the centroid's foot to the
+    patch's outline (the least of the patch's extents from the foot over ``_REST_TURNS``
+    directions across ``d``), which is negative when the foot lies outside. A bottle's base
+    stands with its radius as margin, the same bottle on its flank with half a flank's width;
+    a ring-shaped rim or a rounded side gives a thin patch. The steadiest sides are taken in
+    turn, each at least 30° from those before; a side that is not there (fewer candidates
+    stand) reads as not existing."""
+    pts, nrm, ok = (a[:: max(1, model.points.shape[0] // _REST_POINTS)] for a in (model.points, model.normals, model.valid))
+    cand = model.normals[:: max(1, model.points.shape[0] // _REST_CANDIDATES)]
+    cand = cand / jnp.maximum(jnp.linalg.norm(cand, axis=1, keepdims=True), 1e-12)
+    cand_ok = jnp.linalg.norm(model.normals[:: max(1, model.points.shape[0] // _REST_CANDIDATES)], axis=1) > 0.5
+    w = model.valid * model.areas
+    centroid = (w @ model.points) / jnp.maximum(jnp.sum(w), 1e-12)
+    rel = pts - centroid
+    height = rel @ cand.T  # (P, C): along each candidate down direction
+    low = jnp.max(jnp.where(ok[:, None], height, -jnp.inf), axis=0)
+    touch = ok[:, None] & (height >= low - _REST_CONTACT)
+    # Directions across each candidate: an orthonormal pair (e1, e2) turned in even steps.
+    other = jnp.where(jnp.abs(cand[:, :1]) < 0.9, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0]))
+    e1 = jnp.cross(cand, other)
+    e1 = e1 / jnp.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = jnp.cross(cand, e1)
+    theta = 2.0 * np.pi * np.arange(_REST_TURNS) / _REST_TURNS
+    across = np.cos(theta)[None, :, None] * e1[:, None] + np.sin(theta)[None, :, None] * e2[:, None]  # (C, T, 3)
+    extent = jnp.einsum("pj,ctj->pct", rel, across)
+    reach = jnp.max(jnp.where(touch[:, :, None], extent, -jnp.inf), axis=0)  # (C, T)
+    margin = jnp.where(cand_ok, jnp.min(reach, axis=1), -jnp.inf)
+    score = jnp.where(margin > 0, margin, -jnp.inf)
+    picked, found = [], []
+    for _ in range(count):
+        i = jnp.argmax(score)
+        picked.append(cand[i])
+        found.append(jnp.isfinite(score[i]))
+        score = jnp.where(cand @ cand[i] > _REST_APART, -jnp.inf, score)
+    return RestSides(jnp.stack(picked), jnp.stack(found))
+
+
+def scan_rest_sides(model: ShapeModel) -> RestSides:
+    """:func:`rest_sides` of one scan on the host (NumPy arrays), as the task's arrays keep
+    them: computed once per scan, not in every fit."""
+    return RestSides(*(np.asarray(a) for a in _rest_sides_jit(jax.tree.map(jnp.asarray, model))))
+
+
+_rest_sides_jit = jax.jit(rest_sides)
+
+
+def _turn_onto(a: Float[Array, "3"], b: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """The smallest rotation taking unit ``a`` onto unit ``b`` (a half turn about an axis
+    across ``a`` when they are opposite)."""
+    axis = jnp.cross(a, b)
+    sin, cos = jnp.linalg.norm(axis), jnp.dot(a, b)
+    other = jnp.where(jnp.abs(a[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0]))
+    across = jnp.cross(a, other)
+    axis = jnp.where(sin > 1e-6, axis / jnp.maximum(sin, 1e-12), across / jnp.linalg.norm(across))
+    return se3.rotation_about_axis(axis, jnp.arctan2(sin, cos))
+
+
+def rest_starts(sides: RestSides, up: Float[Array, "3"], count: int) -> tuple[Float[Array, "K 3 3"], Bool[Array, "K"]]:
+    """``count`` start rotations (model → camera) of a scan resting on a plane whose normal is
+    ``up`` (camera frame, unit): each of its ``sides`` facing down, turned in ``count / R``
+    even steps about ``up``; and whether each start's side exists."""
+    sides, found = sides
+    turns = count // sides.shape[0]
+    angles = 2.0 * np.pi * np.arange(turns) / turns
+    onto = jax.vmap(lambda d: _turn_onto(d, -up))(sides)  # (R, 3, 3)
+    spin = jax.vmap(lambda a: se3.rotation_about_axis(up, a))(jnp.asarray(angles, jnp.float32))  # (T, 3, 3)
+    rots = jnp.einsum("tij,rjk->rtik", spin, onto).reshape(-1, 3, 3)
+    return rots, jnp.repeat(found, turns)
 
 
 def _nearest(a: Float[Array, "N 3"], b: Float[Array, "M 3"], b_ok: Bool[Array, "M"]):
@@ -348,6 +455,7 @@ def register(
     key: PRNGKeyArray,
     config: RegisterConfig = RegisterConfig(),
     support: Float[Array, "4"] | None = None,
+    sides: RestSides | None = None,
 ) -> Registration:
     """Register ``model`` to the object under ``mask`` in the depth image (module docstring).
 
@@ -355,7 +463,9 @@ def register(
     along the viewing ray by the model's RMS radius over two (the view sees the near side).
     ``support``: optional (4,) plane ``(n, offset)`` the objects stand on, camera on its positive
     side (a zero normal is no plane); an object whose lowest seen point comes within
-    ``config.support_reach`` of it is fitted touching it (:class:`RegisterConfig`).
+    ``config.support_reach`` of it is fitted touching it (:class:`RegisterConfig`), and
+    ``config.rest_starts`` of its starts stand on the model's ``sides``
+    (:func:`scan_rest_sides`; None: computed here, in every call).
     Pure and fixed-shape; ``ok`` is False when no fit passes (an empty mask included).
     """
     pts = camera.backproject(depth, intr, mask)
@@ -422,6 +532,15 @@ def register(
         return fits([(m, iterations, trim_start, trim_end)], rot, trans, log_scale, points, scale_range), top
 
     rots = jnp.asarray(start_rotations(config.starts))
+    if plane is not None and config.rest_starts:
+        # Resting on the plane: part of the starts stand on the scan's broadest sides.
+        up = plane[:3] / jnp.maximum(jnp.linalg.norm(plane[:3]), 1e-12)
+        seeded, found = rest_starts(rest_sides(model) if sides is None else sides, up, config.rest_starts)
+        spread = jnp.asarray(start_rotations(config.starts - config.rest_starts))
+        # A side the scan does not have keeps an evenly spread start in its place; an object
+        # off the plane keeps them all.
+        mixed = jnp.concatenate([spread, jnp.where(found[:, None, None], seeded, rots[-config.rest_starts:])])
+        rots = jnp.where(support_weight > 0, mixed, rots)
     trans0 = jnp.broadcast_to(c_scene + 0.5 * radius * ray, (config.starts, 3))
     log0 = jnp.zeros((config.starts, 3))
     if config.screen < config.starts:

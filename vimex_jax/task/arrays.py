@@ -12,7 +12,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from vimex_jax.errors import InputError
 from vimex_jax.fields import PartSet
-from vimex_jax.geometry.register import INSIDE_NODES, InsideGrid, scan_inside_grid
+from vimex_jax.geometry.register import INSIDE_NODES, REST_SIDES, InsideGrid, RestSides, scan_inside_grid, scan_rest_sides
 from vimex_jax.grasp.carried import CarriedGrasps
 from vimex_jax.memory import Memory
 from vimex_jax.scan import Scan
@@ -65,8 +65,8 @@ class TaskArrays(NamedTuple):
     # points/normals (O, S, 3), areas/valid/seen (O, S), descriptors (O, S, D) zero where unseen,
     # parts (O, N, S) labelled part probabilities in the parts' order, labelled (O,), metadata
     # (O, S, R) zero rows where none; grasps (O, G, ...) the scan's grasp candidates; inside
-    # (O, G³) its winding-number grid; an object without a scan has every sample and candidate
-    # invalid and a zero grid.
+    # (O, G³) its winding-number grid; rests (O, R, 3), (O, R) the sides it stands on; an object
+    # without a scan has every sample, candidate and side invalid and a zero grid.
     scan: Scan
 
 
@@ -105,7 +105,8 @@ def _padded_scan(o: ObjectDescription | None, s_n: int, n_n: int, d: int, r_n: i
         return Scan(np.zeros((s_n, 3), np.float32), np.zeros((s_n, 3), np.float32), np.zeros(s_n, np.float32),
                     np.zeros(s_n, bool), np.zeros((s_n, d), np.float32), np.zeros(s_n, bool),
                     np.zeros((n_n, s_n), np.float32), np.asarray(False), np.zeros((s_n, r_n), np.float32),
-                    CarriedGrasps.empty(g_n), _no_inside())
+                    CarriedGrasps.empty(g_n), _no_inside(),
+                    RestSides(np.zeros((REST_SIDES, 3), np.float32), np.zeros(REST_SIDES, bool)))
     count = len(scan.valid)
     labels = np.zeros((n_n, s_n), np.float32)
     if scan.parts is not None:
@@ -123,6 +124,7 @@ def _padded_scan(o: ObjectDescription | None, s_n: int, n_n: int, d: int, r_n: i
         metadata=_pad(np.zeros((0, r_n), np.float32) if scan.metadata is None else scan.metadata, s_n),
         grasps=(CarriedGrasps.empty(0) if scan.grasps is None else scan.grasps).padded(g_n),
         inside=_inside_of(scan),
+        rests=scan_rest_sides(scan.model) if scan.rests is None else RestSides(*map(np.asarray, scan.rests)),
     )
 
 
