@@ -300,16 +300,19 @@ def test_rest_sides_of_a_box_are_its_faces_steadiest_first():
     cm, half its width), then the other flank pair or the ends (2 cm); every side found is a
     face's outward normal, the sides are distinct, and a box has no seventh side."""
     model = _box_model((0.04, 0.06, 0.20))
-    sides = reg.rest_sides(model, count=7)
+    sides = reg.scan_rest_sides(model, count=7)
     down, found = np.asarray(sides.down), np.asarray(sides.found)
     assert found[:6].all() and not found[6]
     assert abs(down[0][0]) > 0.99  # ±x: the 6 × 20 cm face, the broadest margin
     assert np.all(np.max(np.abs(down[:6]), axis=1) > 0.99)  # each along an axis
     np.testing.assert_allclose(np.sort(np.abs(down[:6]).argmax(1)), [0, 0, 1, 1, 2, 2])
-    np.testing.assert_allclose(np.abs(down[:6] @ down[:6].T), np.eye(6) + (np.abs(down[:6] @ down[:6].T) > 0.99) * (1 - np.eye(6)), atol=0.02)
-    # On the host, as the task's arrays keep them: the same sides.
-    host = reg.scan_rest_sides(model)
-    np.testing.assert_allclose(host.down, np.asarray(reg.rest_sides(model).down), atol=1e-6)
+    assert np.all(np.max(np.abs(down[:6] @ down[:6].T - np.eye(6)), axis=1) < 1.01)  # no side twice
+    assert len({tuple(np.round(d)) for d in down[:6]}) == 6
+    # The box turned and moved: the same sides, turned.
+    turn = np.asarray(se3.rotation_about_axis(jnp.array([0.2, 0.9, -0.4]) / np.linalg.norm([0.2, 0.9, -0.4]), 0.7))
+    moved = model._replace(points=model.points @ turn.T + 0.3, normals=model.normals @ turn.T)
+    turned = np.asarray(reg.scan_rest_sides(moved, count=7).down)[:6]
+    assert np.all(np.max(turned @ (down[:6] @ turn.T).T, axis=0) > 0.999)  # (ties of margin in any order)
 
 
 def test_rest_sides_leave_out_a_side_whose_centroid_overhangs():
@@ -319,7 +322,7 @@ def test_rest_sides_leave_out_a_side_whose_centroid_overhangs():
     b = o3d.geometry.TriangleMesh.create_box(0.02, 0.04, 0.06).translate((0.0, 0.0, 0.02))  # short leg up
     mesh = a + b
     model = jax.tree.map(jnp.asarray, shape_model((np.asarray(mesh.vertices), np.asarray(mesh.triangles)), 4096))
-    sides = reg.rest_sides(model, count=6)
+    sides = reg.scan_rest_sides(model, count=6)
     down = np.asarray(sides.down)[np.asarray(sides.found)]
     assert not np.any(down @ np.array([0.0, 0.0, 1.0]) > 0.95)  # standing on the short leg's top end
     assert np.any(down @ np.array([0.0, 0.0, -1.0]) > 0.99)  # the long leg's underside
@@ -329,11 +332,11 @@ def test_rest_sides_leave_out_a_side_whose_centroid_overhangs():
 def test_rest_starts_stand_each_side_on_the_plane_turned_evenly():
     model = _box_model((0.04, 0.06, 0.20))
     up = jnp.asarray(np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5]), jnp.float32)
-    sides = reg.rest_sides(model)
+    sides = reg.scan_rest_sides(model)
     rots, found = reg.rest_starts(sides, up, 48)
     rots, down = np.asarray(rots).reshape(8, 6, 3, 3), np.asarray(sides.down)
     np.testing.assert_array_equal(np.asarray(found), np.repeat(np.asarray(sides.found), 6))  # a box has 6 sides
-    np.testing.assert_allclose(np.einsum("rtij,rj->rti", rots, down), np.broadcast_to(-np.asarray(up), (8, 6, 3)),
+    np.testing.assert_allclose(np.einsum("rtij,rj->rti", rots, down)[:6], np.broadcast_to(-np.asarray(up), (6, 6, 3)),
                                atol=1e-5)
     np.testing.assert_allclose(np.einsum("rtij,rtkj->rtik", rots, rots), np.broadcast_to(np.eye(3), (8, 6, 3, 3)),
                                atol=1e-5)

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
+from scipy.spatial import ConvexHull, QhullError
 
 from vimex_jax.errors import InputError
 from vimex_jax.geometry import camera, se3
@@ -76,7 +77,7 @@ class RegisterConfig:
     starts:           start rotations (:func:`start_rotations`: a fixed, evenly spread set).
     rest_starts:      when the object stands on the ``support`` plane, this many of the
                       ``starts`` are instead the scan resting on one of its ``REST_SIDES``
-                      broadest stable sides (:func:`rest_sides`), turned in even steps about
+                      steadiest sides (:func:`scan_rest_sides`), turned in even steps about
                       the plane's normal: an object on a table rests on a side, so these
                       starts lie near the truth. The rest of the starts stay evenly spread
                       (an object leaning on another, or on a side the scan's samples miss).
@@ -185,15 +186,13 @@ def start_rotations(count: int) -> np.ndarray:
 
 
 REST_SIDES = 8  # the stable sides a resting scan is started on (RegisterConfig.rest_starts)
-_REST_CANDIDATES = 256  # sample normals tried as the down direction of a side
-_REST_POINTS = 2048  # samples that may touch the plane
-_REST_TURNS = 16  # directions across a side along which its margin is measured
-_REST_CONTACT = 0.003  # m: samples this close to the plane below them touch it
-_REST_APART = float(np.cos(np.radians(30.0)))  # sides closer than 30° count as one
+_REST_CONTACT = 0.0015  # m: samples this close to a side's plane touch the table
+_REST_AREA = 1e-4  # m²: hull planes smaller than this are not sides
+_REST_APART = float(np.cos(np.radians(20.0)))  # sides closer than 20° count as one
 
 
 class RestSides(NamedTuple):
-    """The sides a scan can stand on (:func:`rest_sides`), in its own frame.
+    """The sides a scan can stand on (:func:`scan_rest_sides`), in its own frame.
 
     down:  (R, 3) each side's outward unit normal: the direction that points down when the
            scan rests on it.
@@ -204,56 +203,74 @@ class RestSides(NamedTuple):
     found: Bool[Array, "R"]
 
 
-def rest_sides(model: ShapeModel, count: int = REST_SIDES) -> RestSides:
-    """The ``count`` steadiest sides ``model`` can stand on (:class:`RestSides`).
-
-    The outward normals of an even subsample of the samples are the candidates ``d``. Resting
-    on the plane below it along ``d``, the model touches it with the samples within
-    ``_REST_CONTACT`` of its lowest point, and it stands when the samples' centroid lies over
-    the contact patch. How steadily: the margin, the distance from the centroid's foot to the
-    patch's outline (the least of the patch's extents from the foot over ``_REST_TURNS``
-    directions across ``d``), which is negative when the foot lies outside. A bottle's base
-    stands with its radius as margin, the same bottle on its flank with half a flank's width;
-    a ring-shaped rim or a rounded side gives a thin patch. The steadiest sides are taken in
-    turn, each at least 30° from those before; a side that is not there (fewer candidates
-    stand) reads as not existing."""
-    pts, nrm, ok = (a[:: max(1, model.points.shape[0] // _REST_POINTS)] for a in (model.points, model.normals, model.valid))
-    cand = model.normals[:: max(1, model.points.shape[0] // _REST_CANDIDATES)]
-    cand = cand / jnp.maximum(jnp.linalg.norm(cand, axis=1, keepdims=True), 1e-12)
-    cand_ok = jnp.linalg.norm(model.normals[:: max(1, model.points.shape[0] // _REST_CANDIDATES)], axis=1) > 0.5
-    w = model.valid * model.areas
-    centroid = (w @ model.points) / jnp.maximum(jnp.sum(w), 1e-12)
-    rel = pts - centroid
-    height = rel @ cand.T  # (P, C): along each candidate down direction
-    low = jnp.max(jnp.where(ok[:, None], height, -jnp.inf), axis=0)
-    touch = ok[:, None] & (height >= low - _REST_CONTACT)
-    # Directions across each candidate: an orthonormal pair (e1, e2) turned in even steps.
-    other = jnp.where(jnp.abs(cand[:, :1]) < 0.9, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0]))
-    e1 = jnp.cross(cand, other)
-    e1 = e1 / jnp.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = jnp.cross(cand, e1)
-    theta = 2.0 * np.pi * np.arange(_REST_TURNS) / _REST_TURNS
-    across = np.cos(theta)[None, :, None] * e1[:, None] + np.sin(theta)[None, :, None] * e2[:, None]  # (C, T, 3)
-    extent = jnp.einsum("pj,ctj->pct", rel, across)
-    reach = jnp.max(jnp.where(touch[:, :, None], extent, -jnp.inf), axis=0)  # (C, T)
-    margin = jnp.where(cand_ok, jnp.min(reach, axis=1), -jnp.inf)
-    score = jnp.where(margin > 0, margin, -jnp.inf)
-    picked, found = [], []
-    for _ in range(count):
-        i = jnp.argmax(score)
-        picked.append(cand[i])
-        found.append(jnp.isfinite(score[i]))
-        score = jnp.where(cand @ cand[i] > _REST_APART, -jnp.inf, score)
-    return RestSides(jnp.stack(picked), jnp.stack(found))
+def _inside_margin(points2d: np.ndarray, foot: np.ndarray) -> float:
+    """Signed distance of ``foot`` inside the 2D convex hull of ``points2d`` (negative outside;
+    -inf when the points span no area)."""
+    try:
+        hull = ConvexHull(points2d)
+    except QhullError:
+        return -np.inf
+    return float(-(hull.equations[:, :2] @ foot + hull.equations[:, 2]).max())
 
 
-def scan_rest_sides(model: ShapeModel) -> RestSides:
-    """:func:`rest_sides` of one scan on the host (NumPy arrays), as the task's arrays keep
-    them: computed once per scan, not in every fit."""
-    return RestSides(*(np.asarray(a) for a in _rest_sides_jit(jax.tree.map(jnp.asarray, model))))
+def scan_rest_sides(model: ShapeModel, count: int = REST_SIDES) -> RestSides:
+    """The ``count`` steadiest sides a scan can stand on (:class:`RestSides`, NumPy, host).
+
+    A side is a plane of the samples' convex hull (its coplanar facets together). Resting on
+    it, the scan touches the table with the samples within ``_REST_CONTACT`` of that plane, and
+    stands when the foot of the samples' centroid (the surface's, which stands for the mass's)
+    lies inside their outline; its distance from the border, the margin, says how steadily (a
+    bottle's base has its radius, the bottle on its flank half a flank's width). The steadiest are taken in
+    turn, each at least 20° from those before. Computed once per scan (a few milliseconds),
+    as the task's arrays keep it, not in every fit."""
+    valid = np.asarray(model.valid, bool)
+    pts = np.asarray(model.points, np.float64)[valid]
+    w = np.asarray(model.areas, np.float64)[valid]
+    down = np.zeros((count, 3), np.float32)
+    found = np.zeros(count, bool)
+    try:
+        hull = ConvexHull(pts)
+    except (QhullError, ValueError):  # too few samples, or all in one plane
+        return RestSides(down, found)
+    centroid = (w @ pts) / max(w.sum(), 1e-12)
+    eq = hull.equations  # (F, 4): outward unit normal, offset
+    a, b, c = (pts[hull.simplices[:, i]] for i in range(3))
+    tri_area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    sides = []  # (margin, normal)
+    taken = np.zeros(len(eq), bool)
+    for f in np.argsort(-tri_area):  # the broadest facet first gathers its plane's others
+        if taken[f]:
+            continue
+        normal, offset = eq[f, :3], eq[f, 3]
+        same = (eq[:, :3] @ normal > 1 - 1e-4) & (np.abs(eq[:, 3] - offset) < _REST_CONTACT)
+        taken |= same
+        if tri_area[same].sum() < _REST_AREA:  # a sliver of a rounded surface: no side to stand on
+            continue
+        on = pts @ normal + offset > -_REST_CONTACT
+        e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        basis = np.stack([e1, np.cross(normal, e1)], axis=1)
+        margin = _inside_margin(pts[on] @ basis, centroid @ basis) if on.sum() >= 3 else -np.inf
+        if margin > 0:
+            sides.append((margin, normal))
+    chosen: list[np.ndarray] = []
+    for margin, normal in sorted(sides, key=lambda x: -x[0]):
+        if len(chosen) == count:
+            break
+        if all(normal @ n <= _REST_APART for n in chosen):
+            chosen.append(normal)
+    down[: len(chosen)] = np.asarray(chosen, np.float32).reshape(-1, 3)
+    found[: len(chosen)] = True
+    return RestSides(down, found)
 
 
-_rest_sides_jit = jax.jit(rest_sides)
+def _fixed_turn(axis, angle: float) -> np.ndarray:
+    k = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return (np.eye(3) + np.sin(angle) * cross + (1.0 - np.cos(angle)) * cross @ cross).astype(np.float32)
+
+
+_SECOND_SPIRAL = _fixed_turn((1.0, 1.0, 1.0), 1.0)  # sets a second spiral of starts off the first
 
 
 def _turn_onto(a: Float[Array, "3"], b: Float[Array, "3"]) -> Float[Array, "3 3"]:
@@ -271,7 +288,8 @@ def rest_starts(sides: RestSides, up: Float[Array, "3"], count: int) -> tuple[Fl
     """``count`` start rotations (model → camera) of a scan resting on a plane whose normal is
     ``up`` (camera frame, unit): each of its ``sides`` facing down, turned in ``count / R``
     even steps about ``up``; and whether each start's side exists."""
-    sides, found = sides
+    down, found = sides
+    sides = jnp.where(found[:, None], down, jnp.array([0.0, 0.0, 1.0]))  # a missing side: any unit vector
     turns = count // sides.shape[0]
     angles = 2.0 * np.pi * np.arange(turns) / turns
     onto = jax.vmap(lambda d: _turn_onto(d, -up))(sides)  # (R, 3, 3)
@@ -465,7 +483,7 @@ def register(
     side (a zero normal is no plane); an object whose lowest seen point comes within
     ``config.support_reach`` of it is fitted touching it (:class:`RegisterConfig`), and
     ``config.rest_starts`` of its starts stand on the model's ``sides``
-    (:func:`scan_rest_sides`; None: computed here, in every call).
+    (:func:`scan_rest_sides`, which the task's arrays keep; None: every start evenly spread).
     Pure and fixed-shape; ``ok`` is False when no fit passes (an empty mask included).
     """
     pts = camera.backproject(depth, intr, mask)
@@ -532,14 +550,15 @@ def register(
         return fits([(m, iterations, trim_start, trim_end)], rot, trans, log_scale, points, scale_range), top
 
     rots = jnp.asarray(start_rotations(config.starts))
-    if plane is not None and config.rest_starts:
+    if plane is not None and config.rest_starts and sides is not None:
         # Resting on the plane: part of the starts stand on the scan's broadest sides.
         up = plane[:3] / jnp.maximum(jnp.linalg.norm(plane[:3]), 1e-12)
-        seeded, found = rest_starts(rest_sides(model) if sides is None else sides, up, config.rest_starts)
+        seeded, found = rest_starts(sides, up, config.rest_starts)
         spread = jnp.asarray(start_rotations(config.starts - config.rest_starts))
-        # A side the scan does not have keeps an evenly spread start in its place; an object
-        # off the plane keeps them all.
-        mixed = jnp.concatenate([spread, jnp.where(found[:, None, None], seeded, rots[-config.rest_starts:])])
+        # A side the scan does not have gives its place to more evenly spread starts (a second
+        # spiral, turned off the first); an object off the plane keeps the spiral of all.
+        more = jnp.asarray(start_rotations(config.rest_starts) @ _SECOND_SPIRAL)
+        mixed = jnp.concatenate([spread, jnp.where(found[:, None, None], seeded, more)])
         rots = jnp.where(support_weight > 0, mixed, rots)
     trans0 = jnp.broadcast_to(c_scene + 0.5 * radius * ray, (config.starts, 3))
     log0 = jnp.zeros((config.starts, 3))
