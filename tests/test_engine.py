@@ -92,7 +92,7 @@ def setup():
         fields=FieldConfig(voxels=VoxelConfig(shape=(16, 16, 16)), metadata_scale=100.0),
         # A lighter registration than the default (96 starts, the best 2 refined): the scanned
         # mug still fits, in a fraction of the time.
-        shape=E.ShapeCompletion(register=RegisterConfig(starts=96, keep=2)), grasp=GraspConfig(num_particles=32, top_k=4),
+        shape=E.ShapeCompletion(register=RegisterConfig(starts=96, rest_starts=64, keep=2)), grasp=GraspConfig(num_particles=32, top_k=4),
         obstacles=E.Obstacles(points=64))
     engine = E.Engine(task, f, config, negatives=negatives)
     return engine, negatives

@@ -170,9 +170,9 @@ def drill_view():
     return scene, scene.intrinsics.to_camera()
 
 
-# The tests fit with 128 start rotations, not the default 768: the drill's pose is still found
-# (the nearest start lies within the fit's reach), in a sixth of the time.
-FAST = reg.RegisterConfig(starts=128)
+# The tests without a table fit from 128 evenly spread start rotations: the drill's pose is still
+# found (the nearest start lies within the fit's reach).
+FAST = reg.RegisterConfig(starts=128, rest_starts=0)
 
 
 def _fit(scene, intr, name, stretch=(1.0, 1.0, 1.0), config=FAST, samples=2048):
@@ -202,14 +202,14 @@ def test_screening_keeps_the_fit_of_the_full_search(drill_view):
     the coarse fits from every start find; screening down to 1 start of 128 is still a fit
     (the truth lies over 30° from the identity, so it shows the screen ranks the starts)."""
     scene, intr = drill_view
-    full = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, screen=128))
-    screened = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, screen=32))
+    full = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, rest_starts=0, screen=128))
+    screened = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, rest_starts=0, screen=32))
     assert full.ok and screened.ok
     assert _angle(screened.pose, full.pose) < 0.5
     assert np.linalg.norm(screened.pose[:3, 3] - full.pose[:3, 3]) < 0.001
     truth = scene.objects[0].object_to_camera
     assert _angle(np.eye(4), truth) > 30.0
-    one = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, screen=1))
+    one = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, rest_starts=0, screen=1))
     assert one.ok and _angle(one.pose, truth) < 3.0
 
 
@@ -220,7 +220,7 @@ def test_a_subsampled_first_third_of_the_refinement_lands_on_the_full_fit(drill_
     scene, intr = drill_view
     truth = scene.objects[0].object_to_camera
     quarter = _fit(scene, intr, "drill_red", config=FAST, samples=8192)
-    full = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, refine_points=0), samples=8192)
+    full = _fit(scene, intr, "drill_red", config=reg.RegisterConfig(starts=128, rest_starts=0, refine_points=0), samples=8192)
     assert FAST.refine_points == 2048 and quarter.ok and full.ok
     assert _angle(quarter.pose, full.pose) < 0.5 and np.linalg.norm(quarter.pose[:3, 3] - full.pose[:3, 3]) < 0.001
     assert _angle(quarter.pose, truth) < 3.0 and np.linalg.norm(quarter.pose[:3, 3] - truth[:3, 3]) < 0.005
@@ -373,6 +373,10 @@ def test_register_refuses_a_scan_of_another_object(drill_view):
 def test_register_config_refuses_bad_values():
     with pytest.raises(InputError, match="starts"):
         reg.RegisterConfig(starts=0)
+    with pytest.raises(InputError, match="rest_starts must be a multiple of 8"):
+        reg.RegisterConfig(starts=128, rest_starts=128)
+    with pytest.raises(InputError, match="rest_starts must be a multiple of 8"):
+        reg.RegisterConfig(rest_starts=12)
     with pytest.raises(InputError, match="screen"):
         reg.RegisterConfig(screen=0)
     with pytest.raises(InputError, match="trim_end"):

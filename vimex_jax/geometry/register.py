@@ -14,6 +14,12 @@ all of it. A fit is scored by how well the scene points lie on the model and
 how few model points sit where the camera saw empty space (in front of the observed depth).
 Everything is batched over the start rotations: no host round trip, no data-dependent shapes.
 
+An object standing on the table rests on one of a few sides. Part of the starts therefore
+stand the scan on each of its steadiest sides (:func:`scan_rest_sides`: planes of its convex
+hull over which its centroid stands, found once per scan), turned in even steps about the
+table's normal; the rest stay evenly spread over all rotations, for an object that leans on
+another or rests on a side the scan's hull does not show.
+
 The fit is rigid by default: the scan is the object. ``RegisterConfig.scale_range`` also lets
 it stretch the scan along the scan's own three axes (three more unknowns in the same
 Gauss-Newton step), so the scan of one instance can be fitted to another instance of other
@@ -123,8 +129,8 @@ class RegisterConfig:
                       down. ``support_weight`` 0 leaves the plane out.
     """
 
-    starts: int = 768
-    rest_starts: int = 0
+    starts: int = 192
+    rest_starts: int = 128
     screen: int = 64
     scene_points: int = 256
     coarse_points: int = 256
