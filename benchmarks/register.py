@@ -110,6 +110,7 @@ def main(argv=None) -> int:
 
     from vimex_jax.engine import EngineConfig
     from vimex_jax.geometry import register as reg
+    from vimex_jax.geometry.starts import scan_rest_sides
     from vimex_jax.memory import shape_model
     from vimex_jax.sim.protocol import annotated_instance
 
@@ -130,7 +131,7 @@ def main(argv=None) -> int:
         if family not in scans:
             obj = annotated_instance(family, args.split)
             scans[family] = jax.tree.map(jnp.asarray, shape_model((obj.vertices, obj.triangles)))
-            rests[family] = reg.scan_rest_sides(scans[family])
+            rests[family] = scan_rest_sides(scans[family])
         model = scans[family]
         truth = scene.objects[k]
         true_points = shape_model((truth.object.vertices, truth.object.triangles), 4096).points

@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 
 from vimex_jax.errors import InputError
-from vimex_jax.geometry import camera, register as reg, se3
+from vimex_jax.geometry import camera, register as reg, se3, starts
 from vimex_jax.memory import shape_model
 from vimex_jax.sim import make_object, make_scene
 
@@ -300,7 +300,7 @@ def test_rest_sides_of_a_box_are_its_faces_steadiest_first():
     cm, half its width), then the other flank pair or the ends (2 cm); every side found is a
     face's outward normal, the sides are distinct, and a box has no seventh side."""
     model = _box_model((0.04, 0.06, 0.20))
-    sides = reg.scan_rest_sides(model, count=7)
+    sides = starts.scan_rest_sides(model, count=7)
     down, found = np.asarray(sides.down), np.asarray(sides.found)
     assert found[:6].all() and not found[6]
     assert abs(down[0][0]) > 0.99  # ±x: the 6 × 20 cm face, the broadest margin
@@ -311,7 +311,7 @@ def test_rest_sides_of_a_box_are_its_faces_steadiest_first():
     # The box turned and moved: the same sides, turned.
     turn = np.asarray(se3.rotation_about_axis(jnp.array([0.2, 0.9, -0.4]) / np.linalg.norm([0.2, 0.9, -0.4]), 0.7))
     moved = model._replace(points=model.points @ turn.T + 0.3, normals=model.normals @ turn.T)
-    turned = np.asarray(reg.scan_rest_sides(moved, count=7).down)[:6]
+    turned = np.asarray(starts.scan_rest_sides(moved, count=7).down)[:6]
     assert np.all(np.max(turned @ (down[:6] @ turn.T).T, axis=0) > 0.999)  # (ties of margin in any order)
 
 
@@ -322,7 +322,7 @@ def test_rest_sides_leave_out_a_side_whose_centroid_overhangs():
     b = o3d.geometry.TriangleMesh.create_box(0.02, 0.04, 0.06).translate((0.0, 0.0, 0.02))  # short leg up
     mesh = a + b
     model = jax.tree.map(jnp.asarray, shape_model((np.asarray(mesh.vertices), np.asarray(mesh.triangles)), 4096))
-    sides = reg.scan_rest_sides(model, count=6)
+    sides = starts.scan_rest_sides(model, count=6)
     down = np.asarray(sides.down)[np.asarray(sides.found)]
     assert not np.any(down @ np.array([0.0, 0.0, 1.0]) > 0.95)  # standing on the short leg's top end
     assert np.any(down @ np.array([0.0, 0.0, -1.0]) > 0.99)  # the long leg's underside
@@ -332,8 +332,8 @@ def test_rest_sides_leave_out_a_side_whose_centroid_overhangs():
 def test_rest_starts_stand_each_side_on_the_plane_turned_evenly():
     model = _box_model((0.04, 0.06, 0.20))
     up = jnp.asarray(np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5]), jnp.float32)
-    sides = reg.scan_rest_sides(model)
-    rots, found = reg.rest_starts(sides, up, 48)
+    sides = starts.scan_rest_sides(model)
+    rots, found = starts.rest_starts(sides, up, 48)
     rots, down = np.asarray(rots).reshape(8, 6, 3, 3), np.asarray(sides.down)
     np.testing.assert_array_equal(np.asarray(found), np.repeat(np.asarray(sides.found), 6))  # a box has 6 sides
     np.testing.assert_allclose(np.einsum("rtij,rj->rti", rots, down)[:6], np.broadcast_to(-np.asarray(up), (6, 6, 3)),
@@ -355,7 +355,7 @@ def test_rest_starts_find_an_object_on_the_table_from_few_starts(drill_view):
     config = reg.RegisterConfig(starts=72, screen=16, rest_starts=64)
     fit = jax.tree.map(np.asarray, _register(model, jnp.asarray(scene.depth, jnp.float32),
                                               jnp.asarray(scene.object_ids == 0), intr, jax.random.key(0), config,
-                                              _table_plane(scene), reg.scan_rest_sides(model)))
+                                              _table_plane(scene), starts.scan_rest_sides(model)))
     truth = scene.objects[0].object_to_camera
     assert fit.ok and _angle(fit.pose, truth) < 3.0 and np.linalg.norm(fit.pose[:3, 3] - truth[:3, 3]) < 0.005
 

@@ -47,7 +47,7 @@ class Scan(NamedTuple):
                  of a fitted detection's field lie inside it; None on the host before it is
                  computed.
     rests:       the sides the scan can stand on
-                 (:class:`~vimex_jax.geometry.register.RestSides`), where a fit resting on a
+                 (:class:`~vimex_jax.geometry.starts.RestSides`), where a fit resting on a
                  table starts; None on the host (the task's arrays compute them).
     """
 

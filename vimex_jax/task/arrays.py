@@ -12,7 +12,8 @@ from jaxtyping import Array, Bool, Float, Int
 
 from vimex_jax.errors import InputError
 from vimex_jax.fields import PartSet
-from vimex_jax.geometry.register import INSIDE_NODES, REST_SIDES, InsideGrid, RestSides, scan_inside_grid, scan_rest_sides
+from vimex_jax.geometry.register import INSIDE_NODES, InsideGrid, scan_inside_grid
+from vimex_jax.geometry.starts import REST_SIDES, RestSides, scan_rest_sides
 from vimex_jax.grasp.carried import CarriedGrasps
 from vimex_jax.memory import Memory
 from vimex_jax.scan import Scan
