@@ -48,7 +48,7 @@ class Scan(NamedTuple):
                  computed.
     rests:       the sides the scan can stand on
                  (:class:`~vimex_jax.geometry.starts.RestSides`), where a fit resting on a
-                 table starts; None on the host (the task's arrays compute them).
+                 table starts; None on the host, where the task's arrays compute them.
     """
 
     points: Float[Array, "S 3"]

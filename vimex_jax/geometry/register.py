@@ -38,7 +38,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from vimex_jax.errors import InputError
 from vimex_jax.geometry import camera, se3
-from vimex_jax.geometry.starts import _SECOND_SPIRAL, REST_SIDES, RestSides, rest_starts, start_rotations
+from vimex_jax.geometry.starts import REST_SIDES, RestSides, rest_starts, start_rotations
 
 
 class ShapeModel(NamedTuple):
@@ -427,13 +427,14 @@ def register(
 
     rots = jnp.asarray(start_rotations(config.starts))
     if plane is not None and config.rest_starts and sides is not None:
-        # Resting on the plane: part of the starts stand on the scan's broadest sides.
+        # Resting on the plane: part of the starts stand on the scan's steadiest sides.
         up = plane[:3] / jnp.maximum(jnp.linalg.norm(plane[:3]), 1e-12)
         seeded, found = rest_starts(sides, up, config.rest_starts)
         spread = jnp.asarray(start_rotations(config.starts - config.rest_starts))
         # A side the scan does not have gives its place to more evenly spread starts (a second
-        # spiral, turned off the first); an object off the plane keeps the spiral of all.
-        more = jnp.asarray(start_rotations(config.rest_starts) @ _SECOND_SPIRAL)
+        # spiral, turned 1 rad off the first); an object off the plane keeps the spiral of all.
+        more = jnp.asarray(start_rotations(config.rest_starts)) @ se3.rotation_about_axis(
+            jnp.full(3, 3.0 ** -0.5), 1.0)
         mixed = jnp.concatenate([spread, jnp.where(found[:, None, None], seeded, more)])
         rots = jnp.where(support_weight > 0, mixed, rots)
     trans0 = jnp.broadcast_to(c_scene + 0.5 * radius * ray, (config.starts, 3))

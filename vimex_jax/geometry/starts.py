@@ -75,8 +75,8 @@ def scan_rest_sides(model: ShapeModel, count: int = REST_SIDES) -> RestSides:
     it, the scan touches the table with the samples within ``_REST_CONTACT`` of that plane, and
     stands when the foot of the samples' centroid (the surface's, which stands for the mass's)
     lies inside their outline; its distance from the border, the margin, says how steadily (a
-    bottle's base has its radius, the bottle on its flank half a flank's width). The steadiest are taken in
-    turn, each at least 20° from those before. Computed once per scan (a few milliseconds),
+    bottle's base has its radius, the bottle on its flank half a flank's width). The steadiest
+    are taken in turn, each at least 20° from those before. Computed once per scan (10–30 ms),
     as the task's arrays keep it, not in every fit."""
     valid = np.asarray(model.valid, bool)
     pts = np.asarray(model.points, np.float64)[valid]
@@ -117,15 +117,6 @@ def scan_rest_sides(model: ShapeModel, count: int = REST_SIDES) -> RestSides:
     down[: len(chosen)] = np.asarray(chosen, np.float32).reshape(-1, 3)
     found[: len(chosen)] = True
     return RestSides(down, found)
-
-
-def _fixed_turn(axis, angle: float) -> np.ndarray:
-    k = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return (np.eye(3) + np.sin(angle) * cross + (1.0 - np.cos(angle)) * cross @ cross).astype(np.float32)
-
-
-_SECOND_SPIRAL = _fixed_turn((1.0, 1.0, 1.0), 1.0)  # sets a second spiral of starts off the first
 
 
 def _turn_onto(a: Float[Array, "3"], b: Float[Array, "3"]) -> Float[Array, "3 3"]:

@@ -125,7 +125,7 @@ def _padded_scan(o: ObjectDescription | None, s_n: int, n_n: int, d: int, r_n: i
         metadata=_pad(np.zeros((0, r_n), np.float32) if scan.metadata is None else scan.metadata, s_n),
         grasps=(CarriedGrasps.empty(0) if scan.grasps is None else scan.grasps).padded(g_n),
         inside=_inside_of(scan),
-        rests=scan_rest_sides(scan.model) if scan.rests is None else RestSides(*map(np.asarray, scan.rests)),
+        rests=scan_rest_sides(scan.model),
     )
 
 
