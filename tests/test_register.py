@@ -274,9 +274,10 @@ def test_the_support_plane_holds_a_stretched_fit_on_the_table():
     # it would move 5 cm down) and the fit scores as the plain one does. Without the table the
     # best-scoring fit is a short one floating above it; the search from every start finds it
     # (the screened one, as the default, misses it here and happens to land on the table), so
-    # these comparisons use every start. Near-equal fits of this mug may swap under the float
-    # noise of the zero-weight plane rows, so the fits are compared by score and height.
-    config = reg.RegisterConfig(scale_range=0.2, screen=config.starts)
+    # these comparisons use every one of 768 evenly spread starts. Near-equal fits of this mug
+    # may swap under the float noise of the zero-weight plane rows, so the fits are compared by
+    # score and height.
+    config = reg.RegisterConfig(scale_range=0.2, starts=768, rest_starts=0, screen=768)
 
     def run(support=None):
         f = jax.tree.map(np.asarray, _register(model, depth, mask, intr, jax.random.key(0), config, support))
