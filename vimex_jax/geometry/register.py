@@ -15,9 +15,9 @@ how few model points sit where the camera saw empty space (in front of the obser
 Everything is batched over the start rotations: no host round trip, no data-dependent shapes.
 
 An object standing on the table rests on one of a few sides. Part of the starts therefore
-stand the scan on each of its steadiest sides (:func:`~vimex_jax.geometry.starts.scan_rest_sides`: planes of its convex
-hull over which its centroid stands, found once per scan), turned in even steps about the
-table's normal; the rest stay evenly spread over all rotations, for an object that leans on
+stand the scan on each of its steadiest sides (planes of its convex hull over which its
+centroid stands, found once per scan by :func:`~vimex_jax.geometry.starts.scan_rest_sides`),
+turned in even steps about the table's normal; the rest stay evenly spread over all rotations, for an object that leans on
 another or rests on a side the scan's hull does not show.
 
 The fit is rigid by default: the scan is the object. ``RegisterConfig.scale_range`` also lets
@@ -83,8 +83,8 @@ class RegisterConfig:
     starts:           start rotations (:func:`start_rotations`: a fixed, evenly spread set).
     rest_starts:      when the object stands on the ``support`` plane, this many of the
                       ``starts`` are instead the scan resting on one of its ``REST_SIDES``
-                      steadiest sides (:func:`~vimex_jax.geometry.starts.scan_rest_sides`), turned in even steps about
-                      the plane's normal: an object on a table rests on a side, so these
+                      steadiest sides (``geometry.starts.scan_rest_sides``), turned in even
+                      steps about the plane's normal: an object on a table rests on a side, so these
                       starts lie near the truth. The rest of the starts stay evenly spread
                       (an object leaning on another, or on a side the scan's samples miss).
                       A multiple of ``REST_SIDES``; 0 seeds none.

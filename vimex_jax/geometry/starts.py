@@ -58,14 +58,14 @@ class RestSides(NamedTuple):
     found: Bool[Array, "R"]
 
 
-def _inside_margin(points2d: np.ndarray, foot: np.ndarray) -> float:
-    """Signed distance of ``foot`` inside the 2D convex hull of ``points2d`` (negative outside;
-    -inf when the points span no area)."""
+def support_polygon(points2d: np.ndarray, foot: np.ndarray) -> tuple[float, float]:
+    """Area of the 2D convex hull of ``points2d`` (what a side stands on) and the signed
+    distance of ``foot`` inside it (negative outside); (0, -inf) when the points span no area."""
     try:
         hull = ConvexHull(points2d)
-    except QhullError:
-        return -np.inf
-    return float(-(hull.equations[:, :2] @ foot + hull.equations[:, 2]).max())
+    except QhullError:  # fewer than three points off one line: an edge or a point
+        return 0.0, -np.inf
+    return float(hull.volume), float(-(hull.equations[:, :2] @ foot + hull.equations[:, 2]).max())
 
 
 def scan_rest_sides(model: ShapeModel, count: int = REST_SIDES) -> RestSides:
@@ -105,7 +105,7 @@ def scan_rest_sides(model: ShapeModel, count: int = REST_SIDES) -> RestSides:
         e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
         e1 /= np.linalg.norm(e1)
         basis = np.stack([e1, np.cross(normal, e1)], axis=1)
-        margin = _inside_margin(pts[on] @ basis, centroid @ basis) if on.sum() >= 3 else -np.inf
+        margin = support_polygon(pts[on] @ basis, centroid @ basis)[1] if on.sum() >= 3 else -np.inf
         if margin > 0:
             sides.append((margin, normal))
     chosen: list[np.ndarray] = []

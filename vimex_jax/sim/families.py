@@ -26,9 +26,10 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 from jaxtyping import Float
-from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial import ConvexHull
 
 from vimex_jax.errors import InputError
+from vimex_jax.geometry.starts import support_polygon
 from vimex_jax.sim.objects import TEXTURES, PartStyle, SimObject
 from vimex_jax.sim.pieces import Piece, align_z, center_of_mass, from_pieces, rotation, translation
 
@@ -434,15 +435,6 @@ class RestPose(NamedTuple):
     margin: float
 
 
-def _support(points2d: np.ndarray, center2d: np.ndarray) -> tuple[float, float]:
-    """Area of the 2D convex hull of ``points2d`` and the signed distance of ``center2d`` inside it."""
-    try:
-        hull = ConvexHull(points2d)
-    except QhullError:  # fewer than three points off one line: an edge or a point, no support
-        return 0.0, -np.inf
-    return float(hull.volume), float(-(hull.equations[:, :2] @ center2d + hull.equations[:, 2]).max())
-
-
 def _turn_onto(normal: np.ndarray) -> np.ndarray:
     """A rotation taking the unit vector ``normal`` to -z."""
     down = np.array([0.0, 0.0, -1.0])
@@ -471,7 +463,7 @@ def rest_poses(
     com = center_of_mass(obj)
     v = obj.vertices
     poses = []
-    area, margin = _support(v[v[:, 2] < 1e-6, :2], com[:2])
+    area, margin = support_polygon(v[v[:, 2] < 1e-6, :2], com[:2])
     if margin >= min_margin:
         poses.append(RestPose("upright", np.eye(4), area, margin))
     if lying:
@@ -483,7 +475,7 @@ def rest_poses(
                 continue
             on = np.abs(v @ normal + offset) < 1e-6
             basis = align_z(normal, (0, 0, 0))[:3, :2]
-            area, margin = _support(v[on] @ basis, com @ basis)
+            area, margin = support_polygon(v[on] @ basis, com @ basis)
             if margin >= min_margin:
                 facets.append((area, margin, normal, offset))
         chosen = []
